@@ -1,0 +1,55 @@
+"""The `rnd3qn` console script: one subcommand per process or tool.
+
+Each subcommand lives in the package it belongs to and is imported only when it runs, so that
+`rnd3qn drive` on the robot never imports torch or MuJoCo. Every command module exposes
+`main(argv: list[str]) -> int` and parses its own dataclass config (tyro).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Command:
+    module: str
+    summary: str
+
+
+COMMANDS: dict[str, Command] = {
+    "demo": Command("simulator.demo", "drive a scripted robot through every stage, write pictures"),
+    "sim": Command("simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep"),
+    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive"),
+}
+
+
+def usage() -> str:
+    width = max(len(name) for name in COMMANDS)
+    lines = ["usage: rnd3qn <command> [options]   (rnd3qn <command> --help for its options)", ""]
+    lines += [f"  {name:<{width}}  {cmd.summary}" for name, cmd in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if not args or args[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name, rest = args[0], args[1:]
+    if name in ("-V", "--version"):
+        from rnd3qn import __version__
+
+        print(__version__)
+        return 0
+    command = COMMANDS.get(name)
+    if command is None:
+        print(f"rnd3qn: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    module = importlib.import_module(command.module)
+    return int(module.main(rest) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
