@@ -1,0 +1,165 @@
+"""BatchWorld: seeded determinism, reset/new_goal flag semantics, movers, goals, bad input."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from simulator.batch import BatchWorld, SensorBatch
+from simulator.worlds import stage
+
+
+def _script(num_worlds: int, steps: int, seed: int = 7):
+    """Random (v, omega, reset, new_goal) per step, as an actor would send them."""
+    rng = np.random.default_rng(seed)
+    for _ in range(steps):
+        omega = (2 - rng.integers(0, 5, num_worlds)) * 0.75
+        yield (
+            np.full(num_worlds, 0.15),
+            omega,
+            rng.random(num_worlds) < 0.1,
+            rng.random(num_worlds) < 0.1,
+        )
+
+
+def _run(world: BatchWorld, steps: int = 15, seed: int | None = None) -> list[SensorBatch]:
+    out = [world.reset(seed)]
+    for v, omega, reset, new_goal in _script(world.num_worlds, steps):
+        out.append(world.step(v, omega, reset=reset, new_goal=new_goal))
+    return out
+
+
+def _assert_same(a: list[SensorBatch], b: list[SensorBatch]) -> None:
+    for x, y in zip(a, b, strict=True):
+        for field in dataclasses.fields(SensorBatch):
+            np.testing.assert_array_equal(
+                getattr(x, field.name), getattr(y, field.name), err_msg=field.name
+            )
+
+
+def test_same_seed_same_arrays_at_any_thread_count() -> None:
+    world = stage(3)
+    first = _run(BatchWorld(world, "burger", 4, seed=11, threads=1))
+    second = _run(BatchWorld(world, "burger", 4, seed=11, threads=2))
+    _assert_same(first, second)
+    # reset(seed) restarts the streams exactly, whatever ran before.
+    again = BatchWorld(world, "burger", 4, seed=99)
+    _run(again)
+    _assert_same(first, _run(again, seed=11))
+
+
+def test_different_seeds_differ_in_noise_not_in_physics() -> None:
+    a = _run(BatchWorld(stage(2), "waffle_pi", 3, seed=1))
+    b = _run(BatchWorld(stage(2), "waffle_pi", 3, seed=2))
+    assert not np.array_equal(a[-1].ranges, b[-1].ranges)
+    np.testing.assert_array_equal(a[-1].true_pose, b[-1].true_pose)
+
+
+def test_a_world_does_not_depend_on_the_batch_size() -> None:
+    alone = BatchWorld(stage(3), "burger", 1, seed=5)
+    batch = BatchWorld(stage(3), "burger", 3, seed=5)
+    one, many = alone.reset(), batch.reset()
+    for v, omega, _, _ in _script(3, 10):
+        one = alone.step(v[:1], omega[:1])
+        many = batch.step(v, omega)
+    np.testing.assert_array_equal(one.ranges[0], many.ranges[0])
+    np.testing.assert_array_equal(one.true_pose[0], many.true_pose[0])
+
+
+def test_reset_flag_puts_a_world_back_and_does_not_step_it() -> None:
+    world = BatchWorld(stage(1), "burger", 3, seed=0)
+    sensed = world.reset()
+    np.testing.assert_array_equal(sensed.sim_time, 0.0)
+    np.testing.assert_array_equal(sensed.goal, [[0.6, 0.0]] * 3)
+    for _ in range(5):
+        sensed = world.step(0.15, np.array([0.75, 0.0, -0.75]))
+    world.set_goal(1, (-1.0, 1.0))
+    before = sensed
+    sensed = world.step(0.15, 0.0, reset=np.array([False, True, False]))
+    spawn = [0.0, 0.0, 0.0]
+    np.testing.assert_allclose(sensed.true_pose[1], spawn, atol=1e-12)
+    np.testing.assert_array_equal(sensed.odom_pose[1], spawn)
+    np.testing.assert_array_equal(sensed.odom_twist[1], [0.0, 0.0])
+    np.testing.assert_array_equal(sensed.goal[1], [-1.0, 1.0])  # the goal stays
+    np.testing.assert_allclose(sensed.sim_time, [1.2, 0.0, 1.2])
+    assert not sensed.contact[1]
+    # The others moved on by one decision.
+    moved = np.linalg.norm(sensed.true_pose[[0, 2], :2] - before.true_pose[[0, 2], :2], axis=1)
+    np.testing.assert_allclose(moved, 0.15 * 0.2, rtol=0.05)
+    # The reset world starts again from rest at the spawn (it takes ~0.07 s to reach speed).
+    sensed = world.step(0.15, 0.0)
+    assert sensed.sim_time[1] == pytest.approx(0.2)
+    assert 0.02 < sensed.odom_pose[1, 0] < 0.15 * 0.2
+
+
+def test_new_goal_flag_draws_a_goal_and_only_re_senses() -> None:
+    world = BatchWorld(stage(4), "waffle_pi", 2, seed=3)
+    sensed = world.reset()
+    for _ in range(3):
+        sensed = world.step(0.1, 0.3)
+    goals = {tuple(map(float, g)) for g in world.world.goals.points}
+    drawn = []
+    for _ in range(6):
+        before = sensed
+        sensed = world.step(0.1, 0.3, new_goal=np.array([True, False]))
+        new = tuple(map(float, sensed.goal[0]))
+        assert new in goals and new != tuple(map(float, before.goal[0]))  # never twice in a row
+        drawn.append(new)
+        np.testing.assert_array_equal(sensed.true_pose[0], before.true_pose[0])
+        np.testing.assert_array_equal(sensed.odom_pose[0], before.odom_pose[0])
+        assert sensed.sim_time[0] == before.sim_time[0]
+        assert sensed.sim_time[1] == pytest.approx(before.sim_time[1] + 0.2)
+        # Re-sensed: same geometry, fresh noise.
+        assert not np.array_equal(sensed.ranges[0], before.ranges[0])
+        finite = np.isfinite(sensed.ranges[0]) & np.isfinite(before.ranges[0])
+        np.testing.assert_allclose(sensed.ranges[0][finite], before.ranges[0][finite], atol=0.1)
+    assert len(set(drawn)) > 1
+    np.testing.assert_array_equal(sensed.goal[1], [0.6, 0.0])
+
+
+def test_movers_follow_their_motion_per_world() -> None:
+    world = stage(3)
+    batch = BatchWorld(world, "burger", 2, seed=0)
+    sensed = batch.reset()
+    assert sensed.mover_xy.shape == (2, 4, 2)
+    for step in range(8):
+        sensed = batch.step(0.0, 0.0, reset=np.array([step == 4, False]))
+    for i in range(2):
+        t = sensed.sim_time[i]
+        expected = np.array([mover.position(t) for mover in world.movers])
+        np.testing.assert_allclose(sensed.mover_xy[i], expected, atol=1e-12)
+    assert sensed.sim_time[0] == pytest.approx(0.6) and sensed.sim_time[1] == pytest.approx(1.6)
+    assert BatchWorld(stage(1), "burger", 2, seed=0).reset().mover_xy.shape == (2, 0, 2)
+
+
+def test_sensor_batch_shapes_and_types() -> None:
+    sensed = BatchWorld(stage(2), "burger", 3, seed=0).reset()
+    assert sensed.ranges.shape == (3, 24) and sensed.ranges.dtype == np.float32
+    assert sensed.odom_pose.shape == (3, 3) and sensed.true_pose.shape == (3, 3)
+    assert sensed.odom_twist.shape == (3, 2) and sensed.goal.shape == (3, 2)
+    assert sensed.contact.dtype == bool and sensed.sim_time.dtype == np.float64
+
+
+@pytest.mark.parametrize("num_worlds", [0, -3, 2.5, True, "4"])
+def test_bad_num_worlds_fails_clearly(num_worlds: object) -> None:
+    with pytest.raises(ValueError, match="num_worlds must be a positive integer"):
+        BatchWorld(stage(1), "burger", num_worlds, seed=0)  # type: ignore[arg-type]
+
+
+def test_bad_arguments_fail_clearly() -> None:
+    with pytest.raises(ValueError, match="unknown robot 'tank': choose burger or waffle_pi"):
+        BatchWorld(stage(1), "tank", 2, seed=0)
+    with pytest.raises(ValueError, match="whole multiple of physics_dt"):
+        BatchWorld(stage(1), "burger", 2, seed=0, decision_dt=0.205)
+    with pytest.raises(ValueError, match="positive"):
+        BatchWorld(stage(1), "burger", 2, seed=0, physics_dt=0.0)
+    world = BatchWorld(stage(1), "burger", 2, seed=0)
+    world.reset()
+    with pytest.raises(ValueError, match=r"v must be a scalar or have shape \(2,\)"):
+        world.step(np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="omega must be finite"):
+        world.step(0.0, np.array([0.0, np.nan]))
+    with pytest.raises(ValueError, match=r"reset must be a bool array of shape \(2,\)"):
+        world.step(0.0, 0.0, reset=np.array([0, 1]))
+    with pytest.raises(ValueError, match="out of range"):
+        world.set_goal(2, (0.0, 0.0))
