@@ -1,0 +1,411 @@
+"""Gymnasium envs of the navigation task on the MuJoCo TurtleBot3 simulator.
+
+`TurtleBot3NavEnv` is one world, `TurtleBot3NavVectorEnv` N worlds stepped together through one
+`simulator.batch.BatchWorld` (next-step autoreset). Both put `agent.task` on top of the
+simulator's raw sensors: the simulator knows physics, spawns and goals, the task computes state,
+reward and episode ends (design.md, "One task definition").
+
+Importing this module registers `ENV_ID`; `gymnasium.make("agent.env:rnd3qn/TurtleBot3Nav-v0",
+stage=2, robot="burger")` imports it on demand (gymnasium 1.x has no plugin entry points), and
+`gymnasium.make_vec(ENV_ID, num_envs=8, vectorization_mode="vector_entry_point")` builds the
+batched vector env.
+
+Episodes follow task.md section 6: a collision terminates; a timeout (500 decisions) truncates;
+a reached goal gives the goal value and a new goal at once (the returned observation already
+points at it), and the episode goes on. A new episode puts the robot back at the spawn and keeps
+the goal; only `reset(seed=...)` restarts the world from its first goal.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from agent.task import (
+    TaskConfig,
+    TaskTracker,
+    action_to_twist,
+    build_states,
+    normalize_state,
+)
+from simulator.batch import BatchWorld, SensorBatch
+from simulator.lidar import LidarConfig
+from simulator.worlds import World, resolve_world
+from simulator.worlds import stage as stage_world
+
+ENV_ID = "rnd3qn/TurtleBot3Nav-v0"
+"""The gymnasium id of both envs."""
+
+
+def _resolve(
+    stage: int | None, world: str | World | None, reward_stage: int | None
+) -> tuple[World, int]:
+    """The world and the stage whose reward profile it uses."""
+    if stage is not None and world is not None:
+        raise ValueError(f"give either stage ({stage}) or world ({world!r}), not both")
+    if world is None:
+        number = 2 if stage is None else stage
+        if isinstance(number, bool) or number not in (1, 2, 3, 4):
+            raise ValueError(f"unknown stage {number!r}: choose 1, 2, 3 or 4")
+        resolved = stage_world(number)
+    else:
+        resolved = world if isinstance(world, World) else resolve_world(world)
+        digits = resolved.name.removeprefix("stage")
+        # A custom world scores like stage 2 unless told otherwise (**choice**).
+        number = int(digits) if resolved.name.startswith("stage") and digits.isdigit() else 2
+    return resolved, number if reward_stage is None else reward_stage
+
+
+def _task_config(
+    task: TaskConfig | Mapping[str, Any] | None, profile: int, reward_stage: int | None
+) -> TaskConfig:
+    if isinstance(task, TaskConfig):
+        if reward_stage is not None:
+            raise ValueError("give reward_stage or a TaskConfig (which has its stage), not both")
+        return task
+    if task is not None and not isinstance(task, Mapping):
+        raise ValueError(f"task must be a TaskConfig or a dict of its fields, got {task!r}")
+    return TaskConfig.for_stage(profile, **dict(task or {}))
+
+
+def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
+    """The training sensor laid out like the state's beams (first and last both forward)."""
+    lidar = dataclasses.replace(
+        LidarConfig.training(),
+        beams=config.beams,
+        angle_increment=2.0 * math.pi / (config.beams - 1),
+        range_max=config.range_max,
+    )
+    if noise is not None:
+        if not noise >= 0:
+            raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {noise}")
+        lidar = dataclasses.replace(lidar, noise_std=float(noise))
+    return lidar
+
+
+def observation_space(config: TaskConfig) -> gym.spaces.Box:
+    """Box of one policy input: ranges [0, range_max], heading [-pi, pi], distance >= 0,
+    smallest range [0, range_max], index [0, beams - 1] (scaled when inputs are normalised)."""
+    b = config.beams
+    low = np.zeros(config.state_size, dtype=np.float32)
+    high = np.full(config.state_size, config.range_max, dtype=np.float32)
+    low[b], high[b] = -math.pi, math.pi
+    high[b + 1] = np.inf
+    high[b + 3] = b - 1
+    # Scaled with the very float32 arithmetic `normalize_state` applies to observations.
+    return gym.spaces.Box(normalize_state(low, config), normalize_state(high, config))
+
+
+@dataclasses.dataclass
+class StepResult:
+    """One decision of N worlds."""
+
+    states: np.ndarray
+    """float32 [N, 28]: raw states after the step (new goals and resets applied)."""
+    reward: np.ndarray
+    """float64 [N]."""
+    terminated: np.ndarray
+    """bool [N]: collisions."""
+    truncated: np.ndarray
+    """bool [N]: timeouts."""
+    goal_reached: np.ndarray
+    """bool [N]: the goal was reached and a new one drawn."""
+    stepped: np.ndarray
+    """bool [N]: False for worlds that were reset instead of stepped."""
+    sensors: SensorBatch
+    """The simulator's sensor batch (goals updated)."""
+    episode: dict[str, np.ndarray]
+    """'r' return, 'l' length and 'goals' of every world's episode so far."""
+
+
+class NavWorlds:
+    """N worlds of one arena, the task on top: the core both gymnasium envs wrap."""
+
+    def __init__(
+        self,
+        num_worlds: int,
+        *,
+        stage: int | None = None,
+        world: str | World | None = None,
+        robot: str = "waffle_pi",
+        reward_stage: int | None = None,
+        task: TaskConfig | Mapping[str, Any] | None = None,
+        lidar_noise: float | None = None,
+        physics_dt: float | None = None,
+        threads: int | None = None,
+    ) -> None:
+        self.world, profile = _resolve(stage, world, reward_stage)
+        self.config = _task_config(task, profile, reward_stage)
+        """The task: reward profile, cleaning, timeout."""
+        self.lidar = _lidar_config(self.config, lidar_noise)
+        self.batch = BatchWorld(
+            self.world, robot, num_worlds, seed=0, lidar=self.lidar, physics_dt=physics_dt,
+            threads=threads,
+        )  # fmt: skip
+        self.num_worlds = num_worlds
+        self.tracker = TaskTracker(self.config, num_worlds)
+        self.states: np.ndarray | None = None
+        """Raw states the next step starts from (None before the first reset)."""
+        self.sensors: SensorBatch | None = None
+        """The latest sensor batch."""
+        self._goal_rngs: list[np.random.Generator] = []
+
+    def _observe(self, sensors: SensorBatch) -> np.ndarray:
+        return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.config)
+
+    def reset(self, rng: np.random.Generator | None) -> np.ndarray:
+        """Start episodes in every world: from the first goal with fresh random streams drawn
+        from `rng`, or (rng None) back at the spawn with the goals kept. Returns raw states."""
+        if rng is not None or self.sensors is None:
+            if rng is None:
+                raise ValueError("the first reset needs a random generator")
+            batch_seed, goal_seed = (int(s) for s in rng.integers(0, 2**63, size=2))
+            sensors = self.batch.reset(batch_seed)
+            children = np.random.SeedSequence(goal_seed).spawn(self.num_worlds)
+            self._goal_rngs = [np.random.default_rng(child) for child in children]
+        else:
+            everyone = np.ones(self.num_worlds, dtype=bool)
+            sensors = self.batch.step(0.0, 0.0, reset=everyone)
+        self.states, self.sensors = self._observe(sensors), sensors
+        self.tracker.reset(self.states)
+        return self.states
+
+    def step(self, actions: np.ndarray, reset: np.ndarray | None = None) -> StepResult:
+        """Apply one action per world; worlds flagged `reset` start a new episode instead."""
+        if self.states is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        actions = np.asarray(actions)
+        if actions.shape != (self.num_worlds,):
+            raise ValueError(f"actions must have shape ({self.num_worlds},), got {actions.shape}")
+        reset = np.zeros(self.num_worlds, dtype=bool) if reset is None else reset
+        v, omega = action_to_twist(actions, self.config)
+        sensors = self.batch.step(v, omega, reset=reset)
+        states = self._observe(sensors)
+        stepped = ~reset
+        reward, terminated, truncated, goal, info = self.tracker.step(
+            self.states, states, actions, contact=sensors.contact, mask=stepped
+        )
+        if reset.any():
+            self.tracker.reset(states, reset)
+        if goal.any():
+            # Drawn here, not by BatchWorld.step(new_goal=...), which would advance the other
+            # worlds; the goal changes in the same instant, so the scan and pose stay valid.
+            for i in np.flatnonzero(goal):
+                previous = (float(sensors.goal[i, 0]), float(sensors.goal[i, 1]))
+                sensors.goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
+                self.batch.set_goal(int(i), tuple(sensors.goal[i]))
+            states[goal] = build_states(
+                sensors.ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], self.config
+            )
+            self.tracker.goal_changed(goal, states[goal, self.config.beams + 1])
+        self.states, self.sensors = states, sensors
+        episode = {
+            "r": info["episode_return"],
+            "l": info["episode_length"],
+            "goals": info["episode_goals"],
+        }
+        return StepResult(states, reward, terminated, truncated, goal, stepped, sensors, episode)
+
+
+class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
+    """One TurtleBot3 navigating one world (stage 1-4 or any world `resolve_world` knows).
+
+    Observation: the 28-number state (`agent.task.STATE_LAYOUT`), float32, normalised only if
+    the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right. Info: 'goal_reached',
+    'collision', 'pose' (odometry x, y, yaw), 'true_pose', 'goal', 'sim_time', and 'episode'
+    ({'r', 'l', 'goals'}) when the episode ends.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012 (gymnasium API)
+
+    def __init__(
+        self,
+        stage: int | None = None,
+        world: str | World | None = None,
+        robot: str = "waffle_pi",
+        reward_stage: int | None = None,
+        task: TaskConfig | Mapping[str, Any] | None = None,
+        lidar_noise: float | None = None,
+        render_mode: str | None = None,
+        physics_dt: float | None = None,
+    ) -> None:
+        """`stage` (default 2) or `world`; `reward_stage` picks the reward profile (default: the
+        stage, or 2 for a custom world); `task` a TaskConfig or overrides of its fields."""
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"unknown render_mode {render_mode!r}: choose None or 'rgb_array'")
+        self._core = NavWorlds(
+            1, stage=stage, world=world, robot=robot, reward_stage=reward_stage, task=task,
+            lidar_noise=lidar_noise, physics_dt=physics_dt, threads=1,
+        )  # fmt: skip
+        self.config = self._core.config
+        """The task configuration in force."""
+        self.world = self._core.world
+        """The world the robot drives in."""
+        self.robot = self._core.batch.robot
+        """The robot's description."""
+        self.observation_space = observation_space(self.config)
+        self.action_space = gym.spaces.Discrete(self.config.n_actions)
+        self.render_mode = render_mode
+        self._needs_reset = True
+        self._path: list[np.ndarray] = []
+        self._renderer: Any = None
+
+    def _info(self) -> dict[str, Any]:
+        s = self._core.sensors
+        assert s is not None
+        return {
+            "pose": s.odom_pose[0].copy(),
+            "true_pose": s.true_pose[0].copy(),
+            "goal": s.goal[0].copy(),
+            "sim_time": float(s.sim_time[0]),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """A new episode: at the spawn with the goal kept; `seed` also restarts the world from
+        its first goal with new random streams."""
+        super().reset(seed=seed)
+        fresh = seed is not None or self._core.sensors is None
+        states = self._core.reset(self.np_random if fresh else None)
+        self._needs_reset = False
+        self._path = [self._core.sensors.true_pose[0, :2].copy()]
+        return normalize_state(states[0], self.config), self._info()
+
+    def step(
+        self, action: int | np.integer
+    ) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        """One decision (0.2 s) at the action's fixed turn rate."""
+        if self._needs_reset:
+            raise gym.error.ResetNeeded("call reset() before step() (and after an episode ends)")
+        out = self._core.step(np.asarray([action]))
+        terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+        info = {
+            "goal_reached": bool(out.goal_reached[0]),
+            "collision": terminated,
+            **self._info(),
+        }
+        if terminated or truncated:
+            info["episode"] = {k: v[0].item() for k, v in out.episode.items()}
+            self._needs_reset = True
+        self._path.append(out.sensors.true_pose[0, :2].copy())
+        obs = normalize_state(out.states[0], self.config)
+        return obs, float(out.reward[0]), terminated, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        """A top-down RGB picture of the world, the robot, its scan, goal and path this episode."""
+        if self.render_mode is None:
+            return None
+        s = self._core.sensors
+        if s is None:
+            raise gym.error.ResetNeeded("call reset() before render()")
+        if self._renderer is None:
+            from simulator.render import TopdownRenderer  # needs a GL context: only on demand
+
+            self._renderer = TopdownRenderer(self.world, self.robot, lidar=self._core.lidar)
+        return self._renderer.render(
+            s.true_pose[0], s.ranges[0], s.goal[0], np.array(self._path), float(s.sim_time[0])
+        )
+
+    def close(self) -> None:
+        """Release the renderer's GL context."""
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class TurtleBot3NavVectorEnv(VectorEnv):
+    """`num_envs` worlds of one arena stepped together (one `BatchWorld`), next-step autoreset.
+
+    A world whose episode ended is reset by the following `step` call, which returns its first
+    observation with reward 0 and no termination or truncation. Info arrays: 'goal_reached',
+    'collision', 'pose', 'true_pose', 'goal', 'sim_time', 'stepped' (False on autoreset steps),
+    and 'episode' ({'r', 'l', 'goals'}) with its '_episode' mask for the worlds that just ended.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}  # noqa: RUF012
+
+    def __init__(
+        self,
+        num_envs: int = 8,
+        stage: int | None = None,
+        world: str | World | None = None,
+        robot: str = "waffle_pi",
+        reward_stage: int | None = None,
+        task: TaskConfig | Mapping[str, Any] | None = None,
+        lidar_noise: float | None = None,
+        physics_dt: float | None = None,
+        threads: int | None = None,
+    ) -> None:
+        """Same world options as `TurtleBot3NavEnv`; `threads` for the physics (default: cores)."""
+        self._core = NavWorlds(
+            num_envs, stage=stage, world=world, robot=robot, reward_stage=reward_stage,
+            task=task, lidar_noise=lidar_noise, physics_dt=physics_dt, threads=threads,
+        )  # fmt: skip
+        self.num_envs = num_envs
+        self.config = self._core.config
+        """The task configuration in force."""
+        self.world = self._core.world
+        """The world every robot drives in."""
+        self.single_observation_space = observation_space(self.config)
+        self.single_action_space = gym.spaces.Discrete(self.config.n_actions)
+        self.observation_space = batch_space(self.single_observation_space, num_envs)
+        self.action_space = batch_space(self.single_action_space, num_envs)
+        self.render_mode = None
+        self._autoreset = np.zeros(num_envs, dtype=bool)
+
+    def _info(self) -> dict[str, Any]:
+        s = self._core.sensors
+        assert s is not None
+        return {
+            "pose": s.odom_pose.copy(),
+            "true_pose": s.true_pose.copy(),
+            "goal": s.goal.copy(),
+            "sim_time": s.sim_time.copy(),
+        }
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        """New episodes everywhere (see `TurtleBot3NavEnv.reset`)."""
+        super().reset(seed=seed)
+        fresh = seed is not None or self._core.sensors is None
+        states = self._core.reset(self.np_random if fresh else None)
+        self._autoreset[:] = False
+        return normalize_state(states, self.config), self._info()
+
+    def step(
+        self, actions: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        """One decision in every world (ended worlds are reset instead)."""
+        out = self._core.step(np.asarray(actions), reset=self._autoreset.copy())
+        ended = out.terminated | out.truncated
+        info = {
+            "goal_reached": out.goal_reached,
+            "collision": out.terminated,
+            "stepped": out.stepped,
+            **self._info(),
+        }
+        if ended.any():
+            info["episode"] = {k: np.where(ended, v, 0) for k, v in out.episode.items()}
+            info["_episode"] = ended
+        self._autoreset = ended
+        obs = normalize_state(out.states, self.config)
+        return obs, out.reward, out.terminated, out.truncated, info
+
+
+if ENV_ID not in gym.registry:
+    gym.register(
+        id=ENV_ID,
+        entry_point="agent.env:TurtleBot3NavEnv",
+        vector_entry_point="agent.env:TurtleBot3NavVectorEnv",
+        # The task truncates at its own timeout, so no TimeLimit wrapper on top.
+        max_episode_steps=None,
+    )

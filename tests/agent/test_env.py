@@ -1,0 +1,233 @@
+"""The gymnasium envs on the real MuJoCo simulator."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+
+from agent.env import ENV_ID, TurtleBot3NavEnv, TurtleBot3NavVectorEnv
+from agent.task import TaskConfig, angle_reward
+
+STRAIGHT = 2
+
+
+def strict_check(env: gym.Env, skip_render_check: bool = True) -> None:
+    """check_env with every warning an error, except the unbounded goal distance (it is)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message=".*maximum value is infinity")
+        check_env(env, skip_render_check=skip_render_check)
+
+
+@pytest.mark.parametrize("robot", ["burger", "waffle_pi"])
+@pytest.mark.parametrize("stage", [1, 2, 3, 4])
+def test_check_env_every_stage_and_robot(stage: int, robot: str) -> None:
+    env = gym.make(ENV_ID, stage=stage, robot=robot).unwrapped
+    assert env.config.stage == stage and env.robot.name == robot
+    assert env.world.name == f"stage{stage}"
+    strict_check(env)
+
+
+def test_check_env_with_rgb_render() -> None:
+    env = gym.make(ENV_ID, stage=4, robot="waffle_pi", render_mode="rgb_array").unwrapped
+    strict_check(env, skip_render_check=False)
+    env.reset(seed=0)
+    for _ in range(3):
+        env.step(STRAIGHT)
+    image = env.render()
+    assert image.shape == (640, 640, 3) and image.dtype == np.uint8 and image.std() > 0
+    env.close()
+
+
+def test_make_by_module_string_without_import() -> None:
+    code = (
+        "import gymnasium as gym; "
+        "env = gym.make('agent.env:rnd3qn/TurtleBot3Nav-v0', stage=2, robot='burger'); "
+        "obs, _ = env.reset(seed=0); "
+        "assert obs.shape == (28,) and env.unwrapped.robot.name == 'burger'"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert result.returncode == 0, result.stderr
+
+
+def rollout(env: TurtleBot3NavEnv, seed: int, steps: int) -> tuple[np.ndarray, np.ndarray]:
+    """Observations and rewards of a random-action rollout (actions from `seed` too)."""
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    observations, rewards = [obs], []
+    for _ in range(steps):
+        obs, reward, terminated, truncated, _ = env.step(int(rng.integers(5)))
+        observations.append(obs)
+        rewards.append(reward)
+        if terminated or truncated:
+            obs, _ = env.reset()
+            observations.append(obs)
+    return np.array(observations), np.array(rewards)
+
+
+def test_seeded_rollouts_are_deterministic() -> None:
+    a = rollout(TurtleBot3NavEnv(stage=3, robot="burger"), 11, 150)
+    b = rollout(TurtleBot3NavEnv(stage=3, robot="burger"), 11, 150)
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    c = rollout(TurtleBot3NavEnv(stage=3, robot="burger"), 12, 150)
+    assert not np.array_equal(a[0][:5], c[0][:5])  # other lidar noise from the first scan on
+
+
+def test_goal_reached_gives_new_goal_in_observation() -> None:
+    env = TurtleBot3NavEnv(stage=1, robot="burger")
+    obs, info = env.reset(seed=5)
+    assert info["goal"].tolist() == [0.6, 0.0] and obs[25] == pytest.approx(0.6)
+    for _ in range(40):
+        previous = obs
+        obs, reward, terminated, truncated, info = env.step(STRAIGHT)
+        assert not (terminated or truncated)
+        if info["goal_reached"]:
+            break
+    else:
+        pytest.fail("driving straight at a goal 0.6 m ahead never reached it")
+    assert reward == 200.0 and previous[25] < 0.3
+    goal = info["goal"]
+    assert not np.allclose(goal, (0.6, 0.0))
+    x, y, yaw = info["pose"]
+    assert obs[25] == pytest.approx(round(math.hypot(goal[0] - x, goal[1] - y), 2), abs=1e-6)
+    heading = (math.atan2(goal[1] - y, goal[0] - x) - yaw + math.pi) % (2 * math.pi) - math.pi
+    assert obs[24] == pytest.approx(round(heading, 2), abs=1e-6)
+    # d0 was reset to the new distance: the next step's distance term is close to 2 again.
+    d0 = obs[25]
+    obs, reward, *_ = env.step(STRAIGHT)
+    phi = angle_reward(obs[24], STRAIGHT)
+    assert reward == pytest.approx(round(5 * phi, 2) * 2 ** (obs[25] / d0), rel=1e-6)
+
+
+def test_collision_terminates_and_reset_keeps_goal() -> None:
+    # Stage 1, facing the +x wall at 1.85 m: the goal (0.6, 0) is on the way, the next one not.
+    env = TurtleBot3NavEnv(stage=1, robot="waffle_pi")
+    env.reset(seed=2)
+    steps = 0
+    for _ in range(200):
+        _, reward, terminated, truncated, info = env.step(STRAIGHT)
+        steps += 1
+        assert not truncated
+        if terminated:
+            break
+    else:
+        pytest.fail("driving straight never hit the wall")
+    assert info["collision"] and reward == -200.0
+    assert info["episode"]["l"] == steps and info["episode"]["goals"] >= 1
+    with pytest.raises(gym.error.ResetNeeded):
+        env.step(STRAIGHT)
+    goal = info["goal"].copy()
+    obs, info = env.reset()
+    assert info["goal"].tolist() == goal.tolist()
+    np.testing.assert_allclose(info["true_pose"], (0.0, 0.0, 0.0), atol=1e-3)
+    assert obs[25] == pytest.approx(round(math.hypot(*goal), 2), abs=1e-6)
+    obs, info = env.reset(seed=2)
+    assert info["goal"].tolist() == [0.6, 0.0]
+
+
+def test_timeout_truncates() -> None:
+    env = TurtleBot3NavEnv(stage=2, task={"timeout": 4})
+    env.reset(seed=0)
+    flags = [env.step(1)[2:4] for _ in range(4)]
+    assert flags == [(False, False)] * 3 + [(False, True)]
+
+
+def test_options_and_bad_input() -> None:
+    with pytest.raises(ValueError, match=r"unknown robot 'turtle': choose burger or waffle_pi"):
+        TurtleBot3NavEnv(stage=2, robot="turtle")
+    with pytest.raises(ValueError, match=r"unknown stage 7: choose 1, 2, 3 or 4"):
+        TurtleBot3NavEnv(stage=7)
+    with pytest.raises(ValueError, match="not both"):
+        TurtleBot3NavEnv(stage=2, world="stage3")
+    with pytest.raises(ValueError, match="unknown TaskConfig field"):
+        TurtleBot3NavEnv(task={"timeot": 3})
+    with pytest.raises(ValueError, match="render_mode"):
+        TurtleBot3NavEnv(render_mode="human")
+    assert TurtleBot3NavEnv(world="stage4").config.goal_value == 1000.0
+    corridor = TurtleBot3NavEnv(world="corridor")
+    assert corridor.config.stage == 2 and corridor.world.name == "corridor"
+    assert TurtleBot3NavEnv(world="corridor", reward_stage=1).config.collision_value == -200.0
+    with pytest.raises(ValueError, match="not both"):
+        TurtleBot3NavEnv(stage=2, reward_stage=1, task=TaskConfig.for_stage(3))
+    assert TurtleBot3NavEnv(stage=2, task=TaskConfig.for_stage(3)).config.stage == 3
+    twelve = TurtleBot3NavEnv(stage=2, task={"beams": 12})
+    obs, _ = twelve.reset(seed=0)
+    assert obs.shape == (16,) and obs in twelve.observation_space and obs[13] == pytest.approx(0.6)
+    sparse = TurtleBot3NavEnv(stage=4, task={"reward": "sparse"})
+    assert sparse.config.reward == "sparse" and sparse.config.proximity_penalty == -5.0
+
+
+def test_normalised_inputs_stay_in_space() -> None:
+    env = TurtleBot3NavEnv(stage=2, task={"normalize_inputs": True}, lidar_noise=0.0)
+    obs, _ = env.reset(seed=1)
+    assert env.observation_space.high[0] == 1.0 and env.observation_space.low[24] == -1.0
+    assert obs in env.observation_space and obs[25] == pytest.approx(0.6 / 3.5)
+    for _ in range(20):
+        obs, *_ = env.step(0)
+        assert obs in env.observation_space
+
+
+def test_vector_env_shapes_and_next_step_autoreset() -> None:
+    timeout = 80
+    envs = gym.make_vec(
+        ENV_ID,
+        num_envs=3,
+        vectorization_mode="vector_entry_point",
+        stage=1,
+        robot="burger",
+        task={"timeout": timeout},
+    )
+    assert isinstance(envs, TurtleBot3NavVectorEnv)
+    assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
+    assert envs.action_space == gym.spaces.MultiDiscrete([5, 5, 5])
+    obs, info = envs.reset(seed=4)
+    assert obs.shape == (3, 28) and obs.dtype == np.float32 and obs in envs.observation_space
+    assert info["pose"].shape == (3, 3)
+    # World 0 circles on the spot until the timeout, 1 and 2 drive straight into the +x wall.
+    actions = np.array([0, STRAIGHT, STRAIGHT])
+    ended = np.zeros(3, dtype=bool)
+    outcomes: dict[int, list[tuple[int, str]]] = {0: [], 1: [], 2: []}
+    for step in range(1, timeout + 2):
+        obs, reward, terminated, truncated, info = envs.step(actions)
+        assert obs in envs.observation_space and reward.shape == (3,)
+        # Worlds that ended last step are reset now: first observation, reward 0, no flags.
+        assert info["stepped"].tolist() == (~ended).tolist()
+        assert np.all(reward[ended] == 0) and not (terminated | truncated)[ended].any()
+        assert np.allclose(info["true_pose"][ended], 0.0, atol=1e-3)
+        now = terminated | truncated
+        assert ("episode" in info) == now.any()
+        if now.any():
+            assert info["_episode"].tolist() == now.tolist()
+        for i in np.flatnonzero(now):
+            assert info["collision"][i] == terminated[i] and not (terminated & truncated)[i]
+            outcomes[int(i)].append((step, "collision" if terminated[i] else "timeout"))
+        ended = now
+    assert outcomes[0] == [(timeout, "timeout")]
+    for i in (1, 2):
+        assert outcomes[i] and outcomes[i][0][1] == "collision" and outcomes[i][0][0] < timeout
+
+
+def test_vector_of_one_matches_single_env() -> None:
+    single = TurtleBot3NavEnv(stage=3, robot="waffle_pi")
+    vector = TurtleBot3NavVectorEnv(1, stage=3, robot="waffle_pi")
+    obs_s, _ = single.reset(seed=9)
+    obs_v, _ = vector.reset(seed=9)
+    np.testing.assert_array_equal(obs_v[0], obs_s)
+    rng = np.random.default_rng(9)
+    for _ in range(60):
+        action = int(rng.integers(5))
+        obs_s, r_s, term_s, trunc_s, _ = single.step(action)
+        obs_v, r_v, term_v, trunc_v, _ = vector.step(np.array([action]))
+        np.testing.assert_array_equal(obs_v[0], obs_s)
+        assert (r_v[0], term_v[0], trunc_v[0]) == (r_s, term_s, trunc_s)
+        if term_s or trunc_s:
+            break
