@@ -22,6 +22,16 @@ COMMANDS: dict[str, Command] = {
     "demo": Command("simulator.demo", "drive a scripted robot through every stage, write pictures"),
     "sim": Command("simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep"),
     "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive"),
+    "drive": Command("agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out"),
+    "bridge": Command("robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial"),
+    "router": Command("wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
+    "learn": Command("agent.learn", "the learner: replay, gradient steps, weights, checkpoints"),
+    "act": Command("agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner"),
+    "train": Command("agent.train", "a whole training run (router, sims, actors, learner), eval"),
+    "export": Command("agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked"),
+    "eval": Command("agent.evaluate", "greedy evaluation episodes of an ONNX model"),
+    "record": Command("recordings.recorder", "write everything under a namespace to MCAP"),
+    "view": Command("recordings.view", "show an MCAP session in Rerun"),
 }
 
 

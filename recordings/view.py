@@ -1,0 +1,508 @@
+"""`rnd3qn view`: a recorded (or live) session as a Rerun recording.
+
+Rerun 0.41 does not draw LaserScan, Odometry or Twist from MCAP by itself, so this decodes each
+message and logs Rerun archetypes:
+
+- `world/arena/*`: walls, obstacles, mover paths and goal candidates from a sim's WorldInfo
+  (static; skipped when the file holds none);
+- `world/robot`, `world/trail`, `world/lidar`, `world/goal`: the odometry pose and recent path,
+  the scan's hits placed by the pose at that time, the goal;
+- `plots/robot/*`: cmd_vel and odometry speeds, nearest lidar range;
+- `plots/train/*`, `plots/learner/*`: rewards, actions, episode returns, epsilon, reward
+  threshold, loss, mean Q, replay size;
+- `events`: episode outcomes, estop, new weights, sims seen (a text log).
+
+Two timelines: `log_time` (receive time) and `sim_time` (header stamps, where a message has
+one). Output goes to an `.rrd` file (`--save`, no display needed), a native viewer (default) or
+a web viewer (`--web-port`); every viewer or server started here binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import tyro
+
+from recordings.reader import RecordedMessage, RecordingError, open_recording
+from recordings.recorder import follow_namespace
+from rnd3qn.config import parse
+from wire import robot, train, types
+from wire.codec import DecodeError, RejectedInput, decode
+from wire.session import Node, SessionArgs, SessionConfig, run_node, stop_on_signals
+
+PROG = "rnd3qn view"
+APPLICATION_ID = "rnd3qn"
+LOOPBACK = "127.0.0.1"
+
+_WALL_COLOR = (200, 200, 200)
+_OBSTACLE_COLOR = (160, 120, 80)
+_MOVER_COLOR = (120, 120, 220)
+_ROBOT_COLOR = (40, 160, 60)
+_LIDAR_COLOR = (230, 60, 60)
+_GOAL_COLOR = (250, 190, 0)
+_CIRCLE_SEGMENTS = 32
+_ROBOT_RADIUS = 0.105  # TurtleBot3 Burger footprint, for drawing only
+TRAIL_PERIOD_NS = 100_000_000
+"""Odometry stamps between two points of the drawn path."""
+
+
+@dataclasses.dataclass
+class ViewConfig:
+    """Show an MCAP session (or a live namespace) in Rerun."""
+
+    file: tyro.conf.Positional[Path | None] = None
+    """The MCAP recording to show (omit with --live)."""
+    save: Path | None = None
+    """Write an .rrd file instead of opening a viewer (works without a display)."""
+    live: bool = False
+    """Follow a running session over Zenoh instead of reading a file (until Ctrl-C)."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+    """How to reach Zenoh for --live (`--connect`, `--namespace`, ...)."""
+    web_port: int | None = None
+    """Serve a web viewer on http://127.0.0.1:PORT instead of opening the native viewer."""
+    port: int = 9876
+    """gRPC port of the viewer started here (on 127.0.0.1)."""
+    trail: int = 600
+    """Poses kept in the drawn path (one per 0.1 s of odometry stamps)."""
+
+    def validate(self) -> None:
+        """ValueError naming the bad option."""
+        if self.live == (self.file is not None):
+            raise ValueError("give either an MCAP FILE or --live (and not both)")
+        if self.live:
+            self.zenoh.validate()
+        if self.save is not None and self.web_port is not None:
+            raise ValueError("--save writes a file; it cannot be combined with --web-port")
+        for name in ("port", "web_port"):
+            value = getattr(self, name)
+            if value is not None and not 0 < value < 65536:
+                raise ValueError(f"--{name.replace('_', '-')} must be a TCP port, got {value}")
+        if self.trail < 2:
+            raise ValueError(f"--trail must be at least 2 poses, got {self.trail}")
+
+
+def blueprint() -> rrb.Blueprint:
+    """The layout: top view of the arena left; robot, training and learner plots and the event
+    log right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Spatial2DView(origin="/world", name="Arena (top view)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="/plots/robot", name="Robot"),
+                rrb.TimeSeriesView(origin="/plots/train", name="Training"),
+                rrb.TimeSeriesView(origin="/plots/learner", name="Learner"),
+                rrb.TextLogView(origin="/events", name="Events"),
+            ),
+            column_shares=[3, 2],
+        ),
+        collapse_panels=True,
+    )
+
+
+def _box_outline(center: Any, size: Any, yaw: float) -> np.ndarray:
+    half = np.asarray(size, dtype=float) / 2
+    local = np.array([[1, 1], [-1, 1], [-1, -1], [1, -1], [1, 1]]) * half
+    c, s = math.cos(yaw), math.sin(yaw)
+    return local @ np.array([[c, s], [-s, c]]) + np.asarray(center, dtype=float)
+
+
+def _circle(center: Any, radius: float) -> np.ndarray:
+    angles = np.linspace(0, 2 * math.pi, _CIRCLE_SEGMENTS + 1)
+    return np.asarray(center, dtype=float) + radius * np.stack(
+        [np.cos(angles), np.sin(angles)], axis=1
+    )
+
+
+def find_geometry(info: dict[str, Any]) -> dict[str, Any] | None:
+    """The world geometry inside a WorldInfo's JSON: the object itself when it has `boxes` or
+    `cylinders`, else the first nested object that has them (e.g. `info["world"]`)."""
+    candidates = [info, *(v for v in info.values() if isinstance(v, dict))]
+    return next((c for c in candidates if "boxes" in c or "cylinders" in c), None)
+
+
+def lidar_hits(scan: Any, pose: tuple[float, float, float]) -> np.ndarray:
+    """World-frame (N, 2) points of a LaserScan's valid returns, seen from `pose` (x, y, yaw)."""
+    ranges = np.asarray(scan.ranges, dtype=float)
+    angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
+    valid = np.isfinite(ranges) & (ranges >= scan.range_min) & (ranges <= scan.range_max)
+    x, y, yaw = pose
+    r, a = ranges[valid], angles[valid] + yaw
+    return np.stack([x + r * np.cos(a), y + r * np.sin(a)], axis=1)
+
+
+class SessionLogger:
+    """Turns decoded session messages into Rerun archetypes on one recording stream."""
+
+    def __init__(self, rec: rr.RecordingStream, trail: int = 600) -> None:
+        self.rec = rec
+        self.logged: collections.Counter[str] = collections.Counter()
+        """Messages drawn, per type name."""
+        self.skipped: collections.Counter[str] = collections.Counter()
+        """Messages not drawn (no handler, bad values), per type name or key."""
+        self._pose: tuple[float, float, float] | None = None
+        self._trail: collections.deque[tuple[float, float]] = collections.deque(maxlen=trail)
+        self._trail_time: int | None = None
+        self._handlers: dict[str, Callable[[Any], None]] = {
+            types.LASER_SCAN: self._scan,
+            types.ODOMETRY: self._odom,
+            types.TWIST_STAMPED: self._cmd_vel,
+            types.POSE_STAMPED: self._goal,
+            types.BOOL: self._estop,
+            types.WORLD_INFO: self._world_info,
+            types.TRANSITION_BATCH: self._transitions,
+            types.EPISODE_STATS: self._episode,
+            types.LEARNER_STATS: self._learner,
+            types.WEIGHTS: self._weights,
+        }
+        # The 2D view draws y downwards; flip the world so the arena shows x right, y up.
+        rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
+
+    def log(self, m: RecordedMessage) -> None:
+        """Draw one message at its receive time (and its header stamp on `sim_time`)."""
+        handler = self._handlers.get(m.typename or "")
+        if handler is None or m.message is None:
+            self.skipped[m.typename or m.key] += 1
+            return
+        self.rec.reset_time()
+        self.rec.set_time("log_time", timestamp=np.datetime64(m.log_time_ns, "ns"))
+        header = getattr(m.message, "header", None)
+        if header is not None:
+            self.rec.set_time(
+                "sim_time", duration=np.timedelta64(robot.stamp_to_ns(header.stamp), "ns")
+            )
+        try:
+            handler(m.message)
+        except (RejectedInput, DecodeError, ValueError, KeyError, TypeError):
+            # Unusable values (e.g. a NaN pose, a WorldInfo whose geometry lacks a field).
+            self.skipped[m.typename or m.key] += 1
+            return
+        self.logged[m.typename or m.key] += 1
+
+    def _scalars(self, path: str, **values: float) -> None:
+        for name, value in values.items():
+            self.rec.log(f"{path}/{name}", rr.Scalars(float(value)))
+
+    def _event(self, text: str, level: str = "INFO") -> None:
+        self.rec.log("events", rr.TextLog(text, level=level))
+
+    # --- robot plane ---
+
+    def _scan(self, msg: Any) -> None:
+        ranges = np.asarray(msg.ranges, dtype=float)
+        valid = ranges[np.isfinite(ranges) & (ranges >= msg.range_min)]
+        if len(valid):
+            self._scalars("plots/robot/scan", min_range=valid.min())
+        if self._pose is not None:
+            self.rec.log(
+                "world/lidar",
+                rr.Points2D(lidar_hits(msg, self._pose), radii=0.015, colors=_LIDAR_COLOR),
+            )
+
+    def _odom(self, msg: Any) -> None:
+        x, y, yaw, v, omega = robot.odometry_values(msg)
+        self._pose = (x, y, yaw)
+        self.rec.log("world/robot", rr.Points2D([[x, y]], radii=_ROBOT_RADIUS, colors=_ROBOT_COLOR))
+        self.rec.log(
+            "world/robot/heading",
+            rr.Arrows2D(
+                origins=[[x, y]],
+                vectors=[[0.2 * math.cos(yaw), 0.2 * math.sin(yaw)]],
+                colors=_ROBOT_COLOR,
+            ),
+        )
+        self._scalars("plots/robot/odom", v=v, omega=omega)
+        stamp = robot.stamp_to_ns(msg.header.stamp)
+        if self._trail_time is not None and stamp < self._trail_time:
+            self._trail.clear()  # the clock went back: a new episode or run
+        elif self._trail_time is not None and stamp - self._trail_time < TRAIL_PERIOD_NS:
+            return
+        self._trail.append((x, y))
+        self._trail_time = stamp
+        if len(self._trail) >= 2:
+            self.rec.log("world/trail", rr.LineStrips2D([list(self._trail)], colors=_ROBOT_COLOR))
+
+    def _cmd_vel(self, msg: Any) -> None:
+        v, omega = robot.twist_values(msg)
+        self._scalars("plots/robot/cmd_vel", linear=v, angular=omega)
+
+    def _goal(self, msg: Any) -> None:
+        x, y = robot.goal_values(msg)
+        self.rec.log(
+            "world/goal", rr.Points2D([[x, y]], radii=0.06, colors=_GOAL_COLOR, labels="goal")
+        )
+
+    def _estop(self, msg: Any) -> None:
+        self._event(
+            "estop engaged" if msg.data else "estop released", "WARN" if msg.data else "INFO"
+        )
+
+    # --- sims and training plane ---
+
+    def _world_info(self, msg: Any) -> None:
+        info = train.world_info_dict(msg)
+        self._event(
+            f"sim {msg.sim_id}: {msg.num_worlds} worlds, {msg.num_beams} beams, "
+            f"{msg.num_movers} movers, control period {msg.control_period:g} s"
+        )
+        geometry = find_geometry(info)
+        if geometry is not None:
+            self._arena(geometry)
+
+    def _arena(self, geometry: dict[str, Any]) -> None:
+        boxes = geometry.get("boxes", [])
+        walls = [_box_outline(b["center"], b["size"], float(b.get("yaw", 0.0))) for b in boxes]
+        if walls:
+            self.rec.log(
+                "world/arena/boxes", rr.LineStrips2D(walls, colors=_WALL_COLOR), static=True
+            )
+        cylinders = [
+            _circle(c["center"], float(c["radius"])) for c in geometry.get("cylinders", [])
+        ]
+        if cylinders:
+            self.rec.log(
+                "world/arena/cylinders",
+                rr.LineStrips2D(cylinders, colors=_OBSTACLE_COLOR),
+                static=True,
+            )
+        paths = []
+        for mover in geometry.get("movers", []):
+            if "waypoints" in mover:
+                points = np.asarray(mover["waypoints"], dtype=float)
+                paths.append(np.vstack([points, points[:1]]))
+            elif "rotate" in mover:
+                center = np.asarray(mover["rotate"]["center"], dtype=float)
+                radius = float(np.linalg.norm(np.asarray(mover["start"], dtype=float) - center))
+                paths.append(_circle(center, radius))
+        if paths:
+            self.rec.log(
+                "world/arena/movers", rr.LineStrips2D(paths, colors=_MOVER_COLOR), static=True
+            )
+        goals = geometry.get("goals", {})
+        if isinstance(goals, dict) and goals.get("list"):
+            self.rec.log(
+                "world/arena/goals",
+                rr.Points2D(goals["list"], radii=0.03, colors=_GOAL_COLOR),
+                static=True,
+            )
+
+    def _transitions(self, msg: Any) -> None:
+        batch = train.Transitions.from_msg(msg)
+        if batch.count == 0:
+            return
+        first = batch.world == batch.world.min()
+        self._scalars(
+            f"plots/train/{batch.actor_id}",
+            reward=batch.reward.mean(),
+            action=batch.action[first][-1],
+        )
+
+    def _episode(self, msg: Any) -> None:
+        self._scalars(
+            f"plots/train/{msg.actor_id}/episodes",
+            episode_return=msg.episode_return,
+            epsilon=msg.epsilon,
+            reward_threshold=msg.reward_threshold,
+        )
+        self._event(
+            f"{msg.actor_id} world {msg.world} episode {msg.episode} (stage {msg.stage}): "
+            f"{msg.outcome}, return {msg.episode_return:.2f}, {msg.steps} steps, "
+            f"{msg.goals} goals, epsilon {msg.epsilon:.3f}",
+            "WARN" if msg.outcome == "collision" else "INFO",
+        )
+
+    def _learner(self, msg: Any) -> None:
+        self._scalars(
+            "plots/learner",
+            loss=msg.loss,
+            q_mean=msg.q_mean,
+            replay_size=msg.replay_size,
+            updates_per_s=msg.updates_per_s,
+            learning_rate=msg.learning_rate,
+        )
+
+    def _weights(self, msg: Any) -> None:
+        self._event(f"weights v{msg.version} from {msg.learner_id} after {msg.updates} updates")
+
+
+# --- where the Rerun data goes ---
+
+
+def _rerun_executable() -> str:
+    # The `rerun` console script is a Python wrapper that runs the binary as its child, so
+    # stopping the wrapper would orphan the server: start the binary itself.
+    override = os.environ.get("RERUN_CLI_PATH")
+    if override:
+        return override
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).with_name("rerun")
+        if binary.is_file():
+            return str(binary)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if found is None:
+        raise RecordingError("the `rerun` viewer is not installed (pip install rerun-sdk)")
+    return found
+
+
+def viewer_command(port: int, web_port: int | None) -> list[str]:
+    """The `rerun` command line of the viewer (native) or web server, bound to 127.0.0.1."""
+    command = [_rerun_executable(), "--bind", LOOPBACK, "--port", str(port)]
+    if web_port is None:
+        return [*command, "--expect-data-soon"]
+    return [*command, "--serve-web", "--web-viewer-port", str(web_port)]
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as sock:
+        return sock.connect_ex((LOOPBACK, port)) == 0
+
+
+def _wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 15.0) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RecordingError(f"the Rerun viewer exited at start (status {proc.returncode})")
+        if _listening(port):
+            return
+        time.sleep(0.1)
+    raise RecordingError(f"the Rerun viewer did not listen on {LOOPBACK}:{port} in {timeout:g} s")
+
+
+def open_stream(cfg: ViewConfig) -> tuple[rr.RecordingStream, subprocess.Popen | None]:
+    """A recording stream sending to the configured sink, and the viewer process if one was
+    started. A native viewer already listening on `--port` is reused; one started here is
+    detached, so it stays open after this command ends."""
+    rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+    if cfg.save is not None:
+        cfg.save.parent.mkdir(parents=True, exist_ok=True)
+        rec.save(cfg.save, default_blueprint=blueprint())
+        return rec, None
+    proc = None
+    if _listening(cfg.port):
+        if cfg.web_port is not None:
+            raise RecordingError(f"port {LOOPBACK}:{cfg.port} is in use; choose another --port")
+    else:
+        # Its own session: a native viewer outlives this command; a web server is stopped as
+        # a group (`stop_viewer`).
+        proc = subprocess.Popen(
+            viewer_command(cfg.port, cfg.web_port),
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
+        )
+        _wait_for_port(cfg.port, proc)
+    rec.connect_grpc(f"rerun+http://{LOOPBACK}:{cfg.port}/proxy", default_blueprint=blueprint())
+    if cfg.web_port is not None:
+        print(
+            f"{PROG}: web viewer on http://{LOOPBACK}:{cfg.web_port} (Ctrl-C to stop)", flush=True
+        )
+    return rec, proc
+
+
+def stop_viewer(proc: subprocess.Popen) -> None:
+    """Stop a viewer or web server started by `open_stream` (its whole process group)."""
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+
+
+def _view_file(cfg: ViewConfig) -> int:
+    assert cfg.file is not None
+    recording = open_recording(cfg.file)
+    stop = threading.Event()  # Ctrl-C: stop logging (the .rrd keeps what was logged), then exit
+    with stop_on_signals(stop):
+        rec, proc = open_stream(cfg)
+        try:
+            logger = SessionLogger(rec, cfg.trail)
+            count = 0
+            for m in recording.messages():
+                if stop.is_set():
+                    break
+                logger.log(m)
+                count += 1
+            rec.flush()
+            if cfg.save is not None:
+                rec.disconnect()
+            drawn = sum(logger.logged.values())
+            print(f"{PROG}: {count} messages read, {drawn} drawn from {cfg.file}", flush=True)
+            if recording.decode_errors:
+                print(f"{PROG}: undecodable, skipped: {dict(recording.decode_errors)}", flush=True)
+            if cfg.save is not None:
+                print(f"{PROG}: wrote {cfg.save}", flush=True)
+            # A web server started here lives as long as this command.
+            while proc is not None and cfg.web_port is not None and proc.poll() is None:
+                if stop.wait(0.5):
+                    break
+        finally:
+            if proc is not None and cfg.web_port is not None:
+                stop_viewer(proc)
+    return 0
+
+
+def _view_live(cfg: ViewConfig, node: Node) -> int:
+    rec, proc = open_stream(cfg)
+    logger = SessionLogger(rec, cfg.trail)
+    lock = threading.Lock()
+
+    def on_payload(key: str, data: bytes, receive_ns: int) -> None:
+        typename = node.keys.message_type(key)
+        try:
+            message = None if typename is None else decode(data, typename)
+        except DecodeError as exc:
+            node.drops.drop(exc, key)
+            return
+        with lock:
+            logger.log(RecordedMessage(key, typename, receive_ns, receive_ns, data, message))
+
+    subscriber = follow_namespace(node, on_payload)
+    print(f"{PROG}: following {node.keys.everything} (Ctrl-C to stop)", flush=True)
+    try:
+        while not node.stop.wait(0.5):
+            if proc is not None and cfg.web_port is not None and proc.poll() is not None:
+                break
+    finally:
+        subscriber.undeclare()
+        with lock:
+            rec.flush()
+            rec.disconnect()
+        if proc is not None and cfg.web_port is not None:
+            stop_viewer(proc)
+    print(f"{PROG}: {sum(logger.logged.values())} messages drawn", flush=True)
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    """View a file (or --live); 1 with a one-line message for a bad recording."""
+    cfg = parse(ViewConfig, argv, prog=PROG, description=__doc__.splitlines()[0])
+    try:
+        if cfg.live:
+            return run_node(
+                cfg.zenoh, "viewer", f"view-{uuid.uuid4().hex[:8]}", lambda n: _view_live(cfg, n)
+            )
+        return _view_file(cfg)
+    except RecordingError as exc:
+        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
+        return 1
