@@ -1,8 +1,8 @@
 """Command-line configs: dataclasses parsed by tyro, validated at start, saved with every run.
 
-Every command defines a dataclass with a docstring per field and calls `parse`. A config may define
-`validate(self) -> None` raising ValueError; `parse` turns that into a one-line error and exit code 2,
-so a bad value fails at start with a message that says what to fix.
+Every command defines a dataclass with a docstring per field and calls `parse`. A config may
+define `validate(self) -> None` raising ValueError; `parse` turns that into a one-line error and
+exit code 2, so a bad value fails at start with a message that says what to fix.
 """
 
 from __future__ import annotations

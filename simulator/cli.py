@@ -1,8 +1,8 @@
 """`rnd3qn sim`: a picture of a world, or the simulator as a Zenoh node.
 
-    rnd3qn sim --render stage2.png --stage 2          top view with robot, rays and goal
-    rnd3qn sim --realtime [--connect ENDPOINT]        the robot plane, like a real TurtleBot3
-    rnd3qn sim --lockstep --worlds 64                 the training plane: batched step queries
+rnd3qn sim --render stage2.png --stage 2          top view with robot, rays and goal
+rnd3qn sim --realtime [--connect ENDPOINT]        the robot plane, like a real TurtleBot3
+rnd3qn sim --lockstep --worlds 64                 the training plane: batched step queries
 """
 
 from __future__ import annotations
@@ -83,7 +83,11 @@ def render(cfg: SimConfig) -> int:
 
     world = cfg.resolved_world()
     image = render_topdown(
-        world, cfg.robot, goal=world.goals.first, width=cfg.width, height=cfg.height,
+        world,
+        cfg.robot,
+        goal=world.goals.first,
+        width=cfg.width,
+        height=cfg.height,
         seed=cfg.seed,
     )
     save_png(cfg.render, image)
@@ -101,24 +105,41 @@ def serve(cfg: SimConfig) -> int:
     except ValueError as exc:
         print(f"rnd3qn sim: error: {exc}", file=sys.stderr)
         return 2
-    info = {"stage": cfg.stage if cfg.world is None else None, "seed": cfg.seed,
-            "mode": "realtime" if cfg.realtime else "lockstep"}
+    info = {
+        "stage": cfg.stage if cfg.world is None else None,
+        "seed": cfg.seed,
+        "mode": "realtime" if cfg.realtime else "lockstep",
+    }
 
     def body(node) -> int:
         if cfg.realtime:
             # 20 Hz odometry ticks; the scan goes out every fourth (5 Hz), 360 beams like LDS-01.
-            sim = BatchWorld(world, cfg.robot, 1, seed=cfg.seed, lidar=LidarConfig.lds01(),
-                             decision_dt=0.05, threads=1)
-            server = RealtimeSim(node, sim, cfg.sim_id, info, cmd_timeout=cfg.cmd_timeout,
-                                 pace=cfg.pace)
-            print(f"sim {cfg.sim_id}: real time, {describe(world)}, robot {cfg.robot}, "
-                  f"namespace {node.keys.ns}", flush=True)
+            sim = BatchWorld(
+                world,
+                cfg.robot,
+                1,
+                seed=cfg.seed,
+                lidar=LidarConfig.lds01(),
+                decision_dt=0.05,
+                threads=1,
+            )
+            server = RealtimeSim(
+                node, sim, cfg.sim_id, info, cmd_timeout=cfg.cmd_timeout, pace=cfg.pace
+            )
+            print(
+                f"sim {cfg.sim_id}: real time, {describe(world)}, robot {cfg.robot}, "
+                f"namespace {node.keys.ns}",
+                flush=True,
+            )
             server.run(node.stop)
         else:
             sim = BatchWorld(world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads)
             LockstepSim(node, sim, cfg.sim_id, info)
-            print(f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "
-                  f"robot {cfg.robot}, namespace {node.keys.ns}", flush=True)
+            print(
+                f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "
+                f"robot {cfg.robot}, namespace {node.keys.ns}",
+                flush=True,
+            )
             node.stop.wait()
         if node.drops.total:
             print(f"sim {cfg.sim_id}: {node.drops}", file=sys.stderr)

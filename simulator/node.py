@@ -214,7 +214,7 @@ class RealtimeSim:
     # --- the loop ----------------------------------------------------------------------------
     def stamp_ns(self) -> int:
         """Header stamps: wall time at start plus sim time, so they advance with the sim clock."""
-        return self.epoch_ns + int(round(float(self.sensors.sim_time[0]) * 1e9))
+        return self.epoch_ns + round(float(self.sensors.sim_time[0]) * 1e9)
 
     def tick(self) -> None:
         """Advance one odometry period with the command in force, publish odom (and scan)."""
@@ -233,9 +233,7 @@ class RealtimeSim:
         s = self.sensors
         stamp = self.stamp_ns()
         x, y, yaw = s.odom_pose[0]
-        self.odom_pub.put(
-            robot_msgs.odometry(x, y, yaw, *s.odom_twist[0], stamp_ns=stamp)
-        )
+        self.odom_pub.put(robot_msgs.odometry(x, y, yaw, *s.odom_twist[0], stamp_ns=stamp))
         if self.ticks % self.scan_every == 0:
             lidar = self.sim.lidar
             self.scan_pub.put(
@@ -267,5 +265,7 @@ class RealtimeSim:
 
 def describe(world: World) -> str:
     """One line naming the world, for start-up messages."""
-    return f"{world.name} ({len(world.boxes)} walls, {len(world.cylinders)} cylinders, " \
+    return (
+        f"{world.name} ({len(world.boxes)} walls, {len(world.cylinders)} cylinders, "
         f"{len(world.movers)} movers)"
+    )

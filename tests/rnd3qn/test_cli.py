@@ -1,4 +1,4 @@
-"""The console script: dispatch, usage, errors, and the demo / render / bench commands end to end."""
+"""The console script: dispatch, usage, errors; the demo, render and bench commands end to end."""
 
 from __future__ import annotations
 
@@ -18,7 +18,11 @@ ENV = {**os.environ, "MUJOCO_GL": "egl"}
 def run(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "rnd3qn.cli", *args],
-        capture_output=True, text=True, timeout=timeout, env=ENV, check=False,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env=ENV,
+        check=False,
     )
 
 
@@ -76,8 +80,9 @@ def test_demo_drives_every_stage_and_reaches_goals(tmp_path: Path) -> None:
 
 
 def test_bench_sim_json_has_every_batch_size() -> None:
-    result = run("bench", "sim", "--worlds", "1", "4", "--seconds", "0.2", "--repeats", "1",
-                 "--json")
+    result = run(
+        "bench", "sim", "--worlds", "1", "4", "--seconds", "0.2", "--repeats", "1", "--json"
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert [r["worlds"] for r in report["results"]] == [1, 4]

@@ -27,7 +27,7 @@ from simulator.batch import BatchWorld
 from simulator.worlds import stage
 from wire import robot as robot_msgs
 from wire import types
-from wire.codec import decode, encode
+from wire.codec import encode
 from wire.session import SessionConfig, open_node
 from wire.train import StepCommand, StepResult
 
@@ -38,9 +38,22 @@ class SimProcess:
     def __init__(self, endpoint: str, namespace: str, *args: str) -> None:
         env = {**clean_env(), "MUJOCO_GL": "egl"}
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", "sim", "--connect", endpoint,
-             "--namespace", namespace, *args],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT,
+            [
+                sys.executable,
+                "-m",
+                "rnd3qn.cli",
+                "sim",
+                "--connect",
+                endpoint,
+                "--namespace",
+                namespace,
+                *args,
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=ROOT,
         )
         ready, _, _ = select.select([self.proc.stdout], [], [], 60)
         line = self.proc.stdout.readline() if ready else ""
@@ -107,9 +120,10 @@ def drive(node, v: float, omega: float, seconds: float, rate: float = 10.0) -> N
 def test_realtime_scan_odom_and_cmd_vel_timeout(session_config: SessionConfig) -> None:
     ns = session_config.namespace
     endpoint = session_config.connect[0]
-    with sim_process(endpoint, ns, "--realtime", "--stage", "1"), open_node(
-        session_config, "test", "client"
-    ) as node:
+    with (
+        sim_process(endpoint, ns, "--realtime", "--stage", "1"),
+        open_node(session_config, "test", "client") as node,
+    ):
         scans = Stream(node, node.keys.scan, types.LASER_SCAN)
         odoms = Stream(node, node.keys.odom, types.ODOMETRY)
         scans.wait(2)
@@ -153,8 +167,12 @@ def test_realtime_scan_odom_and_cmd_vel_timeout(session_config: SessionConfig) -
 def test_lockstep_equals_in_process_batched_world(session_config: SessionConfig) -> None:
     ns, endpoint = session_config.namespace, session_config.connect[0]
     n, seed = 4, 3
-    with sim_process(endpoint, ns, "--lockstep", "--worlds", str(n), "--stage", "3",
-                     "--seed", str(seed)), open_node(session_config, "test", "client") as node:
+    with (
+        sim_process(
+            endpoint, ns, "--lockstep", "--worlds", str(n), "--stage", "3", "--seed", str(seed)
+        ),
+        open_node(session_config, "test", "client") as node,
+    ):
         info = node.client(node.keys.sim_info("0"), types.WORLD_INFO).call()
         assert (info.num_worlds, info.num_beams, info.num_movers) == (n, 24, 4)
         step = node.client(node.keys.sim_step("0"), types.STEP_REPLY)
@@ -170,20 +188,35 @@ def test_lockstep_equals_in_process_batched_world(session_config: SessionConfig)
             omega = rng.choice([-1.5, -0.75, 0.0, 0.75, 1.5], n)
             flags = rng.random((2, n)) < 0.05
             got = StepResult.from_msg(step.call(StepCommand(seq, v, omega, *flags).to_msg()))
-            want = local.step(v.astype(np.float32).astype(np.float64),
-                              omega.astype(np.float32).astype(np.float64), *flags)
+            want = local.step(
+                v.astype(np.float32).astype(np.float64),
+                omega.astype(np.float32).astype(np.float64),
+                *flags,
+            )
             assert got.seq == seq
-            for name in ("ranges", "odom_pose", "odom_twist", "true_pose", "goal", "contact",
-                         "sim_time", "mover_xy"):
+            for name in (
+                "ranges",
+                "odom_pose",
+                "odom_twist",
+                "true_pose",
+                "goal",
+                "contact",
+                "sim_time",
+                "mover_xy",
+            ):
                 np.testing.assert_array_equal(getattr(got, name), getattr(want, name), name)
 
 
 def test_namespaces_do_not_cross_talk(session_config: SessionConfig) -> None:
     endpoint = session_config.connect[0]
-    other = SessionConfig(connect=(endpoint,), namespace=session_config.namespace + "x",
-                          connect_timeout=5.0)
-    with sim_process(endpoint, session_config.namespace, "--realtime"), \
-            open_node(session_config, "test", "a") as mine, open_node(other, "test", "b") as theirs:
+    other = SessionConfig(
+        connect=(endpoint,), namespace=session_config.namespace + "x", connect_timeout=5.0
+    )
+    with (
+        sim_process(endpoint, session_config.namespace, "--realtime"),
+        open_node(session_config, "test", "a") as mine,
+        open_node(other, "test", "b") as theirs,
+    ):
         seen = Stream(mine, mine.keys.scan, types.LASER_SCAN)
         stray = Stream(theirs, theirs.keys.scan, types.LASER_SCAN)
         seen.wait(3)
@@ -196,11 +229,13 @@ def test_namespaces_do_not_cross_talk(session_config: SessionConfig) -> None:
 
 def test_killed_sim_is_seen_through_liveliness(session_config: SessionConfig) -> None:
     events: list[tuple[float, str, bool]] = []
-    sim = SimProcess(session_config.connect[0], session_config.namespace, "--lockstep",
-                     "--sim-id", "s7")
+    sim = SimProcess(
+        session_config.connect[0], session_config.namespace, "--lockstep", "--sim-id", "s7"
+    )
     with open_node(session_config, "test", "watcher") as node:
-        node.watch_alive(lambda role, ident, alive: events.append((time.monotonic(), ident,
-                                                                   alive)), "sim")
+        node.watch_alive(
+            lambda role, ident, alive: events.append((time.monotonic(), ident, alive)), "sim"
+        )
         deadline = time.monotonic() + 5
         while not any(e[1] == "s7" and e[2] for e in events) and time.monotonic() < deadline:
             time.sleep(0.01)
@@ -215,10 +250,11 @@ def test_killed_sim_is_seen_through_liveliness(session_config: SessionConfig) ->
 
 def test_sim_rejoins_a_restarted_router(router_factory, zenoh_namespace: str) -> None:
     router = router_factory()
-    cfg = SessionConfig(connect=(router.endpoint,), namespace=zenoh_namespace,
-                        connect_timeout=5.0)
-    with sim_process(router.endpoint, zenoh_namespace, "--realtime", "--pace", "2") as sim, \
-            open_node(cfg, "test", "client") as node:
+    cfg = SessionConfig(connect=(router.endpoint,), namespace=zenoh_namespace, connect_timeout=5.0)
+    with (
+        sim_process(router.endpoint, zenoh_namespace, "--realtime", "--pace", "2") as sim,
+        open_node(cfg, "test", "client") as node,
+    ):
         scans = Stream(node, node.keys.scan, types.LASER_SCAN)
         scans.wait(2)
         router.restart()
@@ -236,9 +272,9 @@ def test_malformed_payloads_are_counted_and_dropped(session_config: SessionConfi
     good_twist = encode(robot_msgs.twist_stamped(0.1, 0.0))
     bad = [
         b"",
-        good_twist[:10],                      # truncated
-        encode(robot_msgs.estop(True)),       # wrong type
-        rng.bytes(64),                        # random
+        good_twist[:10],  # truncated
+        encode(robot_msgs.estop(True)),  # wrong type
+        rng.bytes(64),  # random
         encode(robot_msgs.twist_stamped(float("nan"), 0.0)),
         encode(robot_msgs.twist_stamped(0.0, 1e9)),
         b"\x00\x01\x00\x00" + bytes(1024 * 1024),  # oversized
@@ -253,8 +289,11 @@ def test_malformed_payloads_are_counted_and_dropped(session_config: SessionConfi
                     node.session.put(key, payload)
             node.session.put(node.keys.goal_pose, encode(robot_msgs.pose_stamped(float("inf"), 0)))
             step_key = node.keys.sim_step("ls")
-            for payload in [*bad[:4], encode(StepCommand(1, [0.1], [0.0]).to_msg()),
-                            struct.pack("<I", 7)]:
+            for payload in [
+                *bad[:4],
+                encode(StepCommand(1, [0.1], [0.0]).to_msg()),
+                struct.pack("<I", 7),
+            ]:
                 replies = list(node.session.get(step_key, payload=payload, timeout=5))
                 assert replies and replies[0].err is not None, payload[:16]
             # Still serving: scans keep coming, a valid step is answered.

@@ -1,0 +1,263 @@
+"""`rnd3qn bench wire`: the wire contract's cost, all figures from one run.
+
+- robot plane: a LaserScan published by this process reaches an echo process through the router
+  (one-way latency, measured by the echo from the header stamp, same host clock), which answers
+  with a TwistStamped carrying the same stamp (round trip, measured here) — the scan -> cmd_vel
+  path a driver closes;
+- training plane: lockstep world-steps/s of `rnd3qn sim --lockstep --worlds N` over Zenoh, against
+  the same batched world stepped in this process, for each N.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import select
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.config import parse
+from simulator.batch import BatchWorld
+from simulator.bench import batch_rate
+from simulator.worlds import stage
+from wire import robot as robot_msgs
+from wire import types
+from wire.codec import decode
+from wire.session import Flow, SessionConfig, open_node
+from wire.train import StepCommand
+
+NAMESPACE = "bench"
+
+
+@dataclass
+class WireBenchConfig:
+    """Measure robot-plane latency and lockstep throughput over a Zenoh router."""
+
+    worlds: tuple[int, ...] = (1, 16, 64)
+    """Lockstep batch sizes N."""
+    stage: int = 2
+    """Training stage stepped in lockstep."""
+    messages: int = 2000
+    """Scans sent for the latency figures (at `rate` per second)."""
+    rate: float = 200.0
+    """Scans per second for the latency figures."""
+    seconds: float = 3.0
+    """Wall time per lockstep measurement (median of `repeats`)."""
+    repeats: int = 3
+    """Measurements per lockstep figure."""
+    connect: str | None = None
+    """An existing router to measure through; default: start the embedded one on a free port."""
+    json: bool = False
+    """Print the result as one JSON object too."""
+    echo: bool = False
+    """Internal: run as the echo process of the latency measurement."""
+
+    def validate(self) -> None:
+        if self.messages < 10 or not self.rate > 0:
+            raise ValueError("--messages must be >= 10 and --rate > 0")
+        if not self.worlds or min(self.worlds) < 1:
+            raise ValueError(f"--worlds must be positive integers, got {self.worlds}")
+
+
+def _session(endpoint: str) -> SessionConfig:
+    return SessionConfig(connect=(endpoint,), namespace=NAMESPACE, connect_timeout=10.0)
+
+
+def _child(args: list[str], ready_prefix: str) -> subprocess.Popen[str]:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rnd3qn.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    ready, _, _ = select.select([proc.stdout], [], [], 60)
+    line = proc.stdout.readline() if ready else ""
+    if not line.startswith(ready_prefix):
+        proc.kill()
+        raise RuntimeError(f"{' '.join(args[:2])} did not start: {line!r} {proc.stderr.read()}")
+    return proc
+
+
+def _stop(proc: subprocess.Popen[str]) -> str:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def run_echo(endpoint: str) -> int:
+    """Echo every scan as a cmd_vel with its stamp; print one-way latencies (µs) at exit."""
+    one_way: list[float] = []
+    with open_node(_session(endpoint), "bench", "echo") as node:
+        reply = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+
+        def on_scan(msg, sample) -> None:
+            now = time.time_ns()
+            stamp = robot_msgs.stamp_to_ns(msg.header.stamp)
+            one_way.append((now - stamp) / 1e3)
+            reply.put(robot_msgs.twist_stamped(0.0, 0.0, stamp_ns=stamp))
+
+        node.subscribe(node.keys.scan, types.LASER_SCAN, on_scan)
+        stop = threading.Event()
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        print("echo ready", flush=True)
+        stop.wait()
+    print(json.dumps(one_way), flush=True)
+    return 0
+
+
+def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
+    """p50/p99 of scan one-way and scan -> cmd_vel round trip through the router, µs."""
+    echo = _child(["bench", "wire", "--echo", "--connect", endpoint], "echo ready")
+    round_trip: list[float] = []
+    try:
+        with open_node(_session(endpoint), "bench", "pinger") as node:
+            got = threading.Semaphore(0)
+
+            def on_cmd(sample) -> None:
+                msg = decode(sample.payload, types.TWIST_STAMPED)
+                round_trip.append((time.time_ns() - robot_msgs.stamp_to_ns(msg.header.stamp)) / 1e3)
+                got.release()
+
+            node.session.declare_subscriber(node.keys.cmd_vel, on_cmd)
+            scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+            ranges = np.linspace(0.2, 3.4, 360, dtype=np.float32)
+            time.sleep(0.5)  # let the echo's subscription propagate through the router
+            period = 1.0 / rate
+            for i in range(messages):
+                scan_pub.put(robot_msgs.laser_scan(ranges, stamp_ns=time.time_ns()))
+                got.acquire(timeout=1.0)
+                time.sleep(max(0.0, period - 1e-4) if i else 0.2)
+    finally:
+        one_way = json.loads(_stop(echo).strip().splitlines()[-1])
+    warm = max(1, len(one_way) // 20)  # drop the first 5 %: connection warm-up
+    ow, rt = np.array(one_way[warm:]), np.array(round_trip[warm:])
+    return {
+        "scan_one_way_p50_us": float(np.percentile(ow, 50)),
+        "scan_one_way_p99_us": float(np.percentile(ow, 99)),
+        "scan_to_cmd_vel_round_trip_p50_us": float(np.percentile(rt, 50)),
+        "scan_to_cmd_vel_round_trip_p99_us": float(np.percentile(rt, 99)),
+        "messages": len(rt),
+        "lost": int(messages - len(round_trip)),
+    }
+
+
+def lockstep_rate(endpoint: str, stage_number: int, n: int, seconds: float, repeats: int) -> float:
+    """World-steps/s of step queries to a lockstep sim child process of N worlds."""
+    sim = _child(
+        [
+            "sim",
+            "--lockstep",
+            "--worlds",
+            str(n),
+            "--stage",
+            str(stage_number),
+            "--connect",
+            endpoint,
+            "--namespace",
+            NAMESPACE,
+            "--sim-id",
+            f"b{n}",
+        ],
+        "sim ",
+    )
+    rates = []
+    try:
+        with open_node(_session(endpoint), "bench", "stepper") as node:
+            step = node.client(node.keys.sim_step(f"b{n}"), types.STEP_REPLY, timeout=10.0)
+            rng = np.random.default_rng(0)
+            v = np.full(n, 0.15, dtype=np.float32)
+            reset = np.zeros(n, dtype=bool)
+            step.call(StepCommand(0, v, np.zeros(n)).to_msg())
+            for _ in range(repeats):
+                t0, decisions, seq = time.perf_counter(), 0, 0
+                while time.perf_counter() - t0 < seconds:
+                    seq += 1
+                    omega = rng.choice([-1.5, -0.75, 0.0, 0.75, 1.5], n)
+                    reply = step.call(StepCommand(seq, v, omega, reset=reset).to_msg())
+                    reset = np.asarray(reply.contact, dtype=bool) | (reply.sim_time > 100.0)
+                    decisions += n
+                rates.append(decisions / (time.perf_counter() - t0))
+    finally:
+        _stop(sim)
+    return float(np.median(rates))
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse(WireBenchConfig, argv, "rnd3qn bench wire", __doc__)
+    if cfg.echo:
+        if cfg.connect is None:
+            raise SystemExit("rnd3qn bench wire: --echo needs --connect")
+        return run_echo(cfg.connect)
+    router = None
+    endpoint = cfg.connect
+    try:
+        if endpoint is None:
+            endpoint = _free_endpoint()
+            router = _child(["router", "--listen", endpoint], "rnd3qn router: listening")
+        lat = latency(endpoint, cfg.messages, cfg.rate)
+        rows, results = [], []
+        world = stage(cfg.stage)
+        for n in cfg.worlds:
+            local = batch_rate(BatchWorld(world, "waffle_pi", n, seed=0), cfg.seconds, cfg.repeats)
+            remote = lockstep_rate(endpoint, cfg.stage, n, cfg.seconds, cfg.repeats)
+            results.append(
+                {
+                    "worlds": n,
+                    "in_process_world_steps_per_s": local,
+                    "over_zenoh_world_steps_per_s": remote,
+                    "ratio": remote / local,
+                }
+            )
+            rows.append([n, local, remote, f"{100 * remote / local:.0f} %"])
+    finally:
+        if router is not None:
+            _stop(router)
+    print_table(
+        f"robot plane through the router ({lat['messages']} scans of 360 beams, µs)",
+        ["path", "p50", "p99"],
+        [
+            ["scan one-way", lat["scan_one_way_p50_us"], lat["scan_one_way_p99_us"]],
+            [
+                "scan -> cmd_vel round trip",
+                lat["scan_to_cmd_vel_round_trip_p50_us"],
+                lat["scan_to_cmd_vel_round_trip_p99_us"],
+            ],
+        ],
+    )
+    print_table(
+        f"lockstep, stage {cfg.stage}, 24 beams (median of {cfg.repeats} x {cfg.seconds:g} s)",
+        ["worlds", "in-process steps/s", "over Zenoh steps/s", "ratio"],
+        rows,
+    )
+    emit(
+        {
+            "suite": "wire",
+            "latency": lat,
+            "lockstep": results,
+            "stage": cfg.stage,
+            "config": dataclasses.asdict(cfg),
+            "machine": machine(),
+        },
+        cfg.json,
+    )
+    return 0
+
+
+def _free_endpoint() -> str:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
