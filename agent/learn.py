@@ -1,0 +1,430 @@
+"""The learner process: replay, gradient steps, weights out, statistics, checkpoints.
+
+`LearnerService` wraps `agent.dqn.Learner` with what a learner process needs on top: it ingests
+transition batches of any number of actors (stream id per (actor, world)), applies finished
+episodes to the one shared epsilon schedule, runs the gradient updates the replay ratio owes in
+chunks, hands out weights every `weights_every` updates together with that epsilon, and writes
+atomic checkpoints (model, optimiser, replay and its counters, exploration state, configs) every
+`checkpoint_every` updates and at exit. The in-process training path (`agent.train`) and
+`rnd3qn learn` use the very same class.
+
+`rnd3qn learn` subscribes `<ns>/train/transitions/*` and `<ns>/train/episodes/*` (Zenoh threads
+only decode and queue), and trains in its own loop, never waiting on stepping: between chunks of
+updates it drains whatever arrived. It publishes `<ns>/train/weights` (and answers a get on it
+with the latest set, so a new actor starts at once) and `<ns>/train/learner_stats` once a
+second. `--resume` continues from the run folder's checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import queue
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agent.dqn import PRESETS, DQNConfig, Learner, preset
+from agent.exploration import EpsilonConfig
+from wire.codec import DecodeError
+from wire.session import SessionArgs, SessionConfig
+from wire.train import Transitions
+
+CHECKPOINT_NAME = "learner.ckpt"
+"""File name of the learner checkpoint inside a run folder's `checkpoints/`."""
+
+
+def checkpoint_path(run_dir: Path) -> Path:
+    """Where a run folder keeps its learner checkpoint."""
+    return Path(run_dir) / "checkpoints" / CHECKPOINT_NAME
+
+
+@dataclass
+class AlgoOptions:
+    """The algorithm preset and the hyper-parameters a training run usually tunes.
+
+    Defaults differ from the paper's table where the parallel, faster-than-real-time setup
+    needs it (**choice**): Adam at 5e-4 and a target period of 500 updates learn a stage within
+    minutes; a replay ratio of 0.25 updates per transition lets one CPU-bound learner keep up
+    with about 1,000 env steps/s; epsilon decays 0.98 per qualifying episode.
+    """
+
+    preset: str = "rnd3qn"
+    """Ablation preset: dqn_sparse, dqn, double_dqn, dueling_dqn, d3qn, nd3qn, rnd3qn."""
+    lr: float = 5e-4
+    """Learning rate."""
+    optimizer: str = "adam"
+    """'adam' or 'rmsprop' (ROBOTIS)."""
+    replay_ratio: float = 0.25
+    """Gradient updates per env step (transition), batch `batch_size` each."""
+    batch_size: int = 64
+    """Windows per gradient update."""
+    target_update_period: int = 500
+    """Gradient updates between target-net copies."""
+    replay_capacity: int = 200_000
+    """Replay memory size in frames."""
+    train_start: int = 2_000
+    """Updates start once the replay holds this many complete windows."""
+    epsilon_decay: float = 0.98
+    """Factor on epsilon per decay (paper: 0.99)."""
+    epsilon_min: float = 0.05
+    """Floor of epsilon (paper: 0.1)."""
+    seed: int = 0
+    """Seed of the network initialisation, replay sampling and exploration."""
+
+    def validate(self) -> None:
+        """ValueError naming the first bad value (the full config is checked too)."""
+        if self.preset not in PRESETS:
+            raise ValueError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
+        if self.optimizer not in ("adam", "rmsprop"):
+            raise ValueError(f"unknown optimizer {self.optimizer!r}: choose 'adam' or 'rmsprop'")
+        if not self.replay_ratio > 0:
+            raise ValueError(f"--replay-ratio must be > 0, got {self.replay_ratio}")
+        self.dqn_config()
+
+    def dqn_config(self) -> DQNConfig:
+        """The full DQNConfig: the preset's switches with these values."""
+        base = EpsilonConfig()
+        return preset(
+            self.preset,
+            lr=self.lr,
+            optimizer=self.optimizer,
+            updates_per_step=self.replay_ratio,
+            batch_size=self.batch_size,
+            target_update_period=self.target_update_period,
+            replay_capacity=self.replay_capacity,
+            train_start=self.train_start,
+            epsilon=dataclasses.replace(base, decay=self.epsilon_decay, minimum=self.epsilon_min),
+            seed=self.seed,
+        )
+
+
+def stream_id(actor_id: str, world: np.ndarray) -> np.ndarray:
+    """Replay stream ids of (actor, world): stable across restarts of either side."""
+    return (np.int64(zlib.crc32(actor_id.encode())) << np.int64(20)) | world.astype(np.int64)
+
+
+class LearnerService:
+    """A Learner with ingestion, chunked training, weights versions and checkpoints.
+
+    Args:
+        learner: the learner (new, or restored by `agent.checkpoint.load_learner`).
+        checkpoint: file to checkpoint to (None: never).
+        weights_every: publish weights every this many gradient updates.
+        checkpoint_every: checkpoint every this many gradient updates.
+        chunk: most updates per `train_chunk` call (keeps ingestion responsive).
+    """
+
+    def __init__(
+        self,
+        learner: Learner,
+        checkpoint: Path | None = None,
+        weights_every: int = 100,
+        checkpoint_every: int = 5_000,
+        chunk: int = 16,
+    ) -> None:
+        if weights_every < 1 or checkpoint_every < 1 or chunk < 1:
+            raise ValueError(
+                f"weights_every, checkpoint_every and chunk must be >= 1, got {weights_every}, "
+                f"{checkpoint_every}, {chunk}"
+            )
+        self.learner = learner
+        self.checkpoint = checkpoint
+        self.weights_every = weights_every
+        self.checkpoint_every = checkpoint_every
+        self.chunk = chunk
+        self.weights_version = learner.updates // weights_every
+        """Version of the last weights handed out."""
+        self.received = 0
+        """Transitions ingested by this process."""
+        self.dropped = 0
+        """Transitions rejected (malformed)."""
+        self.episodes = 0
+        """Episodes applied to the epsilon schedule by this process."""
+        self._published_at = -1
+        self._checkpointed_at = learner.updates
+        self._loss: list[float] = []
+        self._q: list[float] = []
+
+    def ingest(self, batch: Transitions) -> bool:
+        """Add one actor's batch to the replay; False (counted) if it was malformed."""
+        try:
+            if batch.obs_dim != self.learner.replay.obs_dim:
+                raise ValueError(
+                    f"obs_dim {batch.obs_dim}, the learner's states have "
+                    f"{self.learner.replay.obs_dim}"
+                )
+            self.learner.add_batch(
+                batch.obs,
+                batch.action.astype(np.int64),
+                batch.reward.astype(np.float64),
+                batch.next_obs,
+                batch.terminated,
+                batch.truncated,
+                stream_id(batch.actor_id, batch.world),
+            )
+        except ValueError as exc:
+            self.dropped += batch.count
+            print(f"learner: dropped a batch from {batch.actor_id}: {exc}", file=sys.stderr)
+            return False
+        self.received += batch.count
+        return True
+
+    def end_episode(self, episode_return: float) -> None:
+        """One actor's episode ended: update the shared epsilon."""
+        if math.isfinite(episode_return):
+            self.learner.end_episode(episode_return)
+            self.episodes += 1
+
+    def train_chunk(self) -> int:
+        """Run up to `chunk` due updates; checkpoint when one is due. Returns updates done."""
+        before = self.learner.updates
+        stats = self.learner.train(self.chunk)
+        if stats is None:
+            return 0
+        self._loss.append(stats["loss"])
+        self._q.append(stats["q_mean"])
+        if (
+            self.checkpoint is not None
+            and self.learner.updates - self._checkpointed_at >= self.checkpoint_every
+        ):
+            self.save()
+        return self.learner.updates - before
+
+    def weights_due(self) -> bool:
+        """Whether a new set of weights should go out (first call: always)."""
+        return self._published_at < 0 or (
+            self.learner.updates - self._published_at >= self.weights_every
+        )
+
+    def weights(self) -> tuple[bytes, int]:
+        """The online weights as `.npz` bytes and their new version number."""
+        self._published_at = self.learner.updates
+        self.weights_version += 1
+        return self.learner.get_weights(), self.weights_version
+
+    def exploration(self) -> dict[str, float]:
+        """The shared exploration state actors must use."""
+        schedule = self.learner.exploration
+        return {
+            "epsilon": schedule.epsilon,
+            "reward_threshold": schedule.threshold,
+            "reward_increment": schedule.increment,
+            "episodes": schedule.episodes,
+        }
+
+    def take_stats(self) -> dict[str, float]:
+        """Mean loss and Q since the last call (NaN when no update ran)."""
+        loss = float(np.mean(self._loss)) if self._loss else math.nan
+        q = float(np.mean(self._q)) if self._q else math.nan
+        self._loss.clear()
+        self._q.clear()
+        return {"loss": loss, "q_mean": q}
+
+    def save(self) -> Path | None:
+        """Checkpoint now (if a path is set)."""
+        if self.checkpoint is None:
+            return None
+        from agent.checkpoint import save_checkpoint
+
+        self._checkpointed_at = self.learner.updates
+        return save_checkpoint(self.learner, self.checkpoint)
+
+
+def open_learner(
+    options: AlgoOptions, task_stage: int, run_dir: Path, resume: bool
+) -> tuple[Learner, bool]:
+    """A new Learner, or the run folder's checkpointed one with `resume` (True if resumed)."""
+    from agent.actor import task_for
+    from agent.checkpoint import load_learner
+
+    path = checkpoint_path(run_dir)
+    if resume and path.exists():
+        return load_learner(path), True
+    if resume:
+        print(f"learner: no checkpoint at {path} yet, starting fresh", file=sys.stderr)
+    dqn = options.dqn_config()
+    return Learner(dqn, task_for(task_stage, dqn)), False
+
+
+# ------------------------------------------------------------------------------ the process
+
+
+@dataclass
+class LearnConfig:
+    """`rnd3qn learn`: the learner process."""
+
+    run_dir: Path = Path("runs/learn")
+    """Run folder: checkpoints/ and learner.jsonl (learner statistics) go here."""
+    stage: int = 1
+    """Training stage 1-4 (fixes the reward profile; the actors must use the same)."""
+    algo: AlgoOptions = dataclasses.field(default_factory=AlgoOptions)
+    """Algorithm and hyper-parameters."""
+    resume: bool = False
+    """Continue from the run folder's checkpoint (fresh if there is none)."""
+    learner_id: str = "0"
+    """This learner's id (its liveliness token)."""
+    weights_every: int = 100
+    """Publish weights every this many gradient updates."""
+    checkpoint_every: int = 5_000
+    """Checkpoint every this many gradient updates (and always at exit)."""
+    stats_period: float = 1.0
+    """Seconds between LearnerStats messages."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+
+    def validate(self) -> None:
+        """ValueError naming the first bad value."""
+        from wire.keys import validate_name
+
+        if self.stage not in (1, 2, 3, 4):
+            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
+        self.algo.validate()
+        for name in ("weights_every", "checkpoint_every"):
+            if getattr(self, name) < 1:
+                flag = name.replace("_", "-")
+                raise ValueError(f"--{flag} must be >= 1, got {getattr(self, name)}")
+        if not self.stats_period > 0:
+            raise ValueError(f"--stats-period must be > 0 s, got {self.stats_period}")
+        validate_name(self.learner_id, "--learner-id")
+        self.zenoh.validate()
+
+
+def run_learner(cfg: LearnConfig, node: Any) -> int:
+    """The learner loop on an open node, until `node.stop` is set; checkpoints at exit."""
+    from wire import types
+    from wire.session import Flow
+    from wire.train import weights
+
+    learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
+    service = LearnerService(
+        learner, checkpoint_path(cfg.run_dir), cfg.weights_every, cfg.checkpoint_every
+    )
+    keys = node.keys
+    inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+    latest: dict[str, Any] = {}
+
+    def on_transitions(msg: Any, _sample: Any) -> None:
+        inbox.put(("t", msg))
+
+    def on_episode(msg: Any, _sample: Any) -> None:
+        inbox.put(("e", msg))
+
+    weights_pub = node.publisher(keys.weights, Flow.BULK)
+    stats_pub = node.publisher(keys.learner_stats, Flow.BULK)
+
+    def publish_weights() -> None:
+        blob, version = service.weights()
+        explore = service.exploration()
+        msg = weights(
+            cfg.learner_id,
+            version,
+            learner.updates,
+            blob,
+            "npz",
+            **explore,
+            updates_due=learner.updates_due(),
+        )
+        latest["weights"] = msg
+        weights_pub.put(msg)
+
+    publish_weights()
+    declared = [
+        node.subscribe(keys.transitions_all, types.TRANSITION_BATCH, on_transitions),
+        node.subscribe(keys.episodes_all, types.EPISODE_STATS, on_episode),
+        node.serve(keys.weights, None, lambda _request: latest["weights"]),
+    ]
+    print(
+        f"learner {cfg.learner_id}: {'resumed at' if resumed else 'fresh,'} {learner.updates} "
+        f"updates, {learner.env_steps} env steps, replay {learner.replay.transitions}, "
+        f"namespace {keys.ns}",
+        file=sys.stderr,
+        flush=True,
+    )
+    log_path = Path(cfg.run_dir) / "learner.jsonl"
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    last_report = time.monotonic()
+    counted = (learner.updates, service.received)
+    with open(log_path, "a") as log:
+        try:
+            while not node.stop.is_set():
+                drained = 0
+                while drained < 64:
+                    try:
+                        kind, msg = inbox.get_nowait()
+                    except queue.Empty:
+                        break
+                    drained += 1
+                    if kind == "t":
+                        try:
+                            service.ingest(Transitions.from_msg(msg))
+                        except DecodeError as exc:
+                            node.drops.drop(exc, f"transitions: {exc}")
+                    else:
+                        service.end_episode(float(msg.episode_return))
+                done = service.train_chunk()
+                if service.weights_due():
+                    publish_weights()
+                now = time.monotonic()
+                if now - last_report >= cfg.stats_period:
+                    span = now - last_report
+                    stats = service.take_stats()
+                    record = {
+                        "time": time.time(),
+                        "updates": learner.updates,
+                        "env_steps": learner.env_steps,
+                        "replay_size": learner.replay.transitions,
+                        "received": service.received,
+                        "dropped": service.dropped,
+                        "epsilon": learner.epsilon,
+                        "episodes": learner.exploration.episodes,
+                        "updates_per_s": (learner.updates - counted[0]) / span,
+                        "transitions_per_s": (service.received - counted[1]) / span,
+                        **stats,
+                    }
+                    counted = (learner.updates, service.received)
+                    last_report = now
+                    log.write(json.dumps(record) + "\n")
+                    log.flush()
+                    stats_pub.put(
+                        types.LearnerStats(
+                            learner_id=cfg.learner_id,
+                            updates=learner.updates,
+                            weights_version=service.weights_version,
+                            replay_size=learner.replay.transitions,
+                            transitions_received=learner.env_steps,
+                            transitions_dropped=service.dropped,
+                            loss=record["loss"],
+                            q_mean=record["q_mean"],
+                            learning_rate=learner.config.lr,
+                            updates_per_s=record["updates_per_s"],
+                            transitions_per_s=record["transitions_per_s"],
+                        )
+                    )
+                if not done and not drained:
+                    node.stop.wait(0.002)  # idle: nothing owed, nothing arrived
+        finally:
+            del declared
+            path = service.save()
+            print(
+                f"learner {cfg.learner_id}: checkpoint at {learner.updates} updates -> {path}",
+                file=sys.stderr,
+                flush=True,
+            )
+    return 0
+
+
+def main(argv: list[str]) -> int:
+    """`rnd3qn learn`."""
+    from rnd3qn.config import parse
+    from wire.session import run_node
+
+    cfg = parse(LearnConfig, argv, "rnd3qn learn", __doc__)
+    torch.set_num_threads(1)
+    return run_node(cfg.zenoh, "learner", cfg.learner_id, lambda node: run_learner(cfg, node))

@@ -1,0 +1,196 @@
+"""Actor and learner: in process, and as separate processes over a real router."""
+
+from __future__ import annotations
+
+import itertools
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from zenoh_testing import ROOT, clean_env
+
+from agent.actor import Actor, LocalSim, task_for
+from agent.checkpoint import read_checkpoint
+from agent.dqn import preset
+from agent.evaluate import evaluate, run_episodes, summarize
+from agent.learn import AlgoOptions, checkpoint_path
+from agent.train import TrainConfig, train_in_process
+from wire import types
+from wire.session import SessionConfig, open_node
+
+
+def test_actor_streams_are_continuous_across_goals() -> None:
+    """Within an episode every transition's next_obs is the stream's next obs (goal steps
+    included), so the replay never breaks a stream."""
+    dqn = preset("rnd3qn")
+    task = task_for(1, dqn)
+    sim = LocalSim(1, "waffle_pi", 8, seed=3)
+    actor = Actor(task, dqn, 8, seed=1)
+    actor.set_policy(None, 1, epsilon=1.0)  # a random walk often finds the first goal
+    actor.start(sim.reset())
+    for _ in range(300):
+        actor.run_step(sim)
+    batch = actor.drain()
+    assert batch is not None and actor.drain() is None
+    assert (batch.reward == task.goal_value).sum() >= 2  # goal steps were exercised
+    for world in range(8):
+        rows = np.flatnonzero(batch.world == world)
+        assert np.array_equal(batch.step[rows], np.arange(len(rows)))
+        for a, b in itertools.pairwise(rows):
+            if not (batch.terminated[a] or batch.truncated[a]):
+                assert np.array_equal(batch.next_obs[a], batch.obs[b])
+
+
+def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
+    cfg = TrainConfig(
+        stage=1, steps=24_000, worlds=32, in_process=True, eval_episodes=40, quiet=True,
+        algo=AlgoOptions(seed=1),
+    )  # fmt: skip
+    summary = train_in_process(cfg, tmp_path / "run")
+    assert summary["env_steps"] >= 24_000 and summary["updates"] > 5_000
+    task = task_for(1, preset("rnd3qn"))
+    rng = np.random.default_rng(0)
+    random_policy = run_episodes(
+        lambda s: rng.integers(0, 5, len(s)), task, 1, "waffle_pi", 40, worlds=16, seed=1_001
+    )
+    baseline = summarize(random_policy, 1, "random").success_rate
+    trained = summary["eval"]["success_rate"]
+    # A random walk often stumbles on stage 1's first goal, 0.6 m ahead: about 40 %.
+    assert trained >= 0.75 and trained > baseline + 0.25, (trained, baseline)
+    for name in ("config.json", "episodes.jsonl", "curves.png", "model.onnx", "eval.json"):
+        assert (tmp_path / "run" / name).is_file(), name
+    # The exported model is the one evaluated.
+    again, _ = evaluate(tmp_path / "run" / "model.onnx", 1, 40, seed=1_001)
+    assert again.success_rate == trained
+
+
+# ---------------------------------------------------------------- processes over a router
+
+
+class Procs:
+    """Child `rnd3qn` processes of one test, logs in tmp_path; all stopped at teardown."""
+
+    def __init__(self, logs: Path, zenoh: list[str]) -> None:
+        self.logs, self.zenoh = logs, zenoh
+        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+
+    def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
+        with open(self.logs / f"{name}.log", "ab") as log:
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "rnd3qn.cli", *args, *self.zenoh],
+                stdout=log, stderr=log, env=clean_env(), cwd=ROOT,
+            )  # fmt: skip
+        self.procs[name] = proc
+        return proc
+
+    def log(self, name: str) -> str:
+        return (self.logs / f"{name}.log").read_text(errors="replace")
+
+    def stop(self, name: str, timeout: float = 20.0) -> int:
+        proc = self.procs[name]
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+        try:
+            return proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+            raise AssertionError(f"{name} did not stop on SIGINT:\n{self.log(name)}") from None
+
+    def close(self) -> None:
+        for proc in self.procs.values():
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+
+
+@pytest.fixture
+def procs(tmp_path: Path, session_config: SessionConfig) -> Iterator[Procs]:
+    zenoh = ["--connect", session_config.connect[0], "--namespace", session_config.namespace]
+    children = Procs(tmp_path, zenoh)
+    try:
+        yield children
+    finally:
+        children.close()
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str, procs: Procs) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        time.sleep(0.05)
+    logs = "\n".join(f"--- {n}\n{procs.log(n)[-1500:]}" for n in procs.procs)
+    raise AssertionError(f"timed out waiting for {what}\n{logs}")
+
+
+def test_learn_and_act_over_zenoh_survive_a_killed_learner(
+    procs: Procs, session_config: SessionConfig, tmp_path: Path
+) -> None:
+    run = tmp_path / "run"
+    learn = [
+        "learn", "--run-dir", str(run), "--stage", "1", "--algo.train-start", "300",
+        "--checkpoint-every", "300", "--weights-every", "25", "--stats-period", "0.2",
+    ]  # fmt: skip
+    seen: dict[str, Any] = {"versions": [], "updates": 0, "episode_versions": []}
+    lock = threading.Lock()
+
+    def on_weights(msg: Any, _sample: Any) -> None:
+        with lock:
+            seen["versions"].append(int(msg.version))
+
+    def on_stats(msg: Any, _sample: Any) -> None:
+        with lock:
+            seen["updates"] = int(msg.updates)
+
+    def on_episode(msg: Any, _sample: Any) -> None:
+        with lock:
+            seen["episode_versions"].append(int(msg.weights_version))
+
+    with open_node(session_config, "test", "observer") as node:
+        subs = [
+            node.subscribe(node.keys.weights, types.WEIGHTS, on_weights),
+            node.subscribe(node.keys.learner_stats, types.LEARNER_STATS, on_stats),
+            node.subscribe(node.keys.episodes_all, types.EPISODE_STATS, on_episode),
+        ]
+        procs.start("sim", "sim", "--lockstep", "--stage", "1", "--worlds", "8", "--threads", "1")
+        procs.start("actor", "act", "--stage", "1", "--send-every", "2", "--weights-every", "5")
+        # The actor waits for a learner that is not there yet.
+        wait_for(lambda: "waiting for a learner" in procs.log("actor"), 30, "actor waits", procs)
+        procs.start("learner", *learn)
+        ckpt = checkpoint_path(run)
+        wait_for(lambda: ckpt.exists() and seen["updates"] >= 400, 90, "training", procs)
+        # Weights are published and the actor runs them (its episodes report newer versions).
+        wait_for(lambda: max(seen["episode_versions"], default=0) > 1, 30, "new weights", procs)
+        assert len(seen["versions"]) >= 3 and seen["versions"] == sorted(seen["versions"])
+
+        procs.procs["learner"].send_signal(signal.SIGKILL)
+        procs.procs["learner"].wait()
+        saved = int(read_checkpoint(ckpt)["counters"]["updates"])
+        assert saved >= 300
+        wait_for(lambda: procs.log("actor").count("waiting for a learner") >= 2, 20, "pause", procs)
+        assert procs.procs["actor"].poll() is None and procs.procs["sim"].poll() is None
+
+        with lock:
+            seen["updates"] = 0
+        procs.start("learner2", *learn, "--resume")
+        wait_for(lambda: "resumed at" in procs.log("learner2"), 60, "resume", procs)
+        resumed = int(procs.log("learner2").split("resumed at")[1].split()[0])
+        assert resumed == saved
+        # The actor reconnected: the resumed learner gets transitions and trains on.
+        wait_for(lambda: seen["updates"] >= saved + 200, 90, "training after resume", procs)
+        del subs
+
+    assert procs.stop("actor") == 0
+    assert procs.stop("learner2") == 0
+    assert procs.stop("sim") == 0
+    final = read_checkpoint(checkpoint_path(run))
+    assert int(final["counters"]["updates"]) >= saved + 200
+    assert "checkpoint at" in procs.log("learner2")
