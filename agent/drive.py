@@ -1,0 +1,402 @@
+"""`rnd3qn drive`: the deployed policy. Scan + odom + goal in, cmd_vel out; ONNX Runtime only.
+
+    rnd3qn drive --model policy.onnx --goal 1.0,0.5 [--robot waffle_pi] [--namespace tb3]
+
+It subscribes `<ns>/scan` and `<ns>/odom`, takes goals from `--goal` and `<ns>/goal_pose`
+(a point in the odometry frame; a new one replaces the old), and on every scan builds the state
+with the training task module (`agent.task`: the dense scan resampled to the training beam
+directions, cleaned with the range handling the model's metadata names), runs the network and
+publishes the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header
+carries the stamp of the scan it answers (the robot ignores it; benchmarks match on it).
+
+It publishes zero velocity instead, at the same 5 Hz, while there is no goal, once the goal is
+reached (until a new goal arrives), while `<ns>/estop` holds, while a return lies inside the stop
+distance ahead (`robot_bridge.safety.obstacle_ahead`), and when the scan or the odometry goes
+stale. It refuses a model whose robot, state layout, action table or range handling does not
+match what it runs (`agent.policy.PolicyError`).
+
+Importing or running this module never imports torch or MuJoCo: the robot has neither.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.policy import OnnxPolicy, PolicyError
+from agent.robots import ROBOTS, robot_spec
+from agent.task import ResampleMode, TaskConfig, action_to_twist, build_state, resample_scan
+from rnd3qn.config import parse
+from robot_bridge.safety import DEFAULT_STOP_DISTANCE, obstacle_ahead
+from wire import robot as robot_msgs
+from wire import types
+from wire.codec import RejectedInput, validate_point
+from wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
+
+DECISION_PERIOD = 0.2
+"""Seconds between decisions: the LDS scan period (5 Hz), also the rate of stop commands."""
+
+
+def parse_goal(text: str) -> tuple[float, float]:
+    """`"X,Y"` (metres, odometry frame) -> (x, y); ValueError saying what to write otherwise."""
+    parts = text.replace(" ", "").split(",")
+    try:
+        x, y = (float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"--goal {text!r} is not X,Y in metres, e.g. --goal 1.0,-0.5") from None
+    try:
+        validate_point(x, y)
+    except RejectedInput as exc:
+        raise ValueError(f"--goal {text!r}: {exc}") from None
+    return x, y
+
+
+def task_from_metadata(policy: OnnxPolicy) -> TaskConfig:
+    """The TaskConfig a model was trained with (metadata `config`), checked against its
+    `range_handling`; PolicyError if either is missing, unknown to this version or inconsistent."""
+    try:
+        task_fields = json.loads(policy.metadata["config"])["task"]
+    except (json.JSONDecodeError, KeyError, TypeError):
+        raise PolicyError(f"{policy.path}: metadata 'config' has no task section") from None
+    known = {f.name for f in dataclasses.fields(TaskConfig)}
+    unknown = sorted(set(task_fields) - known)
+    if unknown:
+        raise PolicyError(
+            f"{policy.path} was trained with task fields {unknown} that this version lacks"
+        )
+    try:
+        task = TaskConfig(**task_fields)
+    except (TypeError, ValueError) as exc:
+        raise PolicyError(f"{policy.path}: its task config is invalid: {exc}") from None
+    handling = policy.range_handling
+    expected = {
+        "beams": task.beams,
+        "range_max": task.range_max,
+        "nan": task.nan_value,
+        "no_return_code": task.no_return_code,
+        "below_range_min": task.below_range_min,
+        "round_state": task.round_state,
+    }
+    wrong = {k: (handling.get(k), v) for k, v in expected.items() if handling.get(k) != v}
+    if wrong:
+        raise PolicyError(
+            f"{policy.path}: range_handling disagrees with its task config on "
+            + ", ".join(f"{k} ({a!r} vs {b!r})" for k, (a, b) in wrong.items())
+        )
+    return task
+
+
+def load_policy(
+    model: str | Path,
+    robot: str,
+    *,
+    linear_speed: float = 0.15,
+    angular_step: float = 0.75,
+    n_actions: int = 5,
+) -> tuple[OnnxPolicy, TaskConfig]:
+    """Open a model for `robot` whose actions must be the table of (linear_speed, angular_step,
+    n_actions); returns the policy and its task. PolicyError for any mismatch."""
+    spec = robot_spec(robot)
+    mapped = TaskConfig(linear_speed=linear_speed, angular_step=angular_step, n_actions=n_actions)
+    policy = OnnxPolicy(model, expect_robot=spec.name, expect_actions=mapped.action_table)
+    task = task_from_metadata(policy)
+    if not np.array_equal(task.action_table, policy.action_table):
+        raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
+    return policy, task
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One command of the driver and why."""
+
+    v: float
+    """Linear velocity, m/s."""
+    omega: float
+    """Angular velocity, rad/s."""
+    status: str
+    """`driving`, or why it stops: no_goal, estop, scan_stale, odom_stale, arrived, obstacle."""
+    stamp_ns: int = 0
+    """Header stamp of the scan it answers (0 for a stop without a fresh scan)."""
+    action: int = -1
+    """The policy's action (-1 when it did not run)."""
+    state: np.ndarray | None = None
+    """The state the policy saw."""
+
+
+@dataclass
+class _Scan:
+    ranges: np.ndarray
+    angle_min: float
+    angle_increment: float
+    range_min: float
+    range_max: float
+    stamp_ns: int
+    received: float
+
+
+class Driver:
+    """The decision logic, without any networking: feed it scans, odometry, goals and e-stops
+    (from any thread), ask it for a decision per scan. `clock` is monotonic seconds."""
+
+    def __init__(
+        self,
+        policy: OnnxPolicy,
+        task: TaskConfig,
+        robot: str,
+        *,
+        stop_distance: float = DEFAULT_STOP_DISTANCE,
+        scan_timeout: float = 0.5,
+        odom_timeout: float = 0.25,
+        resample: ResampleMode = "nearest",
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.policy, self.task = policy, task
+        self.robot = robot_spec(robot)
+        self.stop_distance, self.resample = stop_distance, resample
+        self.scan_timeout, self.odom_timeout = scan_timeout, odom_timeout
+        self.clock = clock
+        self.goal: tuple[float, float] | None = None
+        self.pose: tuple[float, float, float] | None = None
+        self.decisions = 0
+        """Times the policy ran."""
+        self._scan: _Scan | None = None
+        self._odom_at = -math.inf
+        self._estop = False
+        self._arrived = False
+        self._lock = threading.Lock()
+
+    def on_scan(self, msg: Any) -> None:
+        """Take a LaserScan; RejectedInput if its angles are unusable."""
+        inc, amin = float(msg.angle_increment), float(msg.angle_min)
+        if not (math.isfinite(inc) and inc != 0.0 and math.isfinite(amin)) or not len(msg.ranges):
+            raise RejectedInput("bad_scan", f"scan with angle_min {amin}, increment {inc}")
+        scan = _Scan(
+            np.asarray(msg.ranges, dtype=np.float32),
+            amin,
+            inc,
+            float(msg.range_min),
+            float(msg.range_max),
+            robot_msgs.stamp_to_ns(msg.header.stamp),
+            self.clock(),
+        )
+        with self._lock:
+            self._scan = scan
+
+    def on_odom(self, msg: Any) -> None:
+        """Take an Odometry; RejectedInput if it holds a non-finite value."""
+        x, y, yaw, _, _ = robot_msgs.odometry_values(msg)
+        with self._lock:
+            self.pose, self._odom_at = (x, y, yaw), self.clock()
+
+    def set_goal(self, x: float, y: float) -> None:
+        """A new goal (odometry frame); driving resumes toward it."""
+        with self._lock:
+            self.goal, self._arrived = (float(x), float(y)), False
+
+    def set_estop(self, engaged: bool) -> None:
+        """Hold (True) or release (False) the e-stop."""
+        with self._lock:
+            self._estop = bool(engaged)
+
+    def _stop_reason(self, now: float) -> str | None:
+        if self._estop:
+            return "estop"
+        if self.goal is None:
+            return "no_goal"
+        if self._arrived:
+            return "arrived"
+        if self._scan is None or now - self._scan.received > self.scan_timeout:
+            return "scan_stale"
+        if self.pose is None or now - self._odom_at > self.odom_timeout:
+            return "odom_stale"
+        return None
+
+    def decide(self, new_scan: bool = True) -> Decision | None:
+        """The command for the latest scan; without a new scan only a stop (None: keep going)."""
+        with self._lock:
+            reason = self._stop_reason(self.clock())
+            scan, pose, goal = self._scan, self.pose, self.goal
+        if reason is not None:
+            return Decision(0.0, 0.0, reason)
+        if not new_scan:
+            return None
+        assert scan is not None and pose is not None and goal is not None
+        ranges = resample_scan(
+            scan.ranges,
+            scan.angle_min,
+            scan.angle_increment,
+            scan.range_min,
+            scan.range_max,
+            mode=self.resample,
+            config=self.task,
+        )
+        state = build_state(ranges, pose, goal, self.task)
+        if state[self.task.beams + 1] < self.task.goal_distance:
+            with self._lock:
+                self._arrived = self.goal == goal
+            return Decision(0.0, 0.0, "arrived", scan.stamp_ns, state=state)
+        ahead = obstacle_ahead(
+            scan.ranges,
+            scan.angle_min,
+            scan.angle_increment,
+            self.stop_distance,
+            self.robot.footprint[1] / 2.0,
+        )
+        if ahead is not None:
+            return Decision(0.0, 0.0, "obstacle", scan.stamp_ns, state=state)
+        action, _ = self.policy.act(state)
+        self.decisions += 1
+        v, omega = action_to_twist(action, self.task)
+        return Decision(v, omega, "driving", scan.stamp_ns, action, state)
+
+
+class DriveNode:
+    """A Driver on a Zenoh node: subscriptions, the decision loop and cmd_vel publishing."""
+
+    def __init__(self, node: Node, driver: Driver, *, log: Callable[[str], None] | None = None):
+        self.node, self.driver = node, driver
+        self.log = log or (lambda text: print(f"drive: {text}", flush=True))
+        keys = node.keys
+        self.cmd_pub = node.publisher(keys.cmd_vel, Flow.CONTROL)
+        self._scan_ready = threading.Event()
+        self.status = ""
+        self._subs = [
+            node.subscribe(keys.scan, types.LASER_SCAN, self._guard(self._on_scan)),
+            node.subscribe(keys.odom, types.ODOMETRY, self._guard(self._on_odom)),
+            node.subscribe(keys.goal_pose, types.POSE_STAMPED, self._guard(self._on_goal)),
+            node.subscribe(keys.estop, types.BOOL, lambda m, _: driver.set_estop(m.data)),
+        ]
+
+    def _guard(self, handler: Callable[[Any], None]) -> Callable[[Any, Any], None]:
+        def call(msg: Any, sample: Any) -> None:
+            try:
+                handler(msg)
+            except RejectedInput as exc:
+                self.node.drops.drop(exc, f"{sample.key_expr}: {exc}")
+
+        return call
+
+    def _on_scan(self, msg: Any) -> None:
+        self.driver.on_scan(msg)
+        self._scan_ready.set()
+
+    def _on_odom(self, msg: Any) -> None:
+        self.driver.on_odom(msg)
+
+    def _on_goal(self, msg: Any) -> None:
+        x, y = robot_msgs.goal_values(msg)
+        self.driver.set_goal(x, y)
+        self.log(f"goal ({x:.2f}, {y:.2f})")
+
+    def publish(self, decision: Decision) -> None:
+        """Send one command (TwistStamped, header stamp = the scan's)."""
+        self.cmd_pub.put(
+            robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns)
+        )
+        if decision.status != self.status:
+            self.status = decision.status
+            pose = self.driver.pose
+            where = "" if pose is None else f" at ({pose[0]:.2f}, {pose[1]:.2f})"
+            self.log(f"{decision.status}{where}")
+
+    def run(self, stop: threading.Event) -> None:
+        """Decide on every scan; publish stops at the decision rate; until `stop` is set."""
+        while not stop.is_set():
+            fresh = self._scan_ready.wait(DECISION_PERIOD)
+            if stop.is_set():
+                break
+            self._scan_ready.clear()
+            decision = self.driver.decide(new_scan=fresh)
+            if decision is not None:
+                self.publish(decision)
+        self.publish(Decision(0.0, 0.0, "stopped"))
+
+
+@dataclass
+class DriveConfig:
+    """The deployed ONNX policy: scan + odom + goal in, cmd_vel out."""
+
+    model: Path
+    """The exported policy (.onnx written by `rnd3qn export`)."""
+    goal: str | None = None
+    """Goal X,Y in the odometry frame, m (more goals may come on <ns>/goal_pose)."""
+    robot: str = "waffle_pi"
+    """The robot this runs on (burger or waffle_pi); a model trained for another is refused."""
+    linear_speed: float = 0.15
+    """Forward speed of every action, m/s: the model's action table must match."""
+    angular_step: float = 0.75
+    """Turn-rate step of the actions, rad/s (omega = (2 - a) * step): must match the model."""
+    n_actions: int = 5
+    """Number of actions: must match the model."""
+    stop_distance: float = DEFAULT_STOP_DISTANCE
+    """Stop when a return lies within this distance ahead of the lidar, m (>= 0.2 for LDS-02)."""
+    scan_timeout: float = 0.5
+    """Stop when no scan came for this long, s (the scan comes at 5 Hz)."""
+    odom_timeout: float = 0.25
+    """Stop when no odometry came for this long, s (it comes at 20 Hz)."""
+    resample: ResampleMode = "nearest"
+    """How the dense scan becomes the state's beams: nearest reading, or the sector's minimum."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+
+    def validate(self) -> None:
+        """ValueError naming the bad option."""
+        if not self.model.is_file():
+            raise ValueError(f"--model {str(self.model)!r} does not exist")
+        if self.robot not in ROBOTS:
+            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        if self.goal is not None:
+            parse_goal(self.goal)
+        for name in ("stop_distance", "scan_timeout", "odom_timeout"):
+            value = getattr(self, name)
+            if not value > 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+        self.zenoh.validate()
+
+
+def main(argv: list[str]) -> int:
+    """Run the driver until SIGINT/SIGTERM; 2 for a bad option or a refused model."""
+    cfg = parse(DriveConfig, argv, "rnd3qn drive", __doc__.splitlines()[0])
+    try:
+        policy, task = load_policy(
+            cfg.model,
+            cfg.robot,
+            linear_speed=cfg.linear_speed,
+            angular_step=cfg.angular_step,
+            n_actions=cfg.n_actions,
+        )
+    except PolicyError as exc:
+        print(f"rnd3qn drive: error: {exc}", file=sys.stderr)
+        return 2
+    driver = Driver(
+        policy,
+        task,
+        cfg.robot,
+        stop_distance=cfg.stop_distance,
+        scan_timeout=cfg.scan_timeout,
+        odom_timeout=cfg.odom_timeout,
+        resample=cfg.resample,
+    )
+    if cfg.goal is not None:
+        driver.set_goal(*parse_goal(cfg.goal))
+
+    def body(node: Node) -> int:
+        drive = DriveNode(node, driver)
+        drive.log(
+            f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
+            f"{policy.training_steps} updates), namespace {node.keys.ns}"
+        )
+        drive.run(node.stop)
+        drive.log(f"{driver.decisions} decisions; {node.drops}")
+        return 0
+
+    return run_node(cfg.zenoh, "drive", "0", body)

@@ -1,0 +1,235 @@
+"""`rnd3qn bench drive`: the deployed policy's latencies, both figures from one run.
+
+- scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams) and odometry; the drive
+  (`agent.drive.DriveNode`, in this process but on its own Zenoh session) decides on each and
+  publishes its cmd_vel, which carries the scan's stamp back. Both sessions are clients of one
+  router, so every sample crosses it twice: what the robot's drive does, minus the lidar.
+- ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it.
+
+Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
+`--model` it exports a randomly initialised network first (needs torch: the training host).
+Targets: p50 scan -> cmd_vel under 2 ms, inference under 50 us.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agent.drive import DriveNode, Driver, load_policy
+from agent.task import TaskConfig
+from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.config import parse
+from wire import robot as robot_msgs
+from wire import types
+from wire.session import Flow, SessionArgs, SessionConfig, open_node
+
+LATENCY_TARGET_MS = 2.0
+"""p50 scan -> cmd_vel target through the router, ms."""
+INFERENCE_TARGET_US = 50.0
+"""ONNX inference target at batch 1, us."""
+
+
+@dataclass
+class DriveBenchConfig:
+    """Measure scan -> cmd_vel latency through a router and ONNX inference time, in one run."""
+
+    model: Path | None = None
+    """The policy to run (default: a random network exported with torch, training host only)."""
+    robot: str = "waffle_pi"
+    """Robot the model is for (with --model: must match its metadata)."""
+    scans: int = 300
+    """Scans sent through the router."""
+    rate: float = 25.0
+    """Scans per second (the lidar's 5 Hz would only make the run longer)."""
+    inferences: int = 5000
+    """Timed inference calls."""
+    json: bool = False
+    """Also print the results as one JSON object."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+
+    def validate(self) -> None:
+        """ValueError naming the bad option."""
+        if self.model is not None and not self.model.is_file():
+            raise ValueError(f"--model {str(self.model)!r} does not exist")
+        if self.scans < 10 or self.inferences < 10:
+            raise ValueError("--scans and --inferences must be >= 10")
+        if not 0 < self.rate <= 200:
+            raise ValueError(f"--rate must be in (0, 200] scans/s, got {self.rate}")
+        self.zenoh.validate()
+
+
+def random_model(path: Path, robot: str) -> Path:
+    """Export a randomly initialised default network (torch needed)."""
+    try:
+        import torch
+    except ImportError:
+        raise ValueError(
+            "without --model the bench exports a random network, which needs "
+            "torch: give --model FILE.onnx on the robot"
+        ) from None
+    from agent.dqn import build_network, preset
+    from agent.export import export_onnx
+
+    torch.manual_seed(0)
+    config, task = preset("rnd3qn"), TaskConfig()
+    export_onnx(build_network(config, task), path, config=config, task=task, robot=robot,
+                training_steps=0)  # fmt: skip
+    return path
+
+
+def percentiles(samples: list[float]) -> dict[str, float]:
+    """p50, p99, mean and max of the samples."""
+    a = np.asarray(samples, dtype=np.float64)
+    return {
+        "p50": float(np.percentile(a, 50)),
+        "p99": float(np.percentile(a, 99)),
+        "mean": float(a.mean()),
+        "max": float(a.max()),
+        "count": int(a.size),
+    }
+
+
+def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
+    """Seconds per `q_values` call on one state, as percentiles in microseconds."""
+    policy, task = load_policy(model, robot)
+    rng = np.random.default_rng(0)
+    states = rng.uniform(0.2, 3.5, size=(256, task.state_size)).astype(np.float32)
+    for state in states[:50]:  # warm-up
+        policy.q_values(state)
+    times = []
+    for k in range(count):
+        state = states[k % len(states)]
+        start = time.perf_counter()
+        policy.q_values(state)
+        times.append((time.perf_counter() - start) * 1e6)
+    return percentiles(times)
+
+
+class _Router:
+    """An `rnd3qn router` child on a free loopback port."""
+
+    def __init__(self) -> None:
+        with socket.socket() as sock:
+            sock.bind(("127.0.0.1", 0))
+            port = sock.getsockname()[1]
+        self.endpoint = f"tcp/127.0.0.1:{port}"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rnd3qn.cli", "router", "--listen", self.endpoint],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        line = self.proc.stdout.readline() if self.proc.stdout else ""
+        if not re.search(r"listening on", line):
+            self.stop()
+            raise RuntimeError(f"the bench's router did not start: {line!r}")
+
+    def stop(self) -> None:
+        self.proc.terminate()
+        self.proc.communicate(timeout=10)
+
+
+def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
+    """Scan publish -> cmd_vel arrival, ms, through the router."""
+    policy, task = load_policy(model, cfg.robot)
+    driver = Driver(policy, task, cfg.robot)
+    driver.set_goal(5.0, 1.0)
+    sent: dict[int, float] = {}
+    latencies: list[float] = []
+    done = threading.Event()
+
+    def on_cmd(msg: Any, _: Any) -> None:
+        arrived = time.perf_counter()
+        start = sent.pop(robot_msgs.stamp_to_ns(msg.header.stamp), None)
+        if start is not None:
+            latencies.append((arrived - start) * 1e3)
+            if len(latencies) >= cfg.scans:
+                done.set()
+
+    with (
+        open_node(session, "drive", "bench") as drive_node,
+        open_node(session, "bench", "drive") as node,
+    ):
+        stop = threading.Event()
+        drive = DriveNode(drive_node, driver, log=lambda _: None)
+        thread = threading.Thread(target=drive.run, args=(stop,), daemon=True)
+        thread.start()
+        node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
+        scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+        odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
+        ranges = np.full(360, 2.5, dtype=np.float32)
+        period = 1.0 / cfg.rate
+        time.sleep(0.5)  # let the subscriptions reach the router
+        for k in range(cfg.scans + 20):  # the first 20 warm up the path
+            odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+            stamp = 1_000_000_000 + k
+            scan = robot_msgs.laser_scan(ranges, stamp_ns=stamp)
+            if k == 20:
+                latencies.clear()
+            sent[stamp] = time.perf_counter()
+            scan_pub.put(scan)
+            time.sleep(period)
+        done.wait(2.0)
+        stop.set()
+        thread.join(timeout=5)
+    if len(latencies) < cfg.scans // 2:
+        raise RuntimeError(f"only {len(latencies)} of {cfg.scans} scans got a cmd_vel back")
+    return percentiles(latencies)
+
+
+def main(argv: list[str]) -> int:
+    """`rnd3qn bench drive`."""
+    cfg = parse(DriveBenchConfig, argv, "rnd3qn bench drive", __doc__.splitlines()[0])
+    router = None
+    session = cfg.zenoh
+    with tempfile.TemporaryDirectory() as tmp:
+        try:
+            model = cfg.model or random_model(Path(tmp) / "random.onnx", cfg.robot)
+        except ValueError as exc:
+            print(f"rnd3qn bench drive: error: {exc}", file=sys.stderr)
+            return 2
+        if not session.connect:
+            router = _Router()
+            session = dataclasses.replace(session, connect=(router.endpoint,))
+        try:
+            inference = inference_latency(model, cfg.robot, cfg.inferences)
+            loop = loop_latency(cfg, model, session)
+        finally:
+            if router is not None:
+                router.stop()
+    rows = [
+        ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
+         f"p50 < {LATENCY_TARGET_MS:g}", "yes" if loop["p50"] < LATENCY_TARGET_MS else "NO"],
+        ["ONNX inference, batch 1", "us", inference["p50"], inference["p99"], inference["mean"],
+         inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
+         "yes" if inference["p50"] < INFERENCE_TARGET_US else "NO"],
+    ]  # fmt: skip
+    print_table(
+        "rnd3qn bench drive",
+        ["measure", "unit", "p50", "p99", "mean", "samples", "target", "met"],
+        rows,
+    )
+    emit(
+        {
+            "suite": "drive",
+            "machine": machine(),
+            "config": {"scans": cfg.scans, "rate": cfg.rate, "inferences": cfg.inferences,
+                       "model": str(cfg.model) if cfg.model else "random", "robot": cfg.robot},
+            "scan_to_cmd_vel_ms": loop,
+            "inference_us": inference,
+            "targets": {"scan_to_cmd_vel_p50_ms": LATENCY_TARGET_MS,
+                        "inference_p50_us": INFERENCE_TARGET_US},
+        },
+        cfg.json,
+    )  # fmt: skip
+    return 0

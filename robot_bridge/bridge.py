@@ -1,0 +1,239 @@
+"""`rnd3qn bridge`: the robot plane on one side, a TurtleBot3 on the other, safety in between.
+
+    rnd3qn bridge --backend serial [--serial.opencr-port /dev/ttyACM0 --serial.lidar lds02]
+    rnd3qn bridge --backend ros2 [--ros2.transport rmw_zenoh --ros2.cmd-vel-type twist]
+
+Backends (`Backend`): `serial` talks to the OpenCR board and the lidar itself, no ROS at all
+(`robot_bridge.serial_backend`); `ros2` reaches a TurtleBot3 running its own ROS 2 stack through
+zenoh-bridge-ros2dds or rmw_zenoh (`robot_bridge.ros2`). Either way the bridge publishes
+`<ns>/scan` and `<ns>/odom`, takes `<ns>/cmd_vel` (TwistStamped or Twist; only this namespace's)
+and `<ns>/estop`, and a control loop at `--control-rate` Hz sends the backend whatever the
+safety layer (`robot_bridge.safety`) allows. On a terminal, SPACE or `s` latches the e-stop and
+`r` releases it. At exit the backend is told to stop the wheels.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import os
+import select
+import sys
+import termios
+import threading
+import time
+import tty
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from typing import Any, Literal, Protocol
+
+import zenoh
+
+from agent.robots import ROBOTS
+from rnd3qn.config import parse
+from robot_bridge.ros2 import Ros2Backend, Ros2Options
+from robot_bridge.safety import SafetyConfig, SafetyLayer, SafetyOutput
+from robot_bridge.serial_backend import SerialBackend, SerialOptions
+from wire import robot as robot_msgs
+from wire import types
+from wire.codec import DecodeError, RejectedInput, encode
+from wire.session import Node, SessionArgs, SessionConfig, run_node
+
+ESTOP_KEYS = b" s"
+"""Keys that latch the e-stop on the bridge's terminal."""
+RELEASE_KEYS = b"r"
+"""Keys that release it."""
+
+
+class Backend(Protocol):
+    """The robot side of a bridge."""
+
+    def start(self, bridge: Bridge) -> None:
+        """Connect to the robot; sensor data goes to `bridge.publish_scan/publish_odom`."""
+
+    def cycle(self, v: float, omega: float) -> None:
+        """One control period: send this velocity (already safe). Must never raise."""
+
+    def close(self) -> None:
+        """Stop the wheels if the robot can still be reached, release devices. Never raises."""
+
+
+class Bridge:
+    """Robot-plane publishers and subscribers, the safety layer and the control loop."""
+
+    def __init__(
+        self,
+        node: Node,
+        safety: SafetyLayer,
+        backend: Backend,
+        *,
+        log: Callable[[str], None] | None = None,
+    ) -> None:
+        self.node, self.safety, self.backend = node, safety, backend
+        self.log = log or (lambda text: print(f"bridge: {text}", flush=True))
+        keys = node.keys
+        self.scan_pub = node.session.declare_publisher(keys.scan, **_sensor_qos())
+        self.odom_pub = node.session.declare_publisher(keys.odom, **_sensor_qos())
+        self.output = SafetyOutput(0.0, 0.0, "no_command")
+        """The last velocity sent and why."""
+        self.scans = 0
+        """Scans published."""
+        self.odoms = 0
+        """Odometry messages published."""
+        # The exact key: commands of other namespaces never match it.
+        self._subs = [
+            node.session.declare_subscriber(keys.cmd_vel, self._on_cmd_vel),
+            node.subscribe(keys.estop, types.BOOL, self._on_estop),
+        ]
+
+    def _on_cmd_vel(self, sample: Any) -> None:
+        try:
+            self.safety.command(*robot_msgs.decode_cmd_vel(sample.payload))
+        except (DecodeError, RejectedInput) as exc:
+            self.node.drops.drop(exc, f"cmd_vel: {exc}")
+
+    def _on_estop(self, msg: Any, sample: Any) -> None:
+        self.safety.set_estop(bool(msg.data), "topic")
+        self.log(f"e-stop {'engaged' if msg.data else 'released'} by {sample.key_expr}")
+
+    def publish_scan(self, msg: Any, payload: bytes | None = None) -> None:
+        """Publish a LaserScan on `<ns>/scan` (`payload`: its CDR bytes, if already encoded)
+        and give it to the obstacle check."""
+        self.safety.scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment))
+        self.scan_pub.put(encode(msg) if payload is None else payload)
+        self.scans += 1
+
+    def publish_odom(self, msg: Any, payload: bytes | None = None) -> None:
+        """Publish an Odometry on `<ns>/odom`."""
+        self.odom_pub.put(encode(msg) if payload is None else payload)
+        self.odoms += 1
+
+    def step(self) -> SafetyOutput:
+        """One control period: ask the safety layer, send its answer to the backend."""
+        out = self.safety.output()
+        self.backend.cycle(out.v, out.omega)
+        if out.reason != self.output.reason:
+            self.log("driving" if out.reason == "ok" else f"stop ({out.reason})")
+        self.output = out
+        return out
+
+    def run(self, stop: threading.Event, rate: float) -> None:
+        """Control loop at `rate` Hz until `stop` is set; then the backend stops the wheels."""
+        period = 1.0 / rate
+        next_tick = time.monotonic()
+        try:
+            while not stop.is_set():
+                self.step()
+                next_tick += period
+                delay = next_tick - time.monotonic()
+                if delay > 0:
+                    stop.wait(delay)
+                else:
+                    next_tick = time.monotonic()
+        finally:
+            self.backend.close()
+
+
+def _sensor_qos() -> dict[str, Any]:
+    # Flow.SENSOR's QoS on raw publishers: the bridge forwards the robot's bytes as they are.
+    return {
+        "congestion_control": zenoh.CongestionControl.DROP,
+        "priority": zenoh.Priority.DATA_HIGH,
+        "express": True,
+    }
+
+
+@contextlib.contextmanager
+def keyboard_estop(safety: SafetyLayer, log: Callable[[str], None]) -> Iterator[None]:
+    """While active, keys on a terminal stdin latch (SPACE, s) and release (r) the e-stop.
+
+    Does nothing when stdin is not a terminal (a service, a test)."""
+    if not sys.stdin.isatty():
+        yield
+        return
+    fd = sys.stdin.fileno()
+    saved = termios.tcgetattr(fd)
+    done = threading.Event()
+
+    def read_keys() -> None:
+        while not done.is_set():
+            ready, _, _ = select.select([fd], [], [], 0.1)
+            if not ready:
+                continue
+            key = os.read(fd, 1)
+            if key and key in ESTOP_KEYS:
+                safety.set_estop(True, "key")
+                log("e-stop engaged from the keyboard (r releases)")
+            elif key and key in RELEASE_KEYS:
+                safety.set_estop(False, "key")
+                log("keyboard e-stop released")
+
+    tty.setcbreak(fd)
+    thread = threading.Thread(target=read_keys, name="estop-keys", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        done.set()
+        thread.join(timeout=1.0)
+        termios.tcsetattr(fd, termios.TCSADRAIN, saved)
+
+
+@dataclass
+class BridgeConfig:
+    """The hardware bridge: robot plane <-> TurtleBot3, through the safety layer."""
+
+    backend: Literal["ros2", "serial"]
+    """ros2: the robot runs its own ROS 2 stack, reached over Zenoh; serial: OpenCR and lidar
+    on this computer's serial ports, no ROS."""
+    robot: str = "waffle_pi"
+    """burger or waffle_pi: sets the velocity limits and the width of the stop box."""
+    control_rate: float = 20.0
+    """Control loop rate, Hz: how often the safe velocity is sent to the robot."""
+    safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
+    """Safety layer limits and timeouts."""
+    serial: SerialOptions = dataclasses.field(default_factory=SerialOptions)
+    """Serial backend options."""
+    ros2: Ros2Options = dataclasses.field(default_factory=Ros2Options)
+    """ros2 backend options."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+
+    def validate(self) -> None:
+        """ValueError naming the bad option."""
+        if self.robot not in ROBOTS:
+            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        if not self.control_rate > 0:
+            raise ValueError(f"--control-rate must be > 0 Hz, got {self.control_rate}")
+        self.safety.validate()
+        self.zenoh.validate()
+        options = self.ros2 if self.backend == "ros2" else self.serial
+        options.validate(self.zenoh.keys)
+
+
+def make_backend(cfg: BridgeConfig, node: Node) -> Backend:
+    """The configured backend on `node`."""
+    if cfg.backend == "ros2":
+        return Ros2Backend(node, cfg.ros2)
+    return SerialBackend(cfg.serial, cfg.robot)
+
+
+def main(argv: list[str]) -> int:
+    """Run the bridge until SIGINT/SIGTERM."""
+    cfg = parse(BridgeConfig, argv, "rnd3qn bridge", __doc__.splitlines()[0])
+
+    def body(node: Node) -> int:
+        safety = SafetyLayer(cfg.robot, cfg.safety)
+        try:
+            backend = make_backend(cfg, node)
+        except ValueError as exc:
+            print(f"rnd3qn bridge: error: {exc}", file=sys.stderr)
+            return 2
+        bridge = Bridge(node, safety, backend)
+        backend.start(bridge)
+        bridge.log(f"{cfg.backend} backend, robot {cfg.robot}, namespace {node.keys.ns}")
+        with keyboard_estop(safety, bridge.log):
+            bridge.run(node.stop, cfg.control_rate)
+        bridge.log(f"{bridge.scans} scans, {bridge.odoms} odometry messages; {node.drops}")
+        return 0
+
+    return run_node(cfg.zenoh, "bridge", "0", body)

@@ -1,0 +1,199 @@
+"""`rnd3qn drive`: model refusals, the decision logic, and a live run where torch cannot load."""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+from drive_models import blocked_command, export_steering_model
+from zenoh_testing import ROOT, clean_env
+
+from agent.drive import Driver, load_policy, main, parse_goal
+from agent.policy import PolicyError
+from wire import robot as robot_msgs
+from wire import types
+from wire.codec import RejectedInput
+from wire.session import Flow, SessionConfig, open_node
+
+
+@pytest.fixture(scope="module")
+def model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("drive") / "steer.onnx"
+    export_steering_model(path, "waffle_pi")
+    return path
+
+
+class Clock:
+    def __init__(self) -> None:
+        self.now = 10.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+def scan_msg(ranges: np.ndarray | None = None, stamp_ns: int = 123) -> object:
+    r = np.full(360, 2.0, dtype=np.float32) if ranges is None else ranges
+    return robot_msgs.laser_scan(r, stamp_ns=stamp_ns)
+
+
+def odom_msg(x: float = 0.0, y: float = 0.0, yaw: float = 0.0) -> object:
+    return robot_msgs.odometry(x, y, yaw, 0.0, 0.0)
+
+
+def test_load_policy_refuses_other_robot_actions_or_range_handling(
+    model: Path, tmp_path: Path
+) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    assert task.stage == 1 and policy.robot == "waffle_pi"
+    with pytest.raises(PolicyError, match="robot 'waffle_pi', not 'burger'"):
+        load_policy(model, "burger")
+    with pytest.raises(PolicyError, match="actions"):
+        load_policy(model, "waffle_pi", linear_speed=0.2)
+    proto = onnx.load(str(model))
+    for prop in proto.metadata_props:
+        if prop.key == "range_handling":
+            handling = json.loads(prop.value)
+            handling["no_return_code"] = None
+            prop.value = json.dumps(handling)
+    tampered = tmp_path / "tampered.onnx"
+    onnx.save(proto, str(tampered))
+    with pytest.raises(PolicyError, match="no_return_code"):
+        load_policy(tampered, "waffle_pi")
+
+
+def test_main_exits_2_for_a_refused_model_or_bad_goal(
+    model: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["--model", str(model), "--robot", "burger"]) == 2
+    assert "trained for robot 'waffle_pi'" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["--model", str(model), "--goal", "1;2"])
+    assert exc.value.code == 2
+    assert parse_goal(" 1.5, -2") == (1.5, -2.0)
+
+
+def test_driver_turns_toward_the_goal_and_stops_at_it(model: Path) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    clock = Clock()
+    driver = Driver(policy, task, "waffle_pi", clock=clock)
+    driver.on_scan(scan_msg(stamp_ns=77))
+    driver.on_odom(odom_msg())
+    assert driver.decide().status == "no_goal"
+    driver.set_goal(0.0, 1.5)  # 90 degrees to the left: hard left
+    d = driver.decide()
+    assert (d.status, d.action, d.stamp_ns) == ("driving", 0, 77)
+    assert (d.v, d.omega) == pytest.approx((0.15, 1.5))
+    assert d.state is not None and d.state[24] == pytest.approx(math.pi / 2, abs=0.01)
+    driver.set_goal(1.0, -0.3)  # slightly right: gentle right
+    assert driver.decide().action == 3
+    driver.on_odom(odom_msg(0.9, -0.25))  # within the 0.2 m goal distance
+    assert driver.decide().status == "arrived"
+    driver.on_odom(odom_msg(0.0, 0.0))
+    assert driver.decide().status == "arrived"  # stays stopped until a new goal
+    driver.set_goal(2.0, 0.0)
+    assert driver.decide().action == 2
+    assert driver.decisions == 3
+
+
+def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    clock = Clock()
+    driver = Driver(
+        policy, task, "waffle_pi", stop_distance=0.25, scan_timeout=0.5, odom_timeout=0.25,
+        clock=clock,
+    )  # fmt: skip
+    driver.set_goal(2.0, 0.0)
+    driver.on_odom(odom_msg())
+    assert driver.decide().status == "scan_stale"  # never had a scan
+    driver.on_scan(scan_msg())
+    assert driver.decide().status == "driving"
+    assert driver.decide(new_scan=False) is None  # nothing to change between scans
+    clock.now += 0.3
+    assert driver.decide(new_scan=False).status == "odom_stale"
+    driver.on_odom(odom_msg())
+    clock.now += 0.21  # 0.51 s since the scan
+    stale = driver.decide(new_scan=False)
+    assert (stale.status, stale.v, stale.omega) == ("scan_stale", 0.0, 0.0)
+    ranges = np.full(360, 2.0, dtype=np.float32)
+    ranges[[359, 0, 1]] = 0.22
+    driver.on_scan(scan_msg(ranges))
+    assert driver.decide().status == "obstacle"
+    driver.on_scan(scan_msg())
+    driver.set_estop(True)
+    assert driver.decide().status == "estop"
+    driver.set_estop(False)
+    assert driver.decide().status == "driving"
+    with pytest.raises(RejectedInput):
+        driver.on_odom(odom_msg(math.nan))
+    bad = scan_msg()
+    bad.angle_increment = 0.0
+    with pytest.raises(RejectedInput):
+        driver.on_scan(bad)
+
+
+def test_drive_process_never_imports_torch_or_mujoco(
+    model: Path, session_config: SessionConfig, router_endpoint: str
+) -> None:
+    """The real command in a process where importing torch or mujoco raises, fed over Zenoh."""
+    ns = session_config.namespace
+    proc = subprocess.Popen(
+        blocked_command(
+            ["drive", "--model", str(model), "--goal", "0,1.5", "--namespace", ns,
+             "--connect", router_endpoint]
+        ),
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+    )  # fmt: skip
+    commands: list[tuple[int, float, float]] = []
+    lock = threading.Lock()
+
+    def on_cmd(msg: object, _: object) -> None:
+        with lock:
+            commands.append(
+                (robot_msgs.stamp_to_ns(msg.header.stamp), msg.twist.linear.x, msg.twist.angular.z)
+            )
+
+    try:
+        with open_node(session_config, "test", "drive") as node:
+            node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
+            scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+            odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
+            deadline = time.monotonic() + 20
+            stamps: set[int] = set()
+            k = 0
+            while time.monotonic() < deadline:
+                odom_pub.put(odom_msg())
+                if k % 4 == 0:
+                    stamp = 1_000_000_000 + k
+                    stamps.add(stamp)
+                    scan_pub.put(scan_msg(stamp_ns=stamp))
+                k += 1
+                time.sleep(0.05)
+                with lock:
+                    driving = [c for c in commands if c[0] in stamps]
+                if len(driving) >= 3:
+                    break
+            assert len(driving) >= 3, f"no policy commands: {commands} {proc.poll()}"
+            # Hard left toward (0, 1.5), answering the very scans sent.
+            assert all(c[1:] == pytest.approx((0.15, 1.5)) for c in driving)
+            # Scans stop (odometry goes on): zero velocity within the 0.5 s scan timeout.
+            quiet = time.monotonic()
+            while time.monotonic() - quiet < 1.5:
+                odom_pub.put(odom_msg())
+                time.sleep(0.05)
+            with lock:
+                last = commands[-1]
+            assert last[1:] == (0.0, 0.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=15)
+    assert proc.returncode == 0, err
+    assert "imports clean" in out, out + err
+    assert "scan_stale" in out

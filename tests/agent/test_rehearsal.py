@@ -1,0 +1,34 @@
+"""Rehearsal: `rnd3qn drive` against `rnd3qn sim --realtime` through the router, scored as eval."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from drive_models import export_steering_model
+
+from agent.rehearsal import run_rehearsal
+from wire.session import SessionConfig
+
+
+def test_rehearsal_episodes_reach_their_goals(
+    tmp_path: Path, session_config: SessionConfig
+) -> None:
+    model = tmp_path / "steer.onnx"
+    export_steering_model(model, "waffle_pi", stage=1)
+    lines: list[str] = []
+    summary = run_rehearsal(model, 1, 3, session_config, pace=4.0, seed=3, log=lines.append)
+    assert summary["episodes"] == 3 and summary["mode"] == "realtime"
+    assert summary["success_rate"] == 1.0, lines
+    assert summary["collision_rate"] == summary["timeout_rate"] == 0.0
+    # Stage-1 goals are 0.6-2.4 m apart; the robot does 0.15 m per 5 Hz decision.
+    assert 3 <= summary["mean_steps"] < 150
+    assert 0.4 < summary["mean_path_length"] < 5.0
+    assert summary["mean_return"] > 150  # the 200 goal value minus little shaping
+
+
+def test_rehearsal_rejects_bad_arguments(tmp_path: Path, session_config: SessionConfig) -> None:
+    with pytest.raises(ValueError, match="episodes"):
+        run_rehearsal(tmp_path / "none.onnx", 1, 0, session_config)
+    with pytest.raises(ValueError, match="pace"):
+        run_rehearsal(tmp_path / "none.onnx", 1, 1, session_config, pace=0.0)

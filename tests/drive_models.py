@@ -1,0 +1,64 @@
+"""Test helpers for the deployed driver: a hand-set goal-seeking model and a torch-free runner.
+
+`export_steering_model` writes an ONNX policy through `agent.export` whose weights are set by
+hand (nothing is trained): Q_a = 2 t_a h - t_a^2 for the heading h (state entry 24), i.e.
+-(h - t_a)^2 up to a term common to all actions, so the greedy action is the one whose target
+heading t_a = (2 - a) * 0.4 rad is nearest: it turns toward the goal and drives straight once
+facing it. That reaches stage-1 goals without training.
+
+`blocked_command(argv)` is a `python -c` command line running `rnd3qn <argv>` in a process where
+importing torch or mujoco raises; it prints `imports clean` at exit if neither got imported.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+TARGET_STEP = 0.4
+"""Heading (rad) at which each turn action becomes the best: t_a = (2 - a) * TARGET_STEP."""
+
+BLOCKER = """
+import importlib.abc, sys
+class _Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('torch', 'mujoco'):
+            raise ImportError(f'{name} is blocked in this process')
+        return None
+sys.meta_path.insert(0, _Block())
+from rnd3qn.cli import main
+rc = main(sys.argv[1:])
+leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco'))
+print('imports clean' if not leaked else f'imported {leaked}', flush=True)
+sys.exit(rc)
+"""
+
+
+def blocked_command(argv: list[str]) -> list[str]:
+    """`python -c BLOCKER <argv>`: rnd3qn with torch and mujoco imports made to fail."""
+    return [sys.executable, "-c", BLOCKER, *argv]
+
+
+def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, **task: object):
+    """Export the hand-set goal-seeking network (task overrides go into its metadata)."""
+    import torch
+
+    from agent.dqn import preset
+    from agent.export import export_onnx
+    from agent.network import QNetwork
+    from agent.task import HEADING, TaskConfig
+
+    task_config = TaskConfig.for_stage(stage, **task)
+    net = QNetwork(task_config.state_size, task_config.n_actions, dueling=False)
+    targets = (2 - torch.arange(task_config.n_actions, dtype=torch.float32)) * TARGET_STEP
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        first, hidden, out = net.trunk[0], net.advantage[0], net.advantage[2]
+        first.weight[0, HEADING], first.weight[1, HEADING] = 1.0, -1.0  # relu(h), relu(-h)
+        hidden.weight[0, 0] = hidden.weight[1, 1] = 1.0
+        out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
+        out.bias[:] = -(targets**2)
+    return export_onnx(
+        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0
+    )

@@ -1,0 +1,29 @@
+"""`rnd3qn bench drive`: both latencies measured in one short run through a real router."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from drive_models import export_steering_model
+
+from robot_bridge.bench import main
+
+
+def test_bench_drive_reports_both_latencies(
+    tmp_path: Path, router_endpoint: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    model = tmp_path / "steer.onnx"
+    export_steering_model(model, "burger")
+    argv = ["--model", str(model), "--robot", "burger", "--scans", "30", "--rate", "50",
+            "--inferences", "200", "--json", "--connect", router_endpoint,
+            "--namespace", "benchtest"]  # fmt: skip
+    assert main(argv) == 0
+    out = capsys.readouterr().out
+    assert "scan -> cmd_vel (router)" in out and "ONNX inference, batch 1" in out
+    result = json.loads(out.strip().splitlines()[-1])
+    loop, inference = result["scan_to_cmd_vel_ms"], result["inference_us"]
+    assert loop["count"] >= 15 and 0 < loop["p50"] <= loop["p99"] < 1000
+    assert inference["count"] == 200 and 0 < inference["p50"] <= inference["p99"]
+    assert result["machine"]["cores"] >= 1

@@ -1,0 +1,235 @@
+"""The ros2 bridge backend, fed CDR bytes from an encoder written here (not rosbags).
+
+Plays the robot's ROS 2 side over a real router: zenoh-bridge-ros2dds keys, and rmw_zenoh keys
+with the 33-byte attachment and liveliness tokens.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import struct
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import zenoh
+
+from robot_bridge.bridge import Bridge
+from robot_bridge.ros2 import Ros2Backend, Ros2Options
+from robot_bridge.safety import SafetyLayer
+from wire import robot as robot_msgs
+from wire.codec import decode
+from wire.session import Flow, SessionConfig, open_node
+
+# Published values (robot-protocols.md §5b), not computed by the code under test.
+TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
+LASER_SCAN_HASH = "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"
+
+
+class Cdr:
+    """Little-endian plain CDR (XCDR1), aligned from the byte after the encapsulation header."""
+
+    def __init__(self) -> None:
+        self.body = bytearray()
+
+    def _put(self, fmt: str, *values: float) -> Cdr:
+        size = struct.calcsize("<" + fmt.lstrip("0123456789")[0])
+        self.body += b"\0" * (-len(self.body) % size)
+        self.body += struct.pack("<" + fmt, *values)
+        return self
+
+    def header(self, sec: int, nanosec: int, frame: str) -> Cdr:
+        self._put("iI", sec, nanosec)
+        return self.string(frame)
+
+    def string(self, text: str) -> Cdr:
+        data = text.encode() + b"\0"
+        self._put("I", len(data))
+        self.body += data
+        return self
+
+    def floats(self, values: np.ndarray) -> Cdr:
+        self._put("I", len(values))
+        return self._put(f"{len(values)}f", *values) if len(values) else self
+
+    def doubles(self, *values: float) -> Cdr:
+        return self._put(f"{len(values)}d", *values)
+
+    def bytes(self) -> bytes:
+        return b"\x00\x01\x00\x00" + bytes(self.body)
+
+
+def laser_scan_cdr(ranges: np.ndarray) -> bytes:
+    inc = 2 * np.pi / len(ranges)
+    cdr = Cdr().header(1700000000, 5, "base_scan")
+    cdr._put("7f", 0.0, inc * (len(ranges) - 1), inc, 0.2 / len(ranges), 0.2, 0.12, 3.5)
+    return cdr.floats(ranges).floats(np.zeros(len(ranges))).bytes()
+
+
+def odometry_cdr(x: float, y: float, yaw: float) -> bytes:
+    cdr = Cdr().header(1700000000, 7, "odom").string("base_footprint")
+    cdr.doubles(x, y, 0.0, 0.0, 0.0, np.sin(yaw / 2), np.cos(yaw / 2), *([0.0] * 36))
+    return cdr.doubles(0.1, 0.0, 0.0, 0.0, 0.0, 0.2, *([0.0] * 36)).bytes()
+
+
+def twist_of(payload: bytes, stamped: bool) -> tuple[float, float]:
+    """(linear.x, angular.z) read from raw CDR bytes."""
+    body = payload[4:]
+    offset = 0
+    if stamped:
+        (length,) = struct.unpack_from("<I", body, 8)
+        offset = 12 + length
+        offset += -offset % 8
+    values = struct.unpack_from("<6d", body, offset)
+    assert len(body) == offset + 48, "trailing bytes"
+    return values[0], values[5]
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"timed out waiting for {what}")
+        time.sleep(0.02)
+
+
+@contextlib.contextmanager
+def ros2_bridge(cfg: SessionConfig, options: Ros2Options) -> Iterator[Bridge]:
+    with open_node(cfg, "bridge", "r") as node:
+        backend = Ros2Backend(node, options)
+        bridge = Bridge(node, SafetyLayer("burger"), backend, log=lambda _: None)
+        backend.start(bridge)
+        stop = threading.Event()
+        thread = threading.Thread(target=bridge.run, args=(stop, 20.0), daemon=True)
+        thread.start()
+        try:
+            yield bridge
+        finally:
+            stop.set()
+            thread.join(timeout=10)
+
+
+class RobotSide:
+    """Records what reaches the robot's cmd_vel key."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self.samples: list[tuple[bytes, bytes | None, float]] = []
+        self.sub = session.declare_subscriber(key, self._on)
+
+    def _on(self, sample: zenoh.Sample) -> None:
+        attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+        self.samples.append((sample.payload.to_bytes(), attachment, time.monotonic()))
+
+
+def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
+    session_config: SessionConfig,
+) -> None:
+    ns = session_config.namespace
+    robot_ns = f"{ns}_robot"
+    options = Ros2Options(transport="ros2dds", robot_namespace=robot_ns, idle_zeros=0.3)
+    ranges = np.linspace(0.5, 3.0, 360).astype(np.float32)
+    scan_bytes, odom_bytes = laser_scan_cdr(ranges), odometry_cdr(1.0, -0.5, 0.3)
+    with (
+        ros2_bridge(session_config, options) as bridge,
+        open_node(session_config, "test", "ros2dds") as node,
+    ):
+        session = node.session
+        got: dict[str, list[bytes]] = {"scan": [], "odom": []}
+        for topic in got:
+            session.declare_subscriber(
+                f"{ns}/{topic}", lambda s, t=topic: got[t].append(s.payload.to_bytes())
+            )
+        robot = RobotSide(session, f"{robot_ns}/cmd_vel")
+        session.put(f"{robot_ns}/scan", b"\x00\x01\x00\x00garbage")  # counted, dropped
+        wait_for(lambda: bridge.node.drops.total == 1, 3, "the malformed scan's drop")
+        deadline = time.monotonic() + 5
+        while not (got["scan"] and got["odom"]) and time.monotonic() < deadline:
+            session.put(f"{robot_ns}/scan", scan_bytes)
+            session.put(f"{robot_ns}/odom", odom_bytes)
+            time.sleep(0.1)
+        assert got["scan"][0] == scan_bytes and got["odom"][0] == odom_bytes
+        assert decode(got["scan"][0], "sensor_msgs/msg/LaserScan").ranges == pytest.approx(ranges)
+        x, y, yaw, v, omega = robot_msgs.odometry_values(
+            decode(got["odom"][0], "nav_msgs/msg/Odometry")
+        )
+        assert (x, y, yaw, v, omega) == pytest.approx((1.0, -0.5, 0.3, 0.1, 0.2))
+        time.sleep(0.3)
+        assert robot.samples == []  # idle: the bridge stays silent
+        cmd = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+        other = node.publisher(f"{ns}_other/cmd_vel", Flow.CONTROL)
+        other.put(robot_msgs.twist_stamped(0.2, 0.0))
+        cmd.put(robot_msgs.twist(0.1, 5.0))  # a Humble-style Twist on the plane is fine too
+        wait_for(lambda: len(robot.samples) >= 3, 3, "cmd_vel at the robot")
+        payload, attachment, _ = robot.samples[0]
+        assert attachment is None and len(payload) == 68
+        v, omega = twist_of(payload, stamped=True)
+        # Clamped to the Burger's limits (firmware turn rate 2.635 rad/s, wheel limits).
+        assert 0 < v <= 0.1 and 2.0 < omega < 2.84
+        wait_for(lambda: twist_of(robot.samples[-1][0], True) == (0.0, 0.0), 2, "watchdog zero")
+        zero_at = robot.samples[-1][2]
+        time.sleep(0.6)
+        last = robot.samples[-1][2]
+        assert last - zero_at < 0.45, "zeros go on for idle_zeros only"
+        assert all(twist_of(p, True) != (0.2, 0.0) for p, _, _ in robot.samples)
+
+
+def test_rmw_zenoh_keys_attachment_and_liveliness(session_config: SessionConfig) -> None:
+    ns = session_config.namespace
+    robot_ns = f"/{ns}_tb3"
+    domain = 17
+    options = Ros2Options(
+        transport="rmw_zenoh", robot_namespace=robot_ns, domain=domain, cmd_vel_type="twist"
+    )
+    prefix = f"{domain}/{ns}_tb3"
+    with ros2_bridge(session_config, options), open_node(session_config, "test", "rmw") as node:
+        session = node.session
+        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**")]
+        mangled_ns = f"%{ns}_tb3"
+        node_tokens = [t for t in tokens if "/NN/" in t]
+        assert len(node_tokens) == 1 and node_tokens[0].endswith(f"/%/{mangled_ns}/rnd3qn_bridge")
+        pub_token = next(t for t in tokens if "/MP/" in t)
+        assert pub_token.endswith(
+            f"/{mangled_ns}%cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}/::,10:,:,:,,"
+        )
+        scan_token = next(t for t in tokens if "%scan/" in t)
+        assert "/MS/" in scan_token and scan_token.endswith(f"/{LASER_SCAN_HASH}/2::,5:,:,:,,")
+
+        robot = RobotSide(
+            session, f"{prefix}/cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}"
+        )
+        got: list[bytes] = []
+        session.declare_subscriber(f"{ns}/scan", lambda s: got.append(s.payload.to_bytes()))
+        scan_key = f"{prefix}/scan/sensor_msgs::msg::dds_::LaserScan_/{LASER_SCAN_HASH}"
+        scan_bytes = laser_scan_cdr(np.full(360, 2.0, dtype=np.float32))
+        rmw_att = struct.pack("<qqB", 1, time.time_ns(), 16) + bytes(range(16))
+        deadline = time.monotonic() + 5
+        while not got and time.monotonic() < deadline:
+            session.put(scan_key, scan_bytes, attachment=rmw_att)
+            time.sleep(0.1)
+        assert got[0] == scan_bytes
+        cmd = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+        for _ in range(3):
+            cmd.put(robot_msgs.twist_stamped(0.1, -0.4))
+            time.sleep(0.1)
+        wait_for(lambda: len(robot.samples) >= 3, 3, "cmd_vel at the robot")
+        seqs, gids = [], set()
+        for payload, attachment, _ in robot.samples[:3]:
+            assert len(payload) == 52 and twist_of(payload, stamped=False) == pytest.approx(
+                (0.1, -0.4)
+            )
+            assert attachment is not None and len(attachment) == 33 and attachment[16] == 0x10
+            seq, stamp = struct.unpack_from("<qq", attachment)
+            seqs.append(seq)
+            gids.add(attachment[17:])
+            assert abs(stamp - time.time_ns()) < 5e9
+        assert seqs == [1, 2, 3] and len(gids) == 1
+
+
+def test_robot_keys_must_differ_from_the_robot_plane(session_config: SessionConfig) -> None:
+    ns = session_config.namespace
+    with pytest.raises(ValueError, match="robot plane"):
+        Ros2Options(robot_namespace=ns).validate(session_config.keys)
+    with pytest.raises(ValueError, match="domain"):
+        Ros2Options(transport="rmw_zenoh", domain=300).validate(session_config.keys)

@@ -1,0 +1,227 @@
+"""The serial bridge against the OpenCR and LDS emulators on pseudo-terminals, through a router.
+
+Valid frames, corrupted frames, CRC errors and unplugged devices: the bridge never crashes and
+the wheels always end at zero velocity.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Iterator
+
+import numpy as np
+import pytest
+import zenoh
+from zenoh_testing import ROOT, clean_env
+
+from robot_bridge.bridge import Bridge
+from robot_bridge.emulators.lds_emulator import Lds01Emulator, Lds02Emulator, LdsFaults
+from robot_bridge.emulators.opencr_emulator import (
+    OpenCREmulator,
+    OpenCREmulatorConfig,
+    OpenCRFaults,
+)
+from robot_bridge.safety import SafetyConfig, SafetyLayer
+from robot_bridge.serial_backend import SerialBackend, SerialOptions
+from wire import robot as robot_msgs
+from wire import types
+from wire.session import Flow, Node, SessionConfig, open_node
+
+
+def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> float:
+    """Poll until `condition()`; returns the seconds it took, fails the test on timeout."""
+    start = time.monotonic()
+    while not condition():
+        if time.monotonic() - start > timeout:
+            pytest.fail(f"timed out after {timeout} s waiting for {what}")
+        time.sleep(0.02)
+    return time.monotonic() - start
+
+
+class Commander:
+    """Publishes a cmd_vel at 10 Hz on a thread until told otherwise."""
+
+    def __init__(self, node: Node, key: str | None = None) -> None:
+        self.pub = node.publisher(key or node.keys.cmd_vel, Flow.CONTROL)
+        self.command: tuple[float, float] | None = None
+        self.last_sent = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            command = self.command
+            if command is not None:
+                try:
+                    self.pub.put(robot_msgs.twist_stamped(*command))
+                except zenoh.ZError:  # the test ended (failed) and closed the session
+                    return
+                self.last_sent = time.monotonic()
+            self._stop.wait(0.1)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def profile(distance: float = 2.0, ahead: float | None = None) -> np.ndarray:
+    p = np.full(360, distance)
+    if ahead is not None:
+        p[np.r_[350:360, 0:11]] = ahead
+    return p
+
+
+def opencr(**faults: float) -> OpenCREmulator:
+    return OpenCREmulator(OpenCREmulatorConfig(model="waffle", faults=OpenCRFaults(**faults)))
+
+
+@contextlib.contextmanager
+def bridge_in_process(
+    cfg: SessionConfig, options: SerialOptions, safety: SafetyConfig | None = None
+) -> Iterator[Bridge]:
+    with open_node(cfg, "bridge", "t") as node:
+        backend = SerialBackend(options, "waffle_pi")
+        bridge = Bridge(node, SafetyLayer("waffle_pi", safety), backend, log=lambda _: None)
+        backend.start(bridge)
+        stop = threading.Event()
+        thread = threading.Thread(target=bridge.run, args=(stop, 20.0), daemon=True)
+        thread.start()
+        try:
+            yield bridge
+            assert thread.is_alive(), "the control loop died"
+        finally:
+            stop.set()
+            thread.join(timeout=10)
+    assert not thread.is_alive()
+
+
+def test_bridge_command_drives_emulated_robot_and_watchdog_stops_it(
+    session_config: SessionConfig, router_endpoint: str
+) -> None:
+    """`rnd3qn bridge --backend serial` as a process: scans and odometry out, cmd_vel in."""
+    ns = session_config.namespace
+    with opencr() as board, Lds01Emulator(profile(2.0)) as lidar:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
+             "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
+             "--serial.calibration-wait", "0", "--namespace", ns, "--connect", router_endpoint],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+        )  # fmt: skip
+        scans: list[object] = []
+        odoms: list[tuple[float, ...]] = []
+        try:
+            with open_node(session_config, "test", "serial") as node:
+                node.subscribe(node.keys.scan, types.LASER_SCAN, lambda m, _: scans.append(m))
+                node.subscribe(
+                    node.keys.odom,
+                    types.ODOMETRY,
+                    lambda m, _: odoms.append(robot_msgs.odometry_values(m)),
+                )
+                wait_for(lambda: len(scans) >= 2 and len(odoms) >= 5, 15, "scans and odometry")
+                assert np.allclose(scans[-1].ranges, 2.0) and len(scans[-1].ranges) == 360
+                other = Commander(node, f"{ns}x/cmd_vel")  # another namespace: ignored
+                other.command = (0.2, 0.0)
+                nan = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+                time.sleep(0.5)
+                assert board.goal_velocity == (0.0, 0.0)
+                commander = Commander(node)
+                commander.command = (0.2, 0.3)
+                wait_for(
+                    lambda: board.goal_velocity == pytest.approx((0.2, 0.3), abs=1e-6), 5,
+                    "the commanded velocity at the board",
+                )  # fmt: skip
+                nan.put(robot_msgs.twist_stamped(math.nan, 0.0))  # rejected, nothing changes
+                wait_for(lambda: odoms[-1][0] > 0.05, 5, "odometry from the wheel ticks")
+                assert board.goal_velocity == pytest.approx((0.2, 0.3), abs=1e-6)
+                commander.command = None
+                silent = commander.last_sent
+                wait_for(lambda: board.goal_velocity == (0.0, 0.0), 2, "the watchdog stop")
+                # The bridge's own watchdog (0.4 s), well before the heartbeat's 0.5 s.
+                assert time.monotonic() - silent < 0.5 + 0.1
+                assert board.connected, "the heartbeat must still be alive"
+                commander.close()
+                other.close()
+        finally:
+            proc.send_signal(signal.SIGTERM)
+            out, err = proc.communicate(timeout=15)
+        assert proc.returncode == 0, err
+        assert "stop (cmd_timeout)" in out and "non_finite=1" in out, out
+
+
+def test_lds02_checksum_errors_obstacle_stop_and_estop(session_config: SessionConfig) -> None:
+    faults = LdsFaults(bad_crc_fraction=0.15, corrupt_fraction=0.1, truncate_fraction=0.05)
+    with opencr() as board, Lds02Emulator(profile(2.0, ahead=0.22), faults=faults) as lidar:
+        options = SerialOptions(
+            opencr_port=board.port, lidar_port=lidar.port, lidar="lds02", calibration_wait=0
+        )
+        with (
+            bridge_in_process(session_config, options) as bridge,
+            open_node(session_config, "test", "lds02") as node,
+        ):
+            backend = bridge.backend
+            assert isinstance(backend, SerialBackend)
+            wait_for(lambda: bridge.scans >= 2, 10, "LDS-02 scans")
+            commander = Commander(node)
+            commander.command = (0.15, 0.0)
+            wait_for(lambda: bridge.output.reason == "obstacle", 3, "the obstacle stop")
+            time.sleep(0.3)
+            assert board.goal_velocity == (0.0, 0.0)
+            commander.command = (0.0, 0.5)  # turning in place is allowed
+            wait_for(lambda: board.goal_velocity == pytest.approx((0.0, 0.5)), 3, "the turn")
+            estop = node.publisher(node.keys.estop, Flow.CONTROL)
+            estop.put(robot_msgs.estop(True))
+            wait_for(lambda: board.goal_velocity == (0.0, 0.0), 2, "the e-stop")
+            time.sleep(0.5)
+            assert bridge.output.reason == "estop" and board.goal_velocity == (0.0, 0.0)
+            estop.put(robot_msgs.estop(False))
+            lidar.set_profile(profile(2.0))  # the obstacle goes away
+            commander.command = (0.15, 0.0)
+            wait_for(lambda: board.goal_velocity == pytest.approx((0.15, 0.0)), 5, "release")
+            assert backend.reader is not None and backend.reader.stats.crc_errors > 0
+            commander.close()
+        assert board.goal_velocity == (0.0, 0.0)  # the bridge's last words
+
+
+def test_corrupted_frames_and_unplugged_devices_never_crash_and_end_at_zero(
+    session_config: SessionConfig,
+) -> None:
+    faults = LdsFaults(corrupt_fraction=0.3)
+    board = opencr(corrupt_fraction=0.05, bad_crc_fraction=0.05, drop_fraction=0.05).start()
+    lidar = Lds01Emulator(profile(2.0), faults=faults).start()
+    options = SerialOptions(
+        opencr_port=board.port, lidar_port=lidar.port, calibration_wait=0, reconnect_period=0.2
+    )
+    try:
+        with (
+            bridge_in_process(session_config, options, SafetyConfig(scan_timeout=0.5)) as bridge,
+            open_node(session_config, "test", "unplug") as node,
+        ):
+            backend = bridge.backend
+            assert isinstance(backend, SerialBackend)
+            commander = Commander(node)
+            commander.command = (0.1, 0.0)
+            wait_for(lambda: board.goal_velocity == pytest.approx((0.1, 0.0)), 10, "driving")
+            wait_for(lambda: backend.errors > 0, 10, "an OpenCR exchange error")
+            assert backend.connected and backend.reader is not None
+            assert backend.reader.stats.bad_blocks > 0
+            lidar.unplug()  # blind: forward motion must stop although commands keep coming
+            wait_for(lambda: bridge.output.reason == "no_scan", 3, "the no-scan stop")
+            wait_for(lambda: board.goal_velocity == (0.0, 0.0), 1, "zero at the board")
+            for _ in range(10):
+                time.sleep(0.05)
+                assert board.goal_velocity == (0.0, 0.0)
+            board.unplug()
+            wait_for(lambda: not backend.connected, 3, "the OpenCR loss")
+            time.sleep(0.5)  # reconnect attempts fail quietly
+            assert bridge.output.v == 0.0 and backend.lidar_errors > 0
+            commander.close()
+    finally:
+        lidar.unplug()
+        board.unplug()
