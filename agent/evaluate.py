@@ -28,6 +28,7 @@ import numpy as np
 
 from agent.policy import OnnxPolicy
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from wire.session import SessionArgs, SessionConfig
 
 
 @dataclass(frozen=True)
@@ -244,9 +245,18 @@ class EvalConfig:
     """Print the summary as one JSON object instead of a table."""
     csv: Path | None = None
     """Write one CSV row per episode here."""
+    realtime: bool = False
+    """Rehearsal: run the episodes with `rnd3qn drive` against `rnd3qn sim --realtime` through
+    the router (--connect), exactly over the robot's topics, instead of in process."""
+    pace: float = 1.0
+    """With --realtime: sim seconds per wall second (above 1 rehearses faster than real time)."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
+        if not self.pace > 0:
+            raise ValueError(f"--pace must be > 0, got {self.pace}")
+        self.zenoh.validate()
         if self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         if self.episodes < 1:
@@ -264,10 +274,25 @@ def main(argv: list[str]) -> int:
 
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
-        summary, _ = evaluate(
-            cfg.model, cfg.stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv
-        )
-    except (PolicyError, ValueError) as exc:
+        if cfg.realtime:
+            from agent.rehearsal import rehearse  # imports this module: no top-level import
+
+            summary, episodes = rehearse(
+                cfg.model,
+                cfg.stage,
+                cfg.episodes,
+                cfg.zenoh,
+                robot=cfg.robot,
+                seed=cfg.seed,
+                pace=cfg.pace,
+            )
+            if cfg.csv is not None:
+                write_csv(episodes, cfg.csv)
+        else:
+            summary, _ = evaluate(
+                cfg.model, cfg.stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv
+            )
+    except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
         return 2
     if cfg.json:

@@ -32,3 +32,52 @@ def test_rehearsal_rejects_bad_arguments(tmp_path: Path, session_config: Session
         run_rehearsal(tmp_path / "none.onnx", 1, 0, session_config)
     with pytest.raises(ValueError, match="pace"):
         run_rehearsal(tmp_path / "none.onnx", 1, 1, session_config, pace=0.0)
+
+
+def test_eval_realtime_matches_in_process_eval(
+    tmp_path: Path, session_config: SessionConfig
+) -> None:
+    """`rnd3qn eval --realtime` (drive + real-time sim over the router) and the in-process eval of
+    the same model agree within statistical noise."""
+    import json
+    import subprocess
+    import sys
+
+    from zenoh_testing import ROOT, clean_env
+
+    model = tmp_path / "steer.onnx"
+    export_steering_model(model, "waffle_pi", stage=1)
+    common = ["eval", "--model", str(model), "--stage", "1", "--json", "--seed", "5"]
+    env = {**clean_env(), "MUJOCO_GL": "egl"}
+
+    def run(*extra: str) -> dict:
+        result = subprocess.run(
+            [sys.executable, "-m", "rnd3qn.cli", *common, *extra],
+            capture_output=True,
+            text=True,
+            timeout=240,
+            cwd=ROOT,
+            env=env,
+            check=False,
+        )
+        assert result.returncode == 0, result.stderr
+        return json.loads(result.stdout.strip().splitlines()[-1])
+
+    in_process = run("--episodes", "40")
+    rehearsal = run(
+        "--episodes",
+        "6",
+        "--realtime",
+        "--pace",
+        "4",
+        "--connect",
+        session_config.connect[0],
+        "--namespace",
+        session_config.namespace,
+        "--csv",
+        str(tmp_path / "rt.csv"),
+    )
+    assert rehearsal["episodes"] == 6
+    # Binomial noise of 6 episodes: within 0.4 of the in-process rate (about 2.5 sigma at p=0.8).
+    assert abs(rehearsal["success_rate"] - in_process["success_rate"]) <= 0.4
+    assert len((tmp_path / "rt.csv").read_text().splitlines()) == 1 + 6
