@@ -8,9 +8,9 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import ROOT, clean_env
 from mcap.writer import Writer
 from sessiondata import T0, assert_same, plain, session, write_session
+from zenoh_testing import ROOT, clean_env
 
 from recordings.mcap_writer import Schemas, SessionWriter
 from recordings.reader import RecordingError, open_recording

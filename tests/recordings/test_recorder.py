@@ -14,13 +14,13 @@ from pathlib import Path
 import pytest
 import tyro
 import zenoh
-from conftest import ROOT, clean_env
 from mcap.exceptions import EndOfFile
 from mcap.reader import make_reader
 from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 from sessiondata import assert_same, episode, fake_sim, matched_publishers, plain, session
+from zenoh_testing import ROOT, clean_env
 
 from recordings.reader import RecordingError, open_recording
 from recordings.recorder import RecordConfig, parse_samples

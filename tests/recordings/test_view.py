@@ -14,9 +14,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import rerun as rr
-from conftest import ROOT, clean_env, free_port
 from rerun.chunk import RrdReader
 from sessiondata import fake_sim, matched_publishers, session, write_session
+from zenoh_testing import ROOT, clean_env, free_port
 
 from recordings.reader import RecordedMessage
 from recordings.view import (
