@@ -328,27 +328,6 @@ class Learner:
 
     # -------------------------------------------------------------- experience
 
-    def add(
-        self,
-        obs: np.ndarray,
-        action: int,
-        reward: float,
-        next_obs: np.ndarray,
-        terminated: bool,
-        truncated: bool,
-        stream: int = 0,
-    ) -> None:
-        """Store one transition (see `add_batch`)."""
-        self.add_batch(
-            np.asarray(obs)[None],
-            np.asarray([action]),
-            np.asarray([reward]),
-            np.asarray(next_obs)[None],
-            np.asarray([terminated]),
-            np.asarray([truncated]),
-            np.asarray([stream]),
-        )
-
     def add_batch(
         self,
         obs: np.ndarray,

@@ -61,7 +61,15 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
     rng = np.random.default_rng(0)
     obs = rng.uniform(0.2, 3.5, (201, 28)).astype(np.float32)
     for t in range(200):
-        learner.add(obs[t], t % 5, float(rng.normal()), obs[t + 1], False, t == 199, 0)
+        learner.add_batch(
+            obs[t : t + 1],
+            np.array([t % 5]),
+            np.array([rng.normal()]),
+            obs[t + 1 : t + 2],
+            np.array([False]),
+            np.array([t == 199]),
+            np.array([0]),
+        )
     learner.train(50)
     path = tmp_path_factory.mktemp("ckpt") / "checkpoints" / "learner.ckpt"
     save_checkpoint(learner, path)
