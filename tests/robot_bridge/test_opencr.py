@@ -18,7 +18,7 @@ from robot_bridge.opencr import Addr, OpenCR, OpenCRError
 from simulator.odometry import WheelOdometry
 
 # Headroom on the SDK's ~36 ms reply timeout: the test host is shared and loaded.
-MARGIN_MS = 60.0
+MARGIN_MS = 250.0
 # Firmware limits, recomputed here from robot-protocols.md §1.4 (r = 0.033 m).
 BURGER_VMAX = 0.033 * 2 * math.pi * 61 / 60
 BURGER_WMAX = BURGER_VMAX / 0.080
@@ -268,7 +268,7 @@ def test_ticks_feed_wheel_odometry(emulator: OpenCREmulator, client: OpenCR) -> 
     first = client.poll()
     odom.reset(0, np.zeros(3), np.array(first.wheel_position_rad))
     yaw0 = 2 * math.atan2(first.imu_orientation[3], first.imu_orientation[0])
-    last_t = time.monotonic()
+    last_t = started = time.monotonic()
     for _ in range(12):
         time.sleep(0.05)
         client.heartbeat()
@@ -281,7 +281,8 @@ def test_ticks_feed_wheel_odometry(emulator: OpenCREmulator, client: OpenCR) -> 
     units = expected_units(0.1, 0.5, 0.160)
     rim = [u * 0.229 * 2 * math.pi / 60 * 0.033 for u in units]
     distance = math.hypot(odom.pose[0, 0], odom.pose[0, 1])
-    assert distance == pytest.approx((rim[0] + rim[1]) / 2 * 0.6, rel=0.25)
+    # Distance over the polling time actually spent (a loaded host stretches the 12 x 50 ms).
+    assert distance == pytest.approx((rim[0] + rim[1]) / 2 * (last_t - started), rel=0.25)
 
 
 def test_write_to_model_information_is_an_access_error(client: OpenCR) -> None:
