@@ -15,6 +15,9 @@ distance ahead (`robot_bridge.safety.obstacle_ahead`), and when the scan or the 
 stale. It refuses a model whose robot, state layout, action table or range handling does not
 match what it runs (`agent.policy.PolicyError`).
 
+Unless `--no-record`, the session (everything under the namespace) is recorded to
+`runs/drive-<UTC time>/recording.mcap` (`--run-dir` to choose), with the model's SHA-256.
+
 Importing or running this module never imports torch or MuJoCo: the robot has neither.
 """
 
@@ -36,6 +39,7 @@ import numpy as np
 from agent.policy import OnnxPolicy, PolicyError
 from agent.robots import ROBOTS, robot_spec
 from agent.task import ResampleMode, TaskConfig, action_to_twist, build_state, resample_scan
+from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from robot_bridge.safety import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from wire import robot as robot_msgs
@@ -347,6 +351,8 @@ class DriveConfig:
     resample: ResampleMode = "nearest"
     """How the dense scan becomes the state's beams: nearest reading, or the sector's minimum."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+    rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
+    """The run folder and its MCAP recording, with the model's SHA-256 (`--no-record`)."""
 
     def validate(self) -> None:
         """ValueError naming the bad option."""
@@ -395,7 +401,8 @@ def main(argv: list[str]) -> int:
             f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
             f"{policy.training_steps} updates), namespace {node.keys.ns}"
         )
-        drive.run(node.stop)
+        with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
+            drive.run(node.stop)
         drive.log(f"{driver.decisions} decisions; {node.drops}")
         return 0
 

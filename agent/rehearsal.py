@@ -196,15 +196,16 @@ def rehearse(
     robot = policy.robot
     task = policy_task(policy, stage)
     zenoh_args = _zenoh_args(session_cfg)
+    # Scored into the eval's files: the children do not each leave a recorded run folder.
     sim = _Child(
         "sim",
         ["sim", "--realtime", "--stage", str(stage), "--robot", robot, "--seed", str(seed),
-         "--pace", repr(pace), "--sim-id", sim_id, *zenoh_args],
+         "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args],
     )  # fmt: skip
     drive = _Child(
         "drive",
         ["drive", "--model", str(model), "--robot", robot,
-         "--stop-distance", repr(task.collision_distance), *zenoh_args],
+         "--stop-distance", repr(task.collision_distance), "--no-record", *zenoh_args],
     )  # fmt: skip
     with _children([sim, drive]), open_node(session_cfg, "rehearsal", sim_id) as node:
         plane = _Plane(node, task)

@@ -39,6 +39,8 @@ from typing import Any
 import numpy as np
 
 from agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learner
+from recordings.recorder import parse_samples
+from recordings.session import record_command
 from wire.session import SessionArgs, SessionConfig
 
 
@@ -68,6 +70,10 @@ class TrainConfig:
     """Run sims, actors and learner in this process without Zenoh (deterministic)."""
     no_record: bool = False
     """Do not start the MCAP recorder."""
+    record_sample: tuple[str, ...] = ("train/transitions/*=1", "train/weights=0.1")
+    """What the recorder keeps of the bulky training plane: KEY=RATE, at most RATE messages/s
+    per key (as `rnd3qn record --sample`); episode summaries and learner statistics are kept in
+    full. Give no value to keep everything."""
     eval_episodes: int = 100
     """Evaluation episodes after training (0: skip export and evaluation)."""
     weights_every: int = 50
@@ -104,6 +110,7 @@ class TrainConfig:
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir (the run to continue)")
         self.zenoh.validate()
+        parse_samples(self.record_sample, self.zenoh.keys, "--record-sample")
 
     def resolved_run_dir(self) -> Path:
         """The run folder (a new dated one unless --run-dir)."""
@@ -440,7 +447,7 @@ def _child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, lis
             *(["--max-steps", str(per_actor)] if per_actor is not None else []), *zenoh,
         ]  # fmt: skip
     if not cfg.no_record:
-        children["record"] = ["record", "--out", str(run_dir / "recording.mcap"), *zenoh]
+        children["record"] = record_command(run_dir, zenoh, cfg.record_sample)
     return children
 
 

@@ -11,9 +11,11 @@ cut short that way into a valid one.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import platform
 import re
@@ -21,11 +23,11 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import datetime, timezone
 from importlib import metadata as importlib_metadata
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 import zenoh
@@ -38,6 +40,11 @@ from wire.keys import Keys
 from wire.session import Node, SessionArgs, SessionConfig, run_node
 
 PROG = "rnd3qn record"
+log = logging.getLogger(__name__)
+_INFO_ATTEMPTS, _INFO_RETRY_S = 60, 0.5
+"""How long to keep asking a new sim for its WorldInfo: 60 tries 0.5 s apart."""
+_QUEUE_SAMPLES = 10_000
+"""Samples queued while the recorder is held up: half a second of 20,000 scans/s."""
 _PACKAGES = ("rnd3qn", "eclipse-zenoh", "mcap", "rosbags", "numpy")
 
 
@@ -104,8 +111,11 @@ class RecordConfig:
         )
 
 
-def parse_samples(specs: tuple[str, ...], keys: Keys) -> list[tuple[zenoh.KeyExpr, int]]:
-    """`KEY=RATE` options as (absolute key expression, minimum ns between kept messages)."""
+def parse_samples(
+    specs: tuple[str, ...], keys: Keys, option: str = "--sample"
+) -> list[tuple[zenoh.KeyExpr, int]]:
+    """`KEY=RATE` options as (absolute key expression, minimum ns between kept messages);
+    ValueError naming `option` for a bad one."""
     out = []
     for spec in specs:
         key, sep, rate_text = spec.rpartition("=")
@@ -114,12 +124,12 @@ def parse_samples(specs: tuple[str, ...], keys: Keys) -> list[tuple[zenoh.KeyExp
         except ValueError:
             rate = float("nan")
         if not sep or not key or not rate > 0:
-            raise ValueError(f"--sample {spec!r}: expected KEY=RATE with RATE > 0 (e.g. scan=1)")
+            raise ValueError(f"{option} {spec!r}: expected KEY=RATE with RATE > 0 (e.g. scan=1)")
         absolute = key if keys.relative(key) is not None else f"{keys.ns}/{key}"
         try:
             expr = zenoh.KeyExpr(absolute)
         except zenoh.ZError as exc:
-            raise ValueError(f"--sample {spec!r}: {absolute!r} is not a key expression") from exc
+            raise ValueError(f"{option} {spec!r}: {absolute!r} is not a key expression") from exc
         out.append((expr, int(1e9 / rate)))
     return out
 
@@ -139,8 +149,11 @@ def _git_revision() -> str:
     return result.stdout.strip() if result.returncode == 0 else "unknown"
 
 
-def session_metadata(cfg: RecordConfig, node_id: str) -> dict[str, str]:
-    """The `session` metadata record: config, versions, git revision, model hash."""
+def session_metadata(
+    config: Any, namespace: str, recorder_id: str, model: Path | None = None
+) -> dict[str, str]:
+    """The `session` metadata record: the recording process's config, package versions, git
+    revision and, with `model`, the model file's path and SHA-256."""
     versions = {"python": platform.python_version()}
     for package in _PACKAGES:
         try:
@@ -148,17 +161,17 @@ def session_metadata(cfg: RecordConfig, node_id: str) -> dict[str, str]:
         except importlib_metadata.PackageNotFoundError:
             versions[package] = "not installed"
     record = {
-        "namespace": cfg.zenoh.namespace,
-        "recorder": node_id,
+        "namespace": namespace,
+        "recorder": recorder_id,
         "host": platform.node(),
         "started": datetime.now(timezone.utc).isoformat(),
-        "config": json.dumps(to_jsonable(cfg), sort_keys=True),
+        "config": json.dumps(to_jsonable(config), sort_keys=True),
         "versions": json.dumps(versions, sort_keys=True),
         "git_revision": _git_revision(),
     }
-    if cfg.model is not None:
-        record["model"] = str(cfg.model)
-        record["model_sha256"] = hashlib.sha256(cfg.model.read_bytes()).hexdigest()
+    if model is not None:
+        record["model"] = str(model)
+        record["model_sha256"] = hashlib.sha256(model.read_bytes()).hexdigest()
     return record
 
 
@@ -187,7 +200,7 @@ class _Route:
 
 
 class Recorder:
-    """Writes samples of one namespace into a SessionWriter (callbacks on Zenoh threads)."""
+    """Writes samples of one namespace into a SessionWriter (thread-safe)."""
 
     def __init__(
         self,
@@ -257,30 +270,85 @@ class Recorder:
             return self.writer.paths
 
 
-def follow_namespace(node: Node, on_payload: Callable[[str, bytes, int], None]) -> zenoh.Subscriber:
+class Following:
+    """The subscription of `follow_namespace`: samples queue in Zenoh (no Python, no GIL, on
+    its threads) and one thread of ours hands them over, so a moment without the CPU (a busy
+    machine, a garbage collection) fills the queue instead of dropping sensor samples.
+
+    When the queue is full Zenoh waits (a reliable, blocking publisher is slowed down; a sensor
+    sample is dropped upstream): nothing is lost silently here. At robot rates (25 samples/s)
+    that takes a recorder held up for minutes; a `drive` whose recorder is stuck that long
+    stops for stale scans, the safe side."""
+
+    def __init__(self, node: Node, on_sample: Callable[[zenoh.Sample], None]) -> None:
+        self._on_sample = on_sample
+        self._subscriber = node.session.declare_subscriber(
+            node.keys.everything, zenoh.handlers.FifoChannel(_QUEUE_SAMPLES)
+        )
+        self._thread = threading.Thread(target=self._drain, name="follow-namespace", daemon=True)
+        self._thread.start()
+
+    def _drain(self) -> None:
+        # From the channel, not the subscriber: a thread blocked in `Subscriber.recv` holds it,
+        # and `undeclare` from another thread would fail.
+        channel = self._subscriber.handler
+        while True:
+            try:
+                sample = channel.recv()
+            except zenoh.ZError:  # empty and closed: undeclared, or the session closed
+                return
+            try:
+                self._on_sample(sample)
+            except Exception:  # one bad sample must not end the recording
+                log.exception("handling %s failed", sample.key_expr)
+
+    def undeclare(self) -> None:
+        """End the subscription; returns once what was queued has been handed over."""
+        with contextlib.suppress(zenoh.ZError):  # the session may be closed already
+            self._subscriber.undeclare()
+        self._thread.join(timeout=30.0)
+
+
+def follow_namespace(node: Node, on_payload: Callable[[str, bytes, int], None]) -> Following:
     """Call `on_payload(key, payload, receive_ns)` for every sample under `<ns>/**`, and for the
     WorldInfo of every sim, asked for when its liveliness token appears (running ones included).
 
-    Callbacks run on Zenoh threads; the subscriptions end when the session closes.
+    Calls come from threads of this module (one for samples, one per sim asked); they end with
+    `undeclare()` of the returned subscription, or when the session closes.
     """
 
     def on_sample(sample: zenoh.Sample) -> None:
-        now = time.time_ns()  # stamp receipt before anything else
+        # Stamp receipt before anything else: microseconds after arrival unless the queue of
+        # `Following` has filled up.
+        now = time.time_ns()
         if sample.kind == zenoh.SampleKind.PUT:  # a delete carries no message
             on_payload(str(sample.key_expr), sample.payload.to_bytes(), now)
 
-    def on_reply(reply: zenoh.Reply) -> None:
-        now = time.time_ns()
-        if reply.ok is not None:
-            on_payload(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), now)
+    def ask_info(sim_id: str) -> None:
+        # A sim's token appears as soon as its session opens, seconds before its info
+        # queryable (the MuJoCo world is built in between): ask until it answers.
+        for _ in range(_INFO_ATTEMPTS):
+            try:
+                replies = node.session.get(node.keys.sim_info(sim_id), timeout=2.0)
+                answered = False
+                for reply in replies:
+                    if reply.ok is not None:
+                        now = time.time_ns()
+                        on_payload(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), now)
+                        answered = True
+            except zenoh.ZError:  # the session closed
+                return
+            if answered or node.session.is_closed():
+                return
+            time.sleep(_INFO_RETRY_S)
 
     def on_sim(role: str, sim_id: str, alive: bool) -> None:
         if alive:
-            node.session.get(node.keys.sim_info(sim_id), on_reply, timeout=5.0)
+            threading.Thread(target=ask_info, args=(sim_id,), daemon=True).start()
 
-    subscriber = node.session.declare_subscriber(node.keys.everything, on_sample)
+    following = Following(node, on_sample)
     node.watch_alive(on_sim, role="sim")
-    return subscriber
+    return following
 
 
 def summary_lines(stats: dict[str, KeyStats], paths: list[Path], seconds: float) -> list[str]:
@@ -297,34 +365,64 @@ def summary_lines(stats: dict[str, KeyStats], paths: list[Path], seconds: float)
     return lines
 
 
+@contextlib.contextmanager
+def record_namespace(
+    node: Node,
+    writer: SessionWriter,
+    samples: list[tuple[zenoh.KeyExpr, int]],
+    *,
+    flush_interval: float = 1.0,
+    on_error: threading.Event | None = None,
+) -> Iterator[Recorder]:
+    """Record everything under the node's namespace into `writer` while the block runs.
+
+    A thread closes the open chunk every `flush_interval` s (the most a SIGKILL can lose). At
+    exit the subscriptions end and the file is finished (summary, footer). A write error stops
+    the recording and sets `on_error` (the `record` command stops; a sim recording for itself
+    goes on without it).
+    """
+    recorder = Recorder(writer, node.keys, samples, on_error or threading.Event())
+    done = threading.Event()
+
+    def flush() -> None:
+        while not done.wait(flush_interval):
+            recorder.flush()
+
+    flusher = threading.Thread(target=flush, name="recorder-flush", daemon=True)
+    subscriber = None
+    try:
+        subscriber = follow_namespace(node, recorder.record)
+        flusher.start()
+        yield recorder
+    finally:
+        done.set()
+        if flusher.is_alive():
+            flusher.join()
+        if subscriber is not None:
+            subscriber.undeclare()
+        recorder.close()
+
+
 def _record(cfg: RecordConfig, node: Node, node_id: str) -> int:
-    keys = node.keys
     try:
         writer = SessionWriter(
             cfg.output_path(),
             Schemas(),
             chunk_size=cfg.chunk_size,
             rotation=cfg.rotation(),
-            metadata={"session": session_metadata(cfg, node_id)},
+            metadata={"session": session_metadata(cfg, cfg.zenoh.namespace, node_id, cfg.model)},
         )
     except OSError as exc:
         print(f"{PROG}: error: cannot create the recording: {exc}", file=sys.stderr, flush=True)
         return 1
-    recorder = Recorder(writer, keys, parse_samples(cfg.sample, keys), node.stop)
     start = time.monotonic()
-    subscriber = None
-    try:
-        subscriber = follow_namespace(node, recorder.record)
-        print(f"{PROG}: recording {keys.everything} to {writer.paths[0]}", flush=True)
-        deadline = None if cfg.duration is None else start + cfg.duration
-        while not node.stop.wait(cfg.flush_interval):
-            recorder.flush()
-            if deadline is not None and time.monotonic() >= deadline:
-                break
-    finally:
-        if subscriber is not None:
-            subscriber.undeclare()
-        paths = recorder.close()
+    samples = parse_samples(cfg.sample, node.keys)
+    with record_namespace(
+        node, writer, samples, flush_interval=cfg.flush_interval, on_error=node.stop
+    ) as recorder:
+        print(f"{PROG}: recording {node.keys.everything} to {writer.paths[0]}", flush=True)
+        node.stop.wait(cfg.duration)
+    paths = writer.paths
     for line in summary_lines(recorder.stats, paths, time.monotonic() - start):
         print(line, flush=True)
     if recorder.error is not None:

@@ -15,6 +15,7 @@ message and logs Rerun archetypes:
 Two timelines: `log_time` (receive time) and `sim_time` (header stamps, where a message has
 one). Output goes to an `.rrd` file (`--save`, no display needed), a native viewer (default) or
 a web viewer (`--web-port`); every viewer or server started here binds 127.0.0.1 only.
+`--screenshot FILE.png` pictures the file in a headless viewer (no display needed either).
 """
 
 from __future__ import annotations
@@ -23,15 +24,17 @@ import collections
 import dataclasses
 import math
 import os
+import re
 import shutil
 import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +84,11 @@ class ViewConfig:
     """gRPC port of the viewer started here (on 127.0.0.1)."""
     trail: int = 600
     """Poses kept in the drawn path (one per 0.1 s of odometry stamps)."""
+    screenshot: Path | None = None
+    """Write a PNG of the viewer showing the file (at its end) and exit; needs no display (a
+    headless viewer on Vulkan, e.g. Mesa's software driver)."""
+    window_size: str = "1600x900"
+    """With --screenshot: the viewer's size in logical points, WIDTHxHEIGHT."""
 
     def validate(self) -> None:
         """ValueError naming the bad option."""
@@ -90,6 +98,13 @@ class ViewConfig:
             self.zenoh.validate()
         if self.save is not None and self.web_port is not None:
             raise ValueError("--save writes a file; it cannot be combined with --web-port")
+        if self.screenshot is not None:
+            if self.live or self.web_port is not None:
+                raise ValueError("--screenshot shows a FILE: drop --live and --web-port")
+            if self.screenshot.suffix.lower() != ".png":
+                raise ValueError(f"--screenshot {self.screenshot}: give a .png file name")
+            if not re.fullmatch(r"[1-9][0-9]*x[1-9][0-9]*", self.window_size):
+                raise ValueError(f"--window-size {self.window_size!r}: expected WIDTHxHEIGHT")
         for name in ("port", "web_port"):
             value = getattr(self, name)
             if value is not None and not 0 < value < 65536:
@@ -98,20 +113,36 @@ class ViewConfig:
             raise ValueError(f"--trail must be at least 2 poses, got {self.trail}")
 
 
-def blueprint() -> rrb.Blueprint:
+def blueprint(keys: Iterable[str] | None = None) -> rrb.Blueprint:
     """The layout: top view of the arena left; robot, training and learner plots and the event
-    log right."""
-    return rrb.Blueprint(
-        rrb.Horizontal(
-            rrb.Spatial2DView(origin="/world", name="Arena (top view)"),
-            rrb.Vertical(
-                rrb.TimeSeriesView(origin="/plots/robot", name="Robot"),
+    log right. The time cursor follows the latest data: the end of a file, the present live.
+
+    With the `keys` of a file, plots of a plane the file does not hold are left out (a robot
+    session has no learner).
+    """
+    found = None if keys is None else [f"/{k}" for k in keys]
+    training = found is None or any("/train/" in k for k in found)
+    robot_plane = found is None or any(k.endswith(("/scan", "/odom", "/cmd_vel")) for k in found)
+    plots = [
+        *([rrb.TimeSeriesView(origin="/plots/robot", name="Robot")] if robot_plane else []),
+        *(
+            [
                 rrb.TimeSeriesView(origin="/plots/train", name="Training"),
                 rrb.TimeSeriesView(origin="/plots/learner", name="Learner"),
-                rrb.TextLogView(origin="/events", name="Events"),
-            ),
+            ]
+            if training
+            else []
+        ),
+    ]
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            # Rooted above `world`, so the view applies the y-flip the `world` entity carries
+            # (a view ignores its origin entity's own transform).
+            rrb.Spatial2DView(origin="/", contents="/world/**", name="Arena (top view)"),
+            rrb.Vertical(*plots, rrb.TextLogView(origin="/events", name="Events")),
             column_shares=[3, 2],
         ),
+        rrb.TimePanel(timeline="log_time", play_state="following", state="collapsed"),
         collapse_panels=True,
     )
 
@@ -147,17 +178,128 @@ def lidar_hits(scan: Any, pose: tuple[float, float, float]) -> np.ndarray:
     return np.stack([x + r * np.cos(a), y + r * np.sin(a)], axis=1)
 
 
-class SessionLogger:
-    """Turns decoded session messages into Rerun archetypes on one recording stream."""
+class _Trail:
+    """The last `maxlen` points of the path, in a numpy buffer (a deque of tuples would be
+    converted to an array on every pose drawn)."""
 
-    def __init__(self, rec: rr.RecordingStream, trail: int = 600) -> None:
+    def __init__(self, maxlen: int) -> None:
+        self._buf = np.empty((2 * maxlen, 2))
+        self._maxlen = maxlen
+        self._start = self._end = 0
+
+    def __len__(self) -> int:
+        return self._end - self._start
+
+    def clear(self) -> None:
+        self._start = self._end = 0
+
+    def append(self, point: tuple[float, float]) -> None:
+        if self._end == len(self._buf):  # full: move the kept points to the front
+            kept = len(self)
+            self._buf[:kept] = self._buf[self._start : self._end]
+            self._start, self._end = 0, kept
+        self._buf[self._end] = point
+        self._end += 1
+        if len(self) > self._maxlen:
+            self._start += 1
+
+    def points(self) -> np.ndarray:
+        """A copy of the points, oldest first."""
+        return self._buf[self._start : self._end].copy()
+
+
+_Kind = str
+"""What a column batch holds: "scalar", "points", "arrow" or "strip"."""
+
+
+class ColumnBatches:
+    """Rows of the high-rate entities (plots, robot, lidar, trail), sent as Rerun columns.
+
+    One `rr.send_columns` per entity every `max_rows` rows instead of one `rr.log` per row: the
+    per-call overhead is what makes converting an hour of a session slow. Styles (radii,
+    colours) are logged once, static. `max_rows=1` sends each row at once (live viewing).
+    """
+
+    def __init__(
+        self, rec: rr.RecordingStream, styles: dict[str, Any], max_rows: int = 4096
+    ) -> None:
         self.rec = rec
+        self.styles = styles
+        """Static archetype (radii, colours) per entity path, logged before its first row."""
+        self.max_rows = max_rows
+        self.log_ns = 0
+        """Receive time of the rows added now."""
+        self.sim_ns: int | None = None
+        """Header stamp of the rows added now (None: the message has none)."""
+        self._rows: dict[tuple[str, _Kind, bool], tuple[list[int], list[int], list[Any]]] = {}
+        self._styled: set[str] = set()
+
+    def add(self, path: str, kind: _Kind, row: Any) -> None:
+        """Queue one row of `path` at the current times (its style is logged on first use)."""
+        if path not in self._styled:
+            if path in self.styles:
+                self.rec.log(path, self.styles[path], static=True)
+            self._styled.add(path)
+        key = (path, kind, self.sim_ns is not None)
+        log_ns, sim_ns, rows = self._rows.setdefault(key, ([], [], []))
+        log_ns.append(self.log_ns)
+        if self.sim_ns is not None:
+            sim_ns.append(self.sim_ns)
+        rows.append(row)
+        if len(rows) >= self.max_rows:
+            self._send(key)
+
+    def _send(self, key: tuple[str, _Kind, bool]) -> None:
+        path, kind, stamped = key
+        log_ns, sim_ns, rows = self._rows.pop(key)
+        indexes = [rr.TimeColumn("log_time", timestamp=np.asarray(log_ns, "datetime64[ns]"))]
+        if stamped:
+            indexes.append(
+                rr.TimeColumn("sim_time", duration=np.asarray(sim_ns, "timedelta64[ns]"))
+            )
+        if kind == "scalar":
+            columns = rr.Scalars.columns(scalars=np.asarray(rows, dtype=np.float64))
+        elif kind == "points":
+            positions = np.concatenate([np.reshape(r, (-1, 2)) for r in rows])
+            columns = rr.Points2D.columns(positions=positions).partition([len(r) for r in rows])
+        elif kind == "arrow":
+            pairs = np.asarray(rows, dtype=np.float32)
+            columns = rr.Arrows2D.columns(origins=pairs[:, 0], vectors=pairs[:, 1])
+        else:
+            columns = rr.LineStrips2D.columns(strips=rows)
+        self.rec.send_columns(path, indexes=indexes, columns=columns)
+
+    def flush(self) -> None:
+        """Send every queued row."""
+        for key in list(self._rows):
+            self._send(key)
+
+
+class SessionLogger:
+    """Turns decoded session messages into Rerun archetypes on one recording stream.
+
+    High-rate entities are batched (`ColumnBatches`, `batch_rows` rows per send): call
+    `flush()` at the end, or use `batch_rows=1` to send each message at once.
+    """
+
+    def __init__(self, rec: rr.RecordingStream, trail: int = 600, batch_rows: int = 4096) -> None:
+        self.rec = rec
+        self.columns = ColumnBatches(
+            rec,
+            {
+                "world/lidar": rr.Points2D.from_fields(radii=0.015, colors=_LIDAR_COLOR),
+                "world/robot": rr.Points2D.from_fields(radii=_ROBOT_RADIUS, colors=_ROBOT_COLOR),
+                "world/robot/heading": rr.Arrows2D.from_fields(colors=_ROBOT_COLOR),
+                "world/trail": rr.LineStrips2D.from_fields(colors=_ROBOT_COLOR),
+            },
+            batch_rows,
+        )
         self.logged: collections.Counter[str] = collections.Counter()
         """Messages drawn, per type name."""
         self.skipped: collections.Counter[str] = collections.Counter()
         """Messages not drawn (no handler, bad values), per type name or key."""
         self._pose: tuple[float, float, float] | None = None
-        self._trail: collections.deque[tuple[float, float]] = collections.deque(maxlen=trail)
+        self._trail = _Trail(trail)
         self._trail_time: int | None = None
         self._handlers: dict[str, Callable[[Any], None]] = {
             types.LASER_SCAN: self._scan,
@@ -171,6 +313,9 @@ class SessionLogger:
             types.LEARNER_STATS: self._learner,
             types.WEIGHTS: self._weights,
         }
+        # `log_time` here is the recording's receive time: stop the SDK from writing the wall
+        # time of this conversion onto the same timeline.
+        rec.set_log_time_enabled(False)
         # The 2D view draws y downwards; flip the world so the arena shows x right, y up.
         rec.log("world", rr.Transform3D(scale=[1.0, -1.0, 1.0]), static=True)
 
@@ -183,10 +328,10 @@ class SessionLogger:
         self.rec.reset_time()
         self.rec.set_time("log_time", timestamp=np.datetime64(m.log_time_ns, "ns"))
         header = getattr(m.message, "header", None)
+        self.columns.log_ns, self.columns.sim_ns = m.log_time_ns, None
         if header is not None:
-            self.rec.set_time(
-                "sim_time", duration=np.timedelta64(robot.stamp_to_ns(header.stamp), "ns")
-            )
+            self.columns.sim_ns = robot.stamp_to_ns(header.stamp)
+            self.rec.set_time("sim_time", duration=np.timedelta64(self.columns.sim_ns, "ns"))
         try:
             handler(m.message)
         except (RejectedInput, DecodeError, ValueError, KeyError, TypeError):
@@ -195,9 +340,13 @@ class SessionLogger:
             return
         self.logged[m.typename or m.key] += 1
 
+    def flush(self) -> None:
+        """Send what `ColumnBatches` still holds."""
+        self.columns.flush()
+
     def _scalars(self, path: str, **values: float) -> None:
         for name, value in values.items():
-            self.rec.log(f"{path}/{name}", rr.Scalars(float(value)))
+            self.columns.add(f"{path}/{name}", "scalar", float(value))
 
     def _event(self, text: str, level: str = "INFO") -> None:
         self.rec.log("events", rr.TextLog(text, level=level))
@@ -210,23 +359,14 @@ class SessionLogger:
         if len(valid):
             self._scalars("plots/robot/scan", min_range=valid.min())
         if self._pose is not None:
-            self.rec.log(
-                "world/lidar",
-                rr.Points2D(lidar_hits(msg, self._pose), radii=0.015, colors=_LIDAR_COLOR),
-            )
+            self.columns.add("world/lidar", "points", lidar_hits(msg, self._pose))
 
     def _odom(self, msg: Any) -> None:
         x, y, yaw, v, omega = robot.odometry_values(msg)
         self._pose = (x, y, yaw)
-        self.rec.log("world/robot", rr.Points2D([[x, y]], radii=_ROBOT_RADIUS, colors=_ROBOT_COLOR))
-        self.rec.log(
-            "world/robot/heading",
-            rr.Arrows2D(
-                origins=[[x, y]],
-                vectors=[[0.2 * math.cos(yaw), 0.2 * math.sin(yaw)]],
-                colors=_ROBOT_COLOR,
-            ),
-        )
+        self.columns.add("world/robot", "points", [[x, y]])
+        heading = [[x, y], [0.2 * math.cos(yaw), 0.2 * math.sin(yaw)]]  # origin, vector
+        self.columns.add("world/robot/heading", "arrow", heading)
         self._scalars("plots/robot/odom", v=v, omega=omega)
         stamp = robot.stamp_to_ns(msg.header.stamp)
         if self._trail_time is not None and stamp < self._trail_time:
@@ -236,7 +376,7 @@ class SessionLogger:
         self._trail.append((x, y))
         self._trail_time = stamp
         if len(self._trail) >= 2:
-            self.rec.log("world/trail", rr.LineStrips2D([list(self._trail)], colors=_ROBOT_COLOR))
+            self.columns.add("world/trail", "strip", self._trail.points())
 
     def _cmd_vel(self, msg: Any) -> None:
         v, omega = robot.twist_values(msg)
@@ -388,14 +528,18 @@ def _wait_for_port(port: int, proc: subprocess.Popen, timeout: float = 15.0) -> 
     raise RecordingError(f"the Rerun viewer did not listen on {LOOPBACK}:{port} in {timeout:g} s")
 
 
-def open_stream(cfg: ViewConfig) -> tuple[rr.RecordingStream, subprocess.Popen | None]:
+def open_stream(
+    cfg: ViewConfig, keys: Iterable[str] | None = None
+) -> tuple[rr.RecordingStream, subprocess.Popen | None]:
     """A recording stream sending to the configured sink, and the viewer process if one was
-    started. A native viewer already listening on `--port` is reused; one started here is
-    detached, so it stays open after this command ends."""
+    started; `keys`: what the file holds, for the layout (`blueprint`). A native viewer
+    already listening on `--port` is reused; one started here is detached, so it stays open
+    after this command ends."""
     rec = rr.RecordingStream(APPLICATION_ID, recording_id=uuid.uuid4())
+    layout = blueprint(keys)
     if cfg.save is not None:
         cfg.save.parent.mkdir(parents=True, exist_ok=True)
-        rec.save(cfg.save, default_blueprint=blueprint())
+        rec.save(cfg.save, default_blueprint=layout)
         return rec, None
     proc = None
     if _listening(cfg.port):
@@ -410,7 +554,7 @@ def open_stream(cfg: ViewConfig) -> tuple[rr.RecordingStream, subprocess.Popen |
             start_new_session=True,
         )
         _wait_for_port(cfg.port, proc)
-    rec.connect_grpc(f"rerun+http://{LOOPBACK}:{cfg.port}/proxy", default_blueprint=blueprint())
+    rec.connect_grpc(f"rerun+http://{LOOPBACK}:{cfg.port}/proxy", default_blueprint=layout)
     if cfg.web_port is not None:
         print(
             f"{PROG}: web viewer on http://{LOOPBACK}:{cfg.web_port} (Ctrl-C to stop)", flush=True
@@ -429,12 +573,61 @@ def stop_viewer(proc: subprocess.Popen) -> None:
             proc.wait()
 
 
+def screenshot(rrd: Path, png: Path, window_size: str = "1600x900", timeout: float = 180.0) -> None:
+    """A PNG of a headless Rerun viewer showing all of `rrd` (time cursor at its end) with its
+    blueprint; RecordingError if the viewer fails. Rendering defaults to Vulkan
+    (`WGPU_BACKEND`), which Mesa's software driver (Debian's mesa-vulkan-drivers) provides
+    without a GPU or a display."""
+    from rerun.experimental import ViewerClient
+
+    with socket.socket() as sock:
+        sock.bind((LOOPBACK, 0))
+        port = sock.getsockname()[1]
+    # RUST_LOG=error: the viewer shows its own log messages (e.g. "software rasterizer
+    # detected") as pop-ups, which would cover the plots in the picture.
+    env = {"WGPU_BACKEND": "vulkan", "RUST_LOG": "error", **os.environ}
+    command = [
+        _rerun_executable(), "--headless", "--bind", LOOPBACK, "--port", str(port),
+        "--window-size", window_size,
+    ]  # fmt: skip
+    png.parent.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    proc = subprocess.Popen(
+        command, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE, start_new_session=True,
+    )  # fmt: skip
+    try:
+        _wait_for_port(port, proc)
+        viewer = ViewerClient.connect(f"rerun+http://{LOOPBACK}:{port}/proxy")
+        viewer.open(str(rrd.resolve()))
+        # `--screenshot-to` would shoot after a fixed number of frames, before a large file
+        # has loaded: wait until the viewer says it is done, then put the cursor at the end.
+        deadline = time.monotonic() + timeout
+        while True:
+            state = viewer.get_state()
+            if not state.loading and any(r.timelines for r in state.recordings):
+                break
+            if time.monotonic() > deadline:
+                raise RecordingError(f"the headless Rerun viewer took over {timeout:g} s")
+            time.sleep(0.5)
+        viewer.set_time("log_time", play_state="following")
+        # A few frames at the new time, and past the viewer's start-up pop-ups (~5 s).
+        time.sleep(max(2.0, started + 8.0 - time.monotonic()))
+        viewer.save_screenshot(str(png.resolve()))
+    except (RuntimeError, OSError, ValueError) as exc:  # what the viewer client raises
+        raise RecordingError(f"the headless Rerun viewer failed: {exc}") from None
+    finally:
+        stop_viewer(proc)
+    if not png.is_file():
+        raise RecordingError(f"the headless Rerun viewer wrote no {png}")
+
+
 def _view_file(cfg: ViewConfig) -> int:
     assert cfg.file is not None
     recording = open_recording(cfg.file)
     stop = threading.Event()  # Ctrl-C: stop logging (the .rrd keeps what was logged), then exit
     with stop_on_signals(stop):
-        rec, proc = open_stream(cfg)
+        rec, proc = open_stream(cfg, recording.counts)
         try:
             logger = SessionLogger(rec, cfg.trail)
             count = 0
@@ -443,6 +636,7 @@ def _view_file(cfg: ViewConfig) -> int:
                     break
                 logger.log(m)
                 count += 1
+            logger.flush()
             rec.flush()
             if cfg.save is not None:
                 rec.disconnect()
@@ -452,6 +646,9 @@ def _view_file(cfg: ViewConfig) -> int:
                 print(f"{PROG}: undecodable, skipped: {dict(recording.decode_errors)}", flush=True)
             if cfg.save is not None:
                 print(f"{PROG}: wrote {cfg.save}", flush=True)
+            if cfg.screenshot is not None and cfg.save is not None and not stop.is_set():
+                screenshot(cfg.save, cfg.screenshot, cfg.window_size)
+                print(f"{PROG}: wrote {cfg.screenshot}", flush=True)
             # A web server started here lives as long as this command.
             while proc is not None and cfg.web_port is not None and proc.poll() is None:
                 if stop.wait(0.5):
@@ -464,7 +661,7 @@ def _view_file(cfg: ViewConfig) -> int:
 
 def _view_live(cfg: ViewConfig, node: Node) -> int:
     rec, proc = open_stream(cfg)
-    logger = SessionLogger(rec, cfg.trail)
+    logger = SessionLogger(rec, cfg.trail, batch_rows=1)  # live: draw each message at once
     lock = threading.Lock()
 
     def on_payload(key: str, data: bytes, receive_ns: int) -> None:
@@ -502,6 +699,9 @@ def main(argv: list[str]) -> int:
             return run_node(
                 cfg.zenoh, "viewer", f"view-{uuid.uuid4().hex[:8]}", lambda n: _view_live(cfg, n)
             )
+        if cfg.screenshot is not None and cfg.save is None:
+            with tempfile.TemporaryDirectory() as tmp:  # the .rrd only feeds the screenshot
+                return _view_file(dataclasses.replace(cfg, save=Path(tmp) / "view.rrd"))
         return _view_file(cfg)
     except RecordingError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)

@@ -18,6 +18,7 @@ SUITES: dict[str, str] = {
     "sim": "simulator.bench",
     "wire": "simulator.wire_bench",
     "drive": "robot_bridge.bench",
+    "record": "recordings.bench",
 }
 
 

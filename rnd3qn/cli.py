@@ -25,11 +25,13 @@ COMMANDS: dict[str, Command] = {
     "drive": Command("agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out"),
     "bridge": Command("robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial"),
     "router": Command("wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
+    "secure": Command("wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"),
     "learn": Command("agent.learn", "the learner: replay, gradient steps, weights, checkpoints"),
     "act": Command("agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner"),
     "train": Command("agent.train", "a whole training run (router, sims, actors, learner), eval"),
     "export": Command("agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked"),
     "eval": Command("agent.evaluate", "greedy evaluation episodes of an ONNX model"),
+    "ablate": Command("agent.ablate", "the paper's ablation on stages 2-4, and past it: results"),
     "record": Command("recordings.recorder", "write everything under a namespace to MCAP"),
     "view": Command("recordings.view", "show an MCAP session in Rerun"),
 }

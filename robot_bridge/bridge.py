@@ -9,7 +9,8 @@ zenoh-bridge-ros2dds or rmw_zenoh (`robot_bridge.ros2`). Either way the bridge p
 `<ns>/scan` and `<ns>/odom`, takes `<ns>/cmd_vel` (TwistStamped or Twist; only this namespace's)
 and `<ns>/estop`, and a control loop at `--control-rate` Hz sends the backend whatever the
 safety layer (`robot_bridge.safety`) allows. On a terminal, SPACE or `s` latches the e-stop and
-`r` releases it. At exit the backend is told to stop the wheels.
+`r` releases it. At exit the backend is told to stop the wheels. Unless `--no-record`, the
+session is recorded to `runs/bridge-<UTC time>/recording.mcap`.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from typing import Any, Literal, Protocol
 import zenoh
 
 from agent.robots import ROBOTS
+from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from robot_bridge.ros2 import Ros2Backend, Ros2Options
 from robot_bridge.safety import SafetyConfig, SafetyLayer, SafetyOutput
@@ -80,6 +82,8 @@ class Bridge:
         """Scans published."""
         self.odoms = 0
         """Odometry messages published."""
+        self.cmd_sender: str | None = None
+        """Who sent the last cmd_vel (`sender`), logged whenever it changes."""
         # The exact key: commands of other namespaces never match it.
         self._subs = [
             node.session.declare_subscriber(keys.cmd_vel, self._on_cmd_vel),
@@ -87,14 +91,19 @@ class Bridge:
         ]
 
     def _on_cmd_vel(self, sample: Any) -> None:
+        who = sender(sample)
+        if who != self.cmd_sender:  # once per new sender, not at the command rate
+            self.cmd_sender = who
+            self.log(f"cmd_vel from {who}")
         try:
             self.safety.command(*robot_msgs.decode_cmd_vel(sample.payload))
         except (DecodeError, RejectedInput) as exc:
-            self.node.drops.drop(exc, f"cmd_vel: {exc}")
+            self.node.drops.drop(exc, f"cmd_vel from {who}: {exc}")
 
     def _on_estop(self, msg: Any, sample: Any) -> None:
         self.safety.set_estop(bool(msg.data), "topic")
-        self.log(f"e-stop {'engaged' if msg.data else 'released'} by {sample.key_expr}")
+        state = "engaged" if msg.data else "released"
+        self.log(f"e-stop {state} by {sender(sample)} on {sample.key_expr}")
 
     def publish_scan(self, msg: Any, payload: bytes | None = None) -> None:
         """Publish a LaserScan on `<ns>/scan` (`payload`: its CDR bytes, if already encoded)
@@ -132,6 +141,16 @@ class Bridge:
                     next_tick = time.monotonic()
         finally:
             self.backend.close()
+
+
+def sender(sample: Any) -> str:
+    """Who published a sample: `zenoh <zid> publisher <eid>` from its source info (rnd3qn
+    publishers attach it; it is what the sender says, the router's access control is what
+    guarantees who may send), else `an unidentified publisher`."""
+    info = sample.source_info
+    if info is None:
+        return "an unidentified publisher"
+    return f"zenoh {info.source_id.zid} publisher {info.source_id.eid}"
 
 
 def _sensor_qos() -> dict[str, Any]:
@@ -197,6 +216,8 @@ class BridgeConfig:
     ros2: Ros2Options = dataclasses.field(default_factory=Ros2Options)
     """ros2 backend options."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+    rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
+    """The run folder and its MCAP recording (`--no-record`, `--run-dir`)."""
 
     def validate(self) -> None:
         """ValueError naming the bad option."""
@@ -231,7 +252,10 @@ def main(argv: list[str]) -> int:
         bridge = Bridge(node, safety, backend)
         backend.start(bridge)
         bridge.log(f"{cfg.backend} backend, robot {cfg.robot}, namespace {node.keys.ns}")
-        with keyboard_estop(safety, bridge.log):
+        with (
+            keyboard_estop(safety, bridge.log),
+            recording(node, cfg.rec.recording_dir("bridge"), cfg),
+        ):
             bridge.run(node.stop, cfg.control_rate)
         bridge.log(f"{bridge.scans} scans, {bridge.odoms} odometry messages; {node.drops}")
         return 0

@@ -1,7 +1,8 @@
 """`rnd3qn sim`: a picture of a world, or the simulator as a Zenoh node.
 
 rnd3qn sim --render stage2.png --stage 2          top view with robot, rays and goal
-rnd3qn sim --realtime [--connect ENDPOINT]        the robot plane, like a real TurtleBot3
+rnd3qn sim --realtime [--connect ENDPOINT]        the robot plane, like a real TurtleBot3,
+                                                  recorded to runs/sim-<time>/ (--no-record: not)
 rnd3qn sim --lockstep --worlds 64                 the training plane: batched step queries
 """
 
@@ -13,6 +14,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agent.robots import ROBOTS
+from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from wire.keys import validate_name
 from wire.session import SessionArgs, SessionConfig, run_node
@@ -52,6 +54,8 @@ class SimConfig:
     height: int = 640
     """Picture height, pixels."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+    rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
+    """Real-time mode: the run folder and its MCAP recording (`--no-record`, `--run-dir`)."""
 
     def validate(self) -> None:
         modes = [m for m in ("render", "realtime", "lockstep") if getattr(self, m)]
@@ -131,7 +135,8 @@ def serve(cfg: SimConfig) -> int:
                 f"namespace {node.keys.ns}",
                 flush=True,
             )
-            server.run(node.stop)
+            with recording(node, cfg.rec.recording_dir("sim"), cfg):
+                server.run(node.stop)
         else:
             sim = BatchWorld(world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads)
             LockstepSim(node, sim, cfg.sim_id, info)

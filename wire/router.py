@@ -3,7 +3,9 @@
 Listens on tcp/127.0.0.1:7447 unless told otherwise, prints one `listening on <endpoint>` line per
 endpoint once it is bound, and runs until SIGINT or SIGTERM, then exits 0. An endpoint it cannot
 bind (port already in use) is an error: message on stderr, exit status 2. Any zenohd 1.x can
-take its place (docs/zenoh.md).
+take its place (docs/zenoh.md). `RUST_LOG` turns on Zenoh's own log on stdout, e.g.
+`RUST_LOG=warn,zenoh::net::routing::interceptor::access_control=trace` shows every
+access-control decision of a secured router (docs/security.md).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from pathlib import Path
 from typing import Annotated
 
 import tyro
+import zenoh
 
 from rnd3qn.config import parse
 from wire.session import (
@@ -58,6 +61,8 @@ class RouterConfig:
 def main(argv: list[str]) -> int:
     """Run the router until SIGINT/SIGTERM; 0 on a clean stop, 2 if it cannot start."""
     cfg = parse(RouterConfig, argv, prog=PROG, description=__doc__.splitlines()[0])
+    # Zenoh's own log (to stdout) when RUST_LOG asks for it: e.g. access-control refusals.
+    zenoh.try_init_log_from_env()
     session_cfg = cfg.session()
     stop = threading.Event()
     with stop_on_signals(stop):

@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import enum
+import itertools
 import json
 import logging
 import os
@@ -46,6 +47,9 @@ log = logging.getLogger(__name__)
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 """Where `rnd3qn router` listens and every other command connects, unless configured otherwise."""
 
+PEER_LISTEN = "tcp/127.0.0.1:0"
+"""Where a peer listens unless configured otherwise: loopback, any free port."""
+
 OVERRIDE_ENV = "ZENOH_CONFIG_OVERRIDE"
 SESSION_CONFIG_ENV = "ZENOH_SESSION_CONFIG_URI"
 ROUTER_CONFIG_ENV = "ZENOH_ROUTER_CONFIG_URI"
@@ -65,7 +69,8 @@ class SessionConfig:
     connect: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Zenoh endpoint to connect to (e.g. tcp/192.168.1.10:7447); default tcp/127.0.0.1:7447."""
     listen: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
-    """Endpoint to listen on; default tcp/127.0.0.1:7447 for a router, Zenoh's pick for a peer."""
+    """Endpoint to listen on; default tcp/127.0.0.1:7447 for a router, tcp/127.0.0.1:0 for a
+    peer (loopback only: pass e.g. tcp/0.0.0.0:0 to be reachable from other hosts)."""
     zenoh_mode: Mode | None = None
     """Zenoh mode; default client (everything through the router) unless the config file says."""
     zenoh_config: Path | None = None
@@ -158,6 +163,8 @@ def _defaults(mode: str) -> dict[str, Any]:
     }
     if mode == "router":
         config["listen"] = {"endpoints": [DEFAULT_ENDPOINT]}
+    elif mode == "peer":  # Zenoh's own default, tcp/[::]:0, is every interface
+        config["listen"] = {"endpoints": [PEER_LISTEN]}
     return config
 
 
@@ -293,10 +300,13 @@ class Publisher:
 
     def __init__(self, publisher: zenoh.Publisher) -> None:
         self.zenoh = publisher
+        self._sn = itertools.count()
 
     def put(self, msg: Any) -> None:
-        """Encode and publish one message."""
-        self.zenoh.put(encode(msg))
+        """Encode and publish one message, with its source info (publisher id, sequence
+        number) so that a receiver can log who sent it (the bridge does)."""
+        source = zenoh.SourceInfo(self.zenoh.id, next(self._sn))
+        self.zenoh.put(encode(msg), source_info=source)
 
 
 class ServiceClient:

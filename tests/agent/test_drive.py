@@ -140,14 +140,14 @@ def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None
 
 
 def test_drive_process_never_imports_torch_or_mujoco(
-    model: Path, session_config: SessionConfig, router_endpoint: str
+    model: Path, session_config: SessionConfig, router_endpoint: str, tmp_path: Path
 ) -> None:
     """The real command in a process where importing torch or mujoco raises, fed over Zenoh."""
     ns = session_config.namespace
     proc = subprocess.Popen(
         blocked_command(
             ["drive", "--model", str(model), "--goal", "0,1.5", "--namespace", ns,
-             "--connect", router_endpoint]
+             "--connect", router_endpoint, "--run-dir", str(tmp_path / "run")]
         ),
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
     )  # fmt: skip
@@ -197,3 +197,4 @@ def test_drive_process_never_imports_torch_or_mujoco(
     assert proc.returncode == 0, err
     assert "imports clean" in out, out + err
     assert "scan_stale" in out
+    assert (tmp_path / "run" / "recording.mcap").stat().st_size > 0  # recording needs no torch

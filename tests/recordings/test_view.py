@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import collections
 import math
 import signal
 import subprocess
@@ -33,19 +34,21 @@ VIEW = (sys.executable, "-m", "rnd3qn.cli", "view")
 
 
 def _rows(path: Path) -> dict[str, tuple[int, bool]]:
-    """entity path -> (rows, static) of a saved recording, summed over chunks."""
-    out: dict[str, tuple[int, bool]] = {}
+    """entity path -> (rows, static) of a saved recording, summed over chunks: the timed rows,
+    or the static ones of an entity with only static data (a timed entity's style, logged
+    once and static, is not one of its rows)."""
+    timed: collections.Counter[str] = collections.Counter()
+    static: collections.Counter[str] = collections.Counter()
     for chunk in RrdReader(path).store().stream().to_chunks():
-        rows, _ = out.get(chunk.entity_path, (0, chunk.is_static))
-        out[chunk.entity_path] = (rows + chunk.num_rows, chunk.is_static)
-    return out
+        (static if chunk.is_static else timed)[chunk.entity_path] += chunk.num_rows
+    return {p: (timed[p], False) if p in timed else (static[p], True) for p in {*timed, *static}}
 
 
 def _positions(path: Path, entity: str) -> list[np.ndarray]:
     """The Points2D positions of every row of `entity`, in log order."""
     rows: list[np.ndarray] = []
     for chunk in RrdReader(path).store().stream().to_chunks():
-        if chunk.entity_path == entity:
+        if chunk.entity_path == entity and not chunk.is_static:  # not its static style
             batch = chunk.to_record_batch()
             column = next(n for n in batch.schema.names if n.endswith("Points2D:positions"))
             rows += [np.asarray(row, dtype=float) for row in batch.column(column).to_pylist()]
@@ -243,6 +246,7 @@ def test_unusable_messages_are_counted_not_fatal(tmp_path: Path) -> None:
     for i, msg in enumerate([bad_geometry, nan_odom, good_odom]):
         logger.log(RecordedMessage("k", msg.__msgtype__, i, i, b"", msg))
     logger.log(RecordedMessage("tb3/custom", None, 3, 3, b"raw", None))
+    logger.flush()
     rec.flush()
     rec.disconnect()
     assert logger.logged == {types.ODOMETRY: 1}

@@ -111,7 +111,8 @@ def test_bridge_command_drives_emulated_robot_and_watchdog_stops_it(
         proc = subprocess.Popen(
             [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
              "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
-             "--serial.calibration-wait", "0", "--namespace", ns, "--connect", router_endpoint],
+             "--serial.calibration-wait", "0", "--namespace", ns, "--connect", router_endpoint,
+             "--no-record"],
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
         )  # fmt: skip
         scans: list[object] = []

@@ -47,6 +47,7 @@ class SimProcess:
                 endpoint,
                 "--namespace",
                 namespace,
+                "--no-record",  # recording is tested in tests/recordings
                 *args,
             ],
             stdout=subprocess.PIPE,
