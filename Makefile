@@ -19,7 +19,7 @@ $(STAMP): pyproject.toml scripts/apt-deps.sh
 	touch $(STAMP)
 
 run: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/rnd3qn demo
+	MUJOCO_GL=egl $(BIN)/rnd3qn train --stage 2
 
 test: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest

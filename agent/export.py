@@ -1,14 +1,21 @@
 """ONNX export of a trained Q network, with metadata and a parity check.
 
 The file is self-contained (weights inside, no external data), takes `obs` float32 [B, obs_dim]
-raw states with a dynamic batch and returns `q` float32 [B, n_actions]; input normalisation, if
-the task uses it, is part of the graph. Its metadata (keys in `agent.policy.METADATA_KEYS`) says
-what the policy was trained for: robot, stage, state layout, action table, range handling,
-training steps, the sha256 of the algorithm+task config JSON, and the rnd3qn version.
+raw states with a dynamic batch and returns `q` float64 [B, n_actions]; input normalisation, if
+the task uses it, is part of the graph. The arithmetic runs in float64 inside the graph (the
+input is cast once, the weights are stored as float64): a trained net's Q-values reach hundreds,
+where float32 itself resolves only 3e-5 to 6e-5, so only float64 arithmetic and output can agree
+with torch to 1e-5 in absolute terms. The cost at batch 1 is nil (a few microseconds either
+way). Its metadata (keys in `agent.policy.METADATA_KEYS`, plus `parity`) says what the policy
+was trained for: robot, stage, state layout, action table, range handling, training steps, the
+sha256 of the algorithm+task config JSON, the rnd3qn version, and the parity measured at export.
 
 Before the file replaces anything at the target path, ONNX Runtime (through `OnnxPolicy`, so the
-metadata is checked as the robot will check it) must reproduce torch's Q-values on the given
-states (recorded ones, e.g. from an evaluation run) and on random plausible states.
+metadata is checked as the robot will check it) must reproduce torch's Q-values, computed in
+float64 from the same float32 states, to `PARITY_TOLERANCE` in absolute terms, on the given
+states (recorded ones, e.g. from the replay) and on random plausible states. The deviation from
+the float32 network the learner trains is measured and reported too (it is float32 rounding of
+that network, not an export error, so it is not held to the tolerance).
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import json
 import logging
 import math
 import os
+import tempfile
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -27,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import onnx
 import torch
+from torch import nn
 
 import rnd3qn
 from agent.checkpoint import write_atomically
@@ -37,9 +46,9 @@ from agent.robots import robot_spec
 from agent.task import STATE_LAYOUT, TaskConfig, input_scale
 
 PARITY_TOLERANCE = 1e-5
-"""Default largest allowed |Q_onnx - Q_torch| / max(1, max |Q_torch|): absolute while the
-Q-values stay within +-1, relative beyond, because float32 itself resolves a Q-value of 300 only
-to 3e-5 and a trained net's Q-values reach hundreds with raw rewards."""
+"""Default largest allowed |Q_onnx - Q_torch_float64| (absolute, at any Q scale)."""
+PARITY_KEY = "parity"
+"""Metadata key of the parity measured at export (JSON; informational, not required to load)."""
 
 
 class ParityError(ValueError):
@@ -53,9 +62,12 @@ class ExportReport:
     path: Path
     """The written model."""
     max_abs_error: float
-    """Largest |Q_onnx - Q_torch| over the checked states."""
+    """Largest |Q_onnx - Q_torch| over the checked states, torch in float64 on the same float32
+    states (the quantity held to the tolerance)."""
+    max_abs_error_float32: float
+    """Largest |Q_onnx - Q_torch| against the float32 network as trained (float32 rounding)."""
     max_abs_q: float
-    """Largest |Q_torch| over the checked states (the scale the tolerance is relative to)."""
+    """Largest |Q_torch| over the checked states."""
     states_checked: int
     """Number of states in the parity check (recorded plus random)."""
     metadata: dict[str, str]
@@ -80,7 +92,7 @@ def range_handling(task: TaskConfig) -> dict[str, object]:
 def model_metadata(
     config: DQNConfig, task: TaskConfig, robot: str, training_steps: int
 ) -> dict[str, str]:
-    """The metadata strings of an exported model."""
+    """The metadata strings of an exported model (all but the measured `parity`)."""
     if len(STATE_LAYOUT) != task.beams + 4:
         raise ValueError(
             f"the task has {task.beams} beams but agent.task.STATE_LAYOUT describes "
@@ -116,6 +128,18 @@ def random_states(count: int, task: TaskConfig, rng: np.random.Generator) -> np.
     return states
 
 
+class _Float64Graph(nn.Module):
+    """The exported graph: float32 states, cast once, then the network in float64."""
+
+    def __init__(self, net: QNetwork) -> None:
+        super().__init__()
+        self.net = copy.deepcopy(net).cpu().eval().double()
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Q-values float64 [B, n_actions] for float32 states [B, obs_dim]."""
+        return self.net(obs.to(torch.float64))
+
+
 @contextlib.contextmanager
 def _quiet_exporter() -> Iterator[None]:
     """Silence the exporter's notes that concern torch itself (absent torchvision ops, an
@@ -131,12 +155,30 @@ def _quiet_exporter() -> Iterator[None]:
         registration.setLevel(level)
 
 
-def parity_error(net: QNetwork, policy: OnnxPolicy, states: np.ndarray) -> tuple[float, float]:
-    """(largest |Q_onnx - Q_torch|, largest |Q_torch|) over `states` [N, obs_dim]."""
+def torch_q(net: nn.Module, states: np.ndarray, dtype: torch.dtype) -> np.ndarray:
+    """Q-values of `net` on float32 `states` [N, obs_dim], computed in `dtype` (a copy of the
+    net cast to it; `net` is not modified)."""
+    model = copy.deepcopy(net).cpu().eval().to(dtype)
+    obs = torch.as_tensor(np.asarray(states, dtype=np.float32)).to(dtype)
     with torch.no_grad():
-        expected = net(torch.as_tensor(states, dtype=torch.float32)).numpy()
-    error = float(np.max(np.abs(policy.q_values(states) - expected)))
-    return error, float(np.max(np.abs(expected)))
+        return model(obs).numpy()
+
+
+def parity(net: nn.Module, policy: OnnxPolicy, states: np.ndarray) -> dict[str, float]:
+    """Largest |Q_onnx - Q_torch| over `states` [N, obs_dim] against torch in float64
+    (`max_abs_error`) and in float32 (`max_abs_error_float32`), and the largest |Q|.
+
+    ONNX Runtime runs the states at batch 1 (the first one) and as one batch: the dynamic
+    batch must give the same answer for both."""
+    reference = torch_q(net, states, torch.float64)
+    trained = torch_q(net, states, torch.float32)
+    onnx_q = np.concatenate([policy.q_values(states[:1]), policy.q_values(states)])
+    both = np.concatenate([reference[:1], reference])
+    return {
+        "max_abs_error": float(np.max(np.abs(onnx_q - both))),
+        "max_abs_error_float32": float(np.max(np.abs(onnx_q[1:] - trained))),
+        "max_abs_q": float(np.max(np.abs(reference))),
+    }
 
 
 def export_onnx(
@@ -163,12 +205,14 @@ def export_onnx(
         states: recorded raw states [N, obs_dim] to include in the parity check.
         random_count: random plausible states added to the check.
         seed: seed of the random states.
-        tolerance: largest allowed |Q_onnx - Q_torch| / max(1, max |Q_torch|) (see
-            PARITY_TOLERANCE); ParityError beyond it, and nothing is written.
+        tolerance: largest allowed |Q_onnx - Q_torch_float64| (absolute); ParityError beyond
+            it, and nothing is written.
     """
+    if not (math.isfinite(tolerance) and tolerance >= 0.0):
+        raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
     metadata = model_metadata(config, task, robot, training_steps)
-    model_net = copy.deepcopy(net).cpu().eval()
-    obs_dim = model_net.obs_dim
+    graph = _Float64Graph(net).eval()
+    obs_dim = graph.net.obs_dim
     checked = random_states(random_count, task, np.random.default_rng(seed))
     if states is not None:
         recorded = np.asarray(states, dtype=np.float32).reshape(-1, obs_dim)
@@ -178,7 +222,7 @@ def export_onnx(
 
     with _quiet_exporter():
         program = torch.onnx.export(
-            model_net,
+            graph,
             (torch.zeros(2, obs_dim),),
             None,
             input_names=[INPUT_NAME],
@@ -190,31 +234,43 @@ def export_onnx(
         )
     model = program.model_proto
     model.doc_string = f"rnd3qn {config.preset} Q network, {metadata['robot']}, stage {task.stage}"
+
+    def measure(model_path: Path) -> dict[str, float]:
+        policy = OnnxPolicy(
+            model_path, expect_robot=metadata["robot"], expect_actions=task.action_table
+        )
+        measured = parity(net, policy, checked)
+        if not measured["max_abs_error"] <= tolerance:
+            raise ParityError(
+                f"ONNX Runtime differs from torch (float64) by {measured['max_abs_error']:.3g} "
+                f"(Q-values up to {measured['max_abs_q']:.3g}, allowed {tolerance:g}) over "
+                f"{checked.shape[0]} states: the model was not written"
+            )
+        return measured
+
+    # Measure once on a scratch copy so the numbers can go into the metadata, then check the
+    # final bytes again as the robot will load them.
+    onnx.helper.set_model_props(model, metadata)
+    with tempfile.TemporaryDirectory(prefix="rnd3qn-export-") as scratch:
+        scratch_path = Path(scratch) / "model.onnx"
+        scratch_path.write_bytes(model.SerializeToString())
+        measured = measure(scratch_path)
+    metadata[PARITY_KEY] = json.dumps(
+        {
+            "reference": "torch float64 on the same float32 states",
+            "tolerance": tolerance,
+            "states": int(checked.shape[0]),
+            **measured,
+        }
+    )
     onnx.helper.set_model_props(model, metadata)
     onnx.checker.check_model(model, full_check=True)
-
-    measured: dict[str, float] = {}
-
-    def check(temp: Path) -> None:
-        policy = OnnxPolicy(temp, expect_robot=metadata["robot"], expect_actions=task.action_table)
-        # Batch 1 as well as the whole set: the dynamic batch must work for both.
-        (error_one, _), (error_all, scale) = (
-            parity_error(model_net, policy, batch) for batch in (checked[:1], checked)
-        )
-        error = max(error_one, error_all)
-        measured.update(error=error, scale=scale)
-        if not error <= tolerance * max(1.0, scale):
-            raise ParityError(
-                f"ONNX Runtime differs from torch by {error:.3g} (Q-values up to {scale:.3g}, "
-                f"allowed {tolerance:g} x max(1, that)) over {checked.shape[0]} states: the "
-                "model was not written"
-            )
-
-    written = write_atomically(path, [model.SerializeToString()], check=check)
+    written = write_atomically(path, [model.SerializeToString()], check=measure)
     return ExportReport(
         path=written,
-        max_abs_error=measured["error"],
-        max_abs_q=measured["scale"],
+        max_abs_error=measured["max_abs_error"],
+        max_abs_error_float32=measured["max_abs_error_float32"],
+        max_abs_q=measured["max_abs_q"],
         states_checked=checked.shape[0],
         metadata=metadata,
     )

@@ -26,7 +26,7 @@ METADATA_FORMAT = "1"
 INPUT_NAME = "obs"
 """Model input: float32 [batch, obs_dim] raw states (any normalisation is inside the model)."""
 OUTPUT_NAME = "q"
-"""Model output: float32 [batch, n_actions] Q-values."""
+"""Model output: float64 [batch, n_actions] Q-values (computed in float64, see agent.export)."""
 METADATA_KEYS: tuple[str, ...] = (
     "rnd3qn_metadata",
     "rnd3qn_version",
@@ -132,8 +132,9 @@ class OnnxPolicy:
             )
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q-values float32 [B, n_actions] for raw states [B, obs_dim] (or [n_actions] for one
-        state [obs_dim]). Raises ValueError on a wrong shape or a non-finite entry."""
+        """Q-values float64 [B, n_actions] for raw states [B, obs_dim] (or [n_actions] for one
+        state [obs_dim]), fed to the model as float32. Raises ValueError on a wrong shape or a
+        non-finite entry."""
         states = np.asarray(obs, dtype=np.float32)
         single = states.ndim == 1
         batch = states[None] if single else states

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import subprocess
 import sys
@@ -12,12 +13,36 @@ import onnx
 import pytest
 import torch
 
+from agent.checkpoint import load_learner
 from agent.dqn import Learner, config_hash, preset
 from agent.export import ExportReport, ParityError, export_onnx, random_states
+from agent.export_cli import recorded_states
+from agent.learn import AlgoOptions, checkpoint_path
+from agent.network import QNetwork
 from agent.policy import METADATA_KEYS, OnnxPolicy, PolicyError
 from agent.task import STATE_LAYOUT, TaskConfig, input_scale
+from agent.train import TrainConfig, train_in_process
 
 ROOT = Path(__file__).resolve().parents[2]
+TOLERANCE = 1e-5
+"""The issue's parity bound: max |Q_onnx - Q_torch| in absolute terms."""
+
+
+def float64_q(net: QNetwork, states: np.ndarray) -> np.ndarray:
+    """Torch's Q-values computed in float64 from the float32 states (the test's own reference)."""
+    model = copy.deepcopy(net).double().eval()
+    with torch.no_grad():
+        return model(torch.from_numpy(np.asarray(states, np.float32)).double()).numpy()
+
+
+def onnx_error(path: Path, net: QNetwork, states: np.ndarray) -> float:
+    """Largest |Q_onnx - Q_torch_float64| at batch 1 (each state alone) and as one batch."""
+    policy = OnnxPolicy(path)
+    expected = float64_q(net, states)
+    one_by_one = np.stack([policy.q_values(s) for s in states])
+    return float(
+        max(np.abs(one_by_one - expected).max(), np.abs(policy.q_values(states) - expected).max())
+    )
 
 
 @pytest.fixture(scope="module")
@@ -51,16 +76,70 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, ExportR
     return learner, report
 
 
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, np.ndarray]:
+    """A real short stage-1 training (sims, actors, learner in process) and 512 states from
+    its replay, i.e. states the actors met."""
+    run_dir = tmp_path_factory.mktemp("train")
+    cfg = TrainConfig(
+        stage=1,
+        steps=1_200,
+        worlds=8,
+        in_process=True,
+        no_record=True,
+        quiet=True,
+        eval_episodes=0,
+        algo=AlgoOptions(train_start=200, replay_capacity=5_000),
+    )
+    train_in_process(cfg, run_dir)
+    learner = load_learner(checkpoint_path(run_dir), device="cpu")
+    states = recorded_states(learner, 512)
+    assert learner.updates > 100 and states is not None and states.shape == (512, 28)
+    return learner, states
+
+
+@pytest.mark.parametrize("q_scale", [1.0, 40.0])
+def test_parity_within_1e_5_absolute_on_recorded_and_random_states(
+    trained: tuple[Learner, np.ndarray], q_scale: float, tmp_path: Path
+) -> None:
+    learner, recorded = trained
+    net = copy.deepcopy(learner.online)
+    # Scaling the output layers makes |Q| reach the hundreds, as a long training's does.
+    with torch.no_grad():
+        for layer in (net.advantage[-1], net.value[-1]):
+            layer.weight.mul_(q_scale)
+            layer.bias.mul_(q_scale)
+    path = tmp_path / "policy.onnx"
+    report = export_onnx(
+        net,
+        path,
+        config=learner.config,
+        task=learner.task,
+        robot="waffle_pi",
+        training_steps=learner.updates,
+        states=recorded,
+    )
+    assert report.states_checked == 512 + 256 and report.max_abs_error <= TOLERANCE
+    parity = json.loads(report.metadata["parity"])
+    assert json.loads(OnnxPolicy(path).metadata["parity"]) == parity
+    assert parity["max_abs_error"] == report.max_abs_error and parity["states"] == 768
+    random = random_states(100, learner.task, np.random.default_rng(5))
+    for states in (recorded, random):
+        assert onnx_error(path, net, states) <= TOLERANCE
+    if q_scale > 1.0:
+        assert report.max_abs_q >= 256
+        # The float32 net itself misses 1e-5 at this scale: why the graph computes in float64.
+        assert report.max_abs_error_float32 > TOLERANCE
+
+
 def test_onnx_runtime_matches_torch_at_batch_1_and_37(
     exported: tuple[Learner, ExportReport],
 ) -> None:
     learner, report = exported
-    assert report.states_checked == 10 + 256 and report.max_abs_error <= 1e-5
-    policy = OnnxPolicy(report.path, expect_robot="waffle_pi")
+    assert report.states_checked == 10 + 256 and report.max_abs_error <= TOLERANCE
     states = random_states(37, learner.task, np.random.default_rng(11))
-    for batch in (states[:1], states):
-        assert np.max(np.abs(policy.q_values(batch) - learner.q_values(batch))) <= 1e-5
-    action, q = policy.act(states[0])
+    assert onnx_error(report.path, learner.online, states) <= TOLERANCE
+    action, q = OnnxPolicy(report.path, expect_robot="waffle_pi").act(states[0])
     assert q.shape == (5,) and action == int(np.argmax(learner.q_values(states[:1])[0]))
 
 
@@ -74,6 +153,10 @@ def test_one_self_contained_file_with_a_dynamic_batch(
     (inp,), (out,) = model.graph.input, model.graph.output
     assert (inp.name, out.name) == ("obs", "q")
     assert inp.type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    # float64 arithmetic inside: every weight is double, and so is the output.
+    assert out.type.tensor_type.elem_type == onnx.TensorProto.DOUBLE
+    weights = [t for t in model.graph.initializer if t.name.startswith("net.")]
+    assert len(weights) == 11 and {t.data_type for t in weights} == {onnx.TensorProto.DOUBLE}
     in_dims = [d.dim_param or d.dim_value for d in inp.type.tensor_type.shape.dim]
     out_dims = [d.dim_param or d.dim_value for d in out.type.tensor_type.shape.dim]
     assert isinstance(in_dims[0], str) and in_dims[1:] == [28] and out_dims[1:] == [5]
@@ -93,6 +176,8 @@ def test_metadata_describes_the_policy(exported: tuple[Learner, ExportReport]) -
     assert meta["config_hash"] == config_hash(learner.config, learner.task)
     assert json.loads(meta["config"])["task"]["normalize_inputs"] is True
     assert json.loads(meta["input_scale"]) == input_scale(learner.task).tolist()
+    parity = json.loads(meta["parity"])
+    assert parity["tolerance"] == TOLERANCE and parity["max_abs_q"] == report.max_abs_q
 
 
 def test_mismatching_expectations_are_refused(exported: tuple[Learner, ExportReport]) -> None:
@@ -145,7 +230,7 @@ def test_bad_states_are_refused(exported: tuple[Learner, ExportReport]) -> None:
 def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
     task = TaskConfig()
     learner = Learner(preset("d3qn", replay_capacity=100), task)
-    # Large weights make float32 rounding visible, so zero tolerance must fail.
+    # Large weights make even float64 rounding visible, so zero tolerance must fail.
     with torch.no_grad():
         for p in learner.online.parameters():
             p.mul_(8.0)
@@ -166,6 +251,16 @@ def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown robot"):
         export_onnx(
             learner.online, path, config=learner.config, task=task, robot="kobuki", training_steps=0
+        )
+    with pytest.raises(ValueError, match="tolerance"):
+        export_onnx(
+            learner.online,
+            path,
+            config=learner.config,
+            task=task,
+            robot="burger",
+            training_steps=0,
+            tolerance=-1.0,
         )
 
 
