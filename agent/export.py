@@ -41,7 +41,14 @@ import rnd3qn
 from agent.checkpoint import write_atomically
 from agent.dqn import DQNConfig, combined_config_json, config_hash
 from agent.network import QNetwork
-from agent.policy import INPUT_NAME, METADATA_FORMAT, OUTPUT_NAME, OnnxPolicy
+from agent.policy import (
+    FINGERPRINT_KEY,
+    INPUT_NAME,
+    METADATA_FORMAT,
+    OUTPUT_NAME,
+    OnnxPolicy,
+    fingerprint_states,
+)
 from agent.robots import robot_spec
 from agent.task import STATE_LAYOUT, TaskConfig, input_scale
 
@@ -235,9 +242,12 @@ def export_onnx(
     model = program.model_proto
     model.doc_string = f"rnd3qn {config.preset} Q network, {metadata['robot']}, stage {task.stage}"
 
-    def measure(model_path: Path) -> dict[str, float]:
+    def measure(model_path: Path, verify_fingerprint: bool = True) -> dict[str, float]:
         policy = OnnxPolicy(
-            model_path, expect_robot=metadata["robot"], expect_actions=task.action_table
+            model_path,
+            expect_robot=metadata["robot"],
+            expect_actions=task.action_table,
+            verify_fingerprint=verify_fingerprint,
         )
         measured = parity(net, policy, checked)
         if not measured["max_abs_error"] <= tolerance:
@@ -254,7 +264,9 @@ def export_onnx(
     with tempfile.TemporaryDirectory(prefix="rnd3qn-export-") as scratch:
         scratch_path = Path(scratch) / "model.onnx"
         scratch_path.write_bytes(model.SerializeToString())
-        measured = measure(scratch_path)
+        measured = measure(scratch_path, verify_fingerprint=False)
+        probe = OnnxPolicy(scratch_path, verify_fingerprint=False)
+        metadata[FINGERPRINT_KEY] = json.dumps(probe.q_values(fingerprint_states(obs_dim)).tolist())
     metadata[PARITY_KEY] = json.dumps(
         {
             "reference": "torch float64 on the same float32 states",

@@ -43,6 +43,18 @@ METADATA_KEYS: tuple[str, ...] = (
     "config",
 )
 """Every metadata key an exported model carries (values are strings; lists/dicts as JSON)."""
+FINGERPRINT_KEY = "fingerprint"
+"""Metadata key of the Q-values the exported network gives on `fingerprint_states` (JSON)."""
+
+
+def fingerprint_states(obs_dim: int) -> np.ndarray:
+    """float32 [16, obs_dim] fixed probe states (numpy's PCG64 stream is the same everywhere).
+
+    The exporter stores the model's Q-values on them; loading recomputes and compares, so a
+    file whose weights were edited or damaged after export is refused. It is a checksum of what
+    the network computes, not a signature: whoever can rewrite the file can rewrite it too.
+    """
+    return np.random.default_rng(20230213).uniform(0.0, 3.5, (16, obs_dim)).astype(np.float32)
 
 
 class PolicyError(ValueError):
@@ -67,6 +79,7 @@ class OnnxPolicy:
         expect_robot: str | None = None,
         expect_layout: tuple[str, ...] | None = STATE_LAYOUT,
         expect_actions: np.ndarray | None = None,
+        verify_fingerprint: bool = True,
     ) -> None:
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
@@ -112,6 +125,19 @@ class OnnxPolicy:
                 f"caller maps {np.asarray(expect_actions).tolist()}"
             )
         self._check_signature()
+        if verify_fingerprint:
+            self._check_fingerprint()
+
+    def _check_fingerprint(self) -> None:
+        if FINGERPRINT_KEY not in self.metadata:
+            raise PolicyError(f"{self.path} carries no fingerprint: export it again with rnd3qn")
+        expected = np.asarray(self._json(FINGERPRINT_KEY), dtype=np.float64)
+        got = self.q_values(fingerprint_states(self.obs_dim))
+        if expected.shape != got.shape or not np.allclose(got, expected, rtol=1e-9, atol=1e-9):
+            raise PolicyError(
+                f"{self.path}: the network does not compute what was exported (its weights were "
+                "modified or damaged after export): refusing it"
+            )
 
     def _json(self, key: str) -> Any:
         try:

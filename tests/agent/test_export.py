@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import onnx
+import onnx.numpy_helper
 import pytest
 import torch
 
@@ -215,6 +216,32 @@ def test_damaged_or_foreign_models_are_refused(
     onnx.save(model, str(future))
     with pytest.raises(PolicyError, match="metadata format 7"):
         OnnxPolicy(future)
+
+
+def test_weights_edited_after_export_are_refused(
+    exported: tuple[Learner, ExportReport], tmp_path: Path
+) -> None:
+    """The metadata still matches, but one weight was nudged: the fingerprint catches it."""
+    _, report = exported
+    OnnxPolicy(report.path)  # the untouched file loads
+    model = onnx.load(str(report.path))
+    weights = max(model.graph.initializer, key=lambda t: int(np.prod(t.dims)))
+    values = onnx.numpy_helper.to_array(weights).copy()
+    values.flat[0] += 1e-3
+    weights.CopyFrom(onnx.numpy_helper.from_array(values, weights.name))
+    edited = tmp_path / "edited.onnx"
+    onnx.save(model, str(edited))
+    with pytest.raises(PolicyError, match="modified or damaged after export"):
+        OnnxPolicy(edited)
+
+    model = onnx.load(str(report.path))
+    kept = [p for p in model.metadata_props if p.key != "fingerprint"]
+    del model.metadata_props[:]
+    model.metadata_props.extend(kept)
+    unsigned = tmp_path / "unsigned.onnx"
+    onnx.save(model, str(unsigned))
+    with pytest.raises(PolicyError, match="no fingerprint"):
+        OnnxPolicy(unsigned)
 
 
 def test_bad_states_are_refused(exported: tuple[Learner, ExportReport]) -> None:
