@@ -155,7 +155,6 @@ class NavWorlds:
         """Raw states the next step starts from (None before the first reset)."""
         self.sensors: SensorBatch | None = None
         """The latest sensor batch."""
-        self._goal_rngs: list[np.random.Generator] = []
 
     def _observe(self, sensors: SensorBatch) -> np.ndarray:
         return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.config)
@@ -166,10 +165,7 @@ class NavWorlds:
         if rng is not None or self.sensors is None:
             if rng is None:
                 raise ValueError("the first reset needs a random generator")
-            batch_seed, goal_seed = (int(s) for s in rng.integers(0, 2**63, size=2))
-            sensors = self.batch.reset(batch_seed)
-            children = np.random.SeedSequence(goal_seed).spawn(self.num_worlds)
-            self._goal_rngs = [np.random.default_rng(child) for child in children]
+            sensors = self.batch.reset(int(rng.integers(0, 2**63)))
         else:
             everyone = np.ones(self.num_worlds, dtype=bool)
             sensors = self.batch.step(0.0, 0.0, reset=everyone)
@@ -195,12 +191,9 @@ class NavWorlds:
         if reset.any():
             self.tracker.reset(states, reset)
         if goal.any():
-            # Drawn here, not by BatchWorld.step(new_goal=...), which would advance the other
-            # worlds; the goal changes in the same instant, so the scan and pose stay valid.
-            for i in np.flatnonzero(goal):
-                previous = (float(sensors.goal[i, 0]), float(sensors.goal[i, 1]))
-                sensors.goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
-                self.batch.set_goal(int(i), tuple(sensors.goal[i]))
+            # Not BatchWorld.step(new_goal=...), which would advance the other worlds: the goal
+            # changes in the same instant, so the scan and pose stay valid.
+            sensors.goal[goal] = self.batch.draw_goals(goal)[goal]
             states[goal] = build_states(
                 sensors.ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], self.config
             )

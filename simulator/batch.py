@@ -208,10 +208,16 @@ class BatchWorld:
             self._advance(ids, ids, v[ids], omega[ids])
         if reset.any():
             self._reset_worlds(reset)
-        for i in np.flatnonzero(new_goal):
+        self.draw_goals(new_goal)
+        return self._observe()
+
+    def draw_goals(self, mask: np.ndarray) -> np.ndarray:
+        """Draw the next goal of the worlds in `mask` from their own streams (nothing is
+        stepped or sensed: the goal changes in the same instant); returns all goals [N, 2]."""
+        for i in np.flatnonzero(self._flags(mask, "mask")):
             previous = (float(self._goal[i, 0]), float(self._goal[i, 1]))
             self._goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
-        return self._observe()
+        return self._goal.copy()
 
     def set_goal(self, index: int, goal: tuple[float, float]) -> None:
         """Give world ``index`` a goal of the caller's (odometry frame = world frame)."""
