@@ -11,6 +11,12 @@ collision or timeout it goes back to the spawn and gets a new goal too (**choice
 keeps the goal after a failure, but evaluation would then oversample the goals it fails on).
 Per episode: outcome, decisions, path length (ground truth), return. Summary: success,
 collision and timeout rates, and mean decisions and path length over the reached goals.
+
+Sim-to-real probes (keyword arguments of `run_episodes` / `evaluate`, off by default): another
+world than the stage's (any name `simulator.worlds.resolve_world` knows; the stage still sets
+the reward profile), the lidar's range noise σ, lidar dropout (each beam of each scan reported as
+a no-return with that probability) and action latency (the action chosen at decision t is
+applied at decision t + k; a world that restarts applies its first choice at once).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ import numpy as np
 
 from agent.policy import OnnxPolicy
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from simulator.lidar import LidarConfig
 from wire.session import SessionArgs, SessionConfig
 
 
@@ -114,39 +121,72 @@ def run_episodes(
     episodes: int,
     worlds: int = 16,
     seed: int = 0,
+    *,
+    world: str | None = None,
+    lidar_noise: float | None = None,
+    dropout: float = 0.0,
+    latency: int = 0,
 ) -> list[EvalEpisode]:
     """Run `episodes` one-goal episodes on `worlds` parallel worlds of `stage`.
 
     `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0). The first
     `episodes` episodes to end are kept, in the order they ended (ties by world index), so the
-    result depends on the seed and the policy only.
+    result depends on the seed and the policy only. `world`, `lidar_noise` (σ, m), `dropout`
+    (probability per beam and scan) and `latency` (decisions) are the sim-to-real probes.
     """
     from simulator.batch import BatchWorld
+    from simulator.worlds import resolve_world
     from simulator.worlds import stage as stage_world
 
     if episodes < 1 or worlds < 1:
         raise ValueError(f"episodes and worlds must be >= 1, got {episodes}, {worlds}")
+    if lidar_noise is not None and not lidar_noise >= 0:
+        raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {lidar_noise}")
+    if not 0.0 <= dropout < 1.0:
+        raise ValueError(f"dropout must be a probability in [0, 1), got {dropout}")
+    if latency < 0:
+        raise ValueError(f"latency must be >= 0 decisions, got {latency}")
     worlds = min(worlds, episodes)
-    sim = BatchWorld(stage_world(stage), robot, worlds, seed=seed, threads=1)
+    lidar = LidarConfig.training()
+    if lidar_noise is not None:
+        lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
+    arena = stage_world(stage) if world is None else resolve_world(world)
+    sim = BatchWorld(arena, robot, worlds, seed=seed, lidar=lidar, threads=1)
+    # Its own stream, so a dropout run sees the same goals and noise as a clean one.
+    drop_rng = np.random.default_rng([seed, 0xD50])
+
+    def sense(ranges: np.ndarray) -> np.ndarray:
+        if dropout == 0.0:
+            return ranges
+        lost = drop_rng.random(ranges.shape) < dropout
+        return np.where(lost, np.float32(lidar.no_return_value), ranges)
+
     tracker = TaskTracker(task, worlds)
     b = task.beams
     sensors = sim.reset()
-    states = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, task)
+    states = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
     tracker.reset(states)
     start = states[:, b + 1].astype(np.float64)
     path = np.zeros(worlds)
     last_xy = sensors.true_pose[:, :2].copy()
     flags = np.zeros(worlds, dtype=bool)
     reset_flags = np.zeros(worlds, dtype=bool)
+    # Chosen actions not applied yet, oldest first; a world starting an episode has none.
+    pending = np.zeros((latency, worlds), dtype=np.int64)
+    fresh = np.ones(worlds, dtype=bool)
     done: list[EvalEpisode] = []
     # A hard cap in case a policy or world never ends an episode (cannot happen with a timeout).
     for _ in range(episodes * (task.timeout + 2) + 10):
         actions = np.asarray(act(states), dtype=np.int64)
+        if latency:
+            pending[:, fresh] = actions[fresh]
+            queue = np.concatenate([pending, actions[None]])
+            actions, pending = queue[0], queue[1:]
         v, omega = action_to_twist(actions, task)
         stepped = ~(flags | reset_flags)
         sensors = sim.step(v, omega, reset=reset_flags, new_goal=flags)
-        new = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, task)
-        restarted = ~stepped
+        new = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
+        restarted = fresh = ~stepped
         if restarted.any():
             tracker.reset(new, restarted)
             start[restarted] = new[restarted, b + 1]
@@ -209,8 +249,10 @@ def evaluate(
     seed: int = 0,
     robot: str | None = None,
     csv_path: Path | None = None,
+    **probes: Any,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
-    """Evaluate an exported model greedily; optionally write the per-episode CSV."""
+    """Evaluate an exported model greedily; optionally write the per-episode CSV. `probes`:
+    the sim-to-real keyword arguments of `run_episodes` (world, lidar_noise, dropout, latency)."""
     policy = OnnxPolicy(model)
     task = policy_task(policy, stage)
     if not np.array_equal(policy.action_table, task.action_table):
@@ -219,7 +261,7 @@ def evaluate(
     def act(states: np.ndarray) -> np.ndarray:
         return np.argmax(policy.q_values(states), axis=1)
 
-    done = run_episodes(act, task, stage, robot or policy.robot, episodes, worlds, seed)
+    done = run_episodes(act, task, stage, robot or policy.robot, episodes, worlds, seed, **probes)
     if csv_path is not None:
         write_csv(done, csv_path)
     return summarize(done, stage, str(model)), done
