@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import signal
 import subprocess
 import sys
 import tempfile
@@ -33,7 +32,7 @@ import numpy as np
 
 from recordings.mcap_writer import Schemas, SessionWriter
 from recordings.reader import open_recording
-from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
 from wire import codec, robot, train
 from wire.session import Flow, SessionArgs, SessionConfig, open_node
@@ -77,42 +76,6 @@ class RecordBenchConfig:
 # ------------------------------------------------------------------------------ throughput
 
 
-def _child(args: list[str], ready: str) -> subprocess.Popen:
-    """An `rnd3qn` child; returns once its first stdout line contains `ready`."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rnd3qn.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    assert proc.stdout is not None
-    line = proc.stdout.readline()
-    if ready not in line:
-        proc.kill()
-        _, err = proc.communicate(timeout=10)
-        raise RuntimeError(f"`rnd3qn {args[0]}` did not start: {(line + err).strip()}")
-    return proc
-
-
-def _stop(proc: subprocess.Popen) -> str:
-    """SIGINT, then its stdout once it exits."""
-    proc.send_signal(signal.SIGINT)
-    try:
-        out, _ = proc.communicate(timeout=60)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
 def _written(path: Path, key: str) -> tuple[int, float]:
     """Messages of `key` in a recording, and the rate the recorder wrote them at (from the
     first and last receive times in the file's statistics)."""
@@ -132,7 +95,7 @@ def recorder_throughput(
     of `flow` to an `rnd3qn record` child; count what it wrote."""
     endpoint = session.connect[0]
     args = ["--connect", endpoint, "--namespace", session.namespace]
-    recorder = _child(["record", "--out", str(out), *args], "recording")
+    recorder = start_child(["record", "--out", str(out), *args], "recording")
     ranges = np.linspace(0.2, 3.4, 360, dtype=np.float32)
     # Distinct payloads (the stamp changes), encoded up front: the publisher measures the
     # recorder, not the encoder.
@@ -158,7 +121,7 @@ def recorder_throughput(
             sent_seconds = time.monotonic() - start
             time.sleep(1.0)  # the last samples cross the router
     finally:
-        _stop(recorder)
+        stop_child(recorder)
     written, written_per_s = _written(out, session.keys.scan)
     return {
         "qos": flow.value,
@@ -230,16 +193,12 @@ def main(argv: list[str]) -> int:
     cfg = parse(RecordBenchConfig, argv, PROG, __doc__.splitlines()[0])
     if cfg.zenoh.namespace == SessionConfig().namespace:
         cfg = dataclasses.replace(cfg, zenoh=dataclasses.replace(cfg.zenoh, namespace=NAMESPACE))
-    router = None
-    session = cfg.zenoh
     runs: dict[str, dict[str, Any]] = {}
     with tempfile.TemporaryDirectory() as tmp_name:
         tmp = Path(tmp_name)
-        if not session.connect:
-            endpoint = _free_endpoint()
-            router = _child(["router", "--listen", endpoint], "listening on")
-            session = dataclasses.replace(session, connect=(endpoint,))
-        try:
+        connect = cfg.zenoh.connect[0] if cfg.zenoh.connect else None
+        with router_endpoint(connect) as endpoint:
+            session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
             for name, rate, flow in (
                 ("paced", cfg.rate, Flow.BULK),
                 ("unpaced", None, Flow.BULK),
@@ -247,9 +206,6 @@ def main(argv: list[str]) -> int:
             ):
                 out = tmp / f"{name}.mcap"
                 runs[name] = recorder_throughput(session, cfg.messages, rate, flow, out)
-        finally:
-            if router is not None:
-                _stop(router)
         start = time.monotonic()
         counts = synthesise_session(tmp / "session.mcap", cfg.session_minutes, session.namespace)
         synth_seconds = time.monotonic() - start

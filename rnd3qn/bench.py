@@ -6,12 +6,17 @@ this module only dispatches, so `bench drive` on the robot never imports MuJoCo 
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import json
 import platform
+import select
+import signal
+import socket
+import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 SUITES: dict[str, str] = {
@@ -68,6 +73,51 @@ def emit(result: dict[str, Any], as_json: bool) -> None:
     """Print `result` as one JSON object when asked (tables are printed by the suite)."""
     if as_json:
         print(json.dumps(result, sort_keys=True))
+
+
+def start_child(args: list[str], ready: str, timeout: float = 60.0) -> subprocess.Popen[str]:
+    """An `rnd3qn <args>` child process, returned once its first stdout line contains `ready`."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rnd3qn.cli", *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    assert proc.stdout is not None
+    readable, _, _ = select.select([proc.stdout], [], [], timeout)
+    line = proc.stdout.readline() if readable else ""
+    if ready not in line:
+        proc.kill()
+        _, err = proc.communicate(timeout=10)
+        raise RuntimeError(f"`rnd3qn {' '.join(args[:2])}` did not start: {(line + err).strip()}")
+    return proc
+
+
+def stop_child(proc: subprocess.Popen[str], timeout: float = 30.0) -> str:
+    """SIGINT, wait (SIGKILL after `timeout` s), and return what it printed on stdout."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+@contextlib.contextmanager
+def router_endpoint(connect: str | None) -> Iterator[str]:
+    """`connect` itself, or the endpoint of an `rnd3qn router` started on a free loopback port
+    for the duration of the block."""
+    if connect is not None:
+        yield connect
+        return
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    router = start_child(["router", "--listen", endpoint], "listening on")
+    try:
+        yield endpoint
+    finally:
+        stop_child(router)
 
 
 def main(argv: list[str]) -> int:

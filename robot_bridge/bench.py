@@ -14,9 +14,6 @@ Targets: p50 scan -> cmd_vel under 2 ms, inference under 50 us.
 from __future__ import annotations
 
 import dataclasses
-import re
-import socket
-import subprocess
 import sys
 import tempfile
 import threading
@@ -29,7 +26,7 @@ import numpy as np
 
 from agent.drive import DriveNode, Driver, load_policy
 from agent.task import TaskConfig
-from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
 from wire import robot as robot_msgs
 from wire import types
@@ -117,28 +114,6 @@ def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
     return percentiles(times)
 
 
-class _Router:
-    """An `rnd3qn router` child on a free loopback port."""
-
-    def __init__(self) -> None:
-        with socket.socket() as sock:
-            sock.bind(("127.0.0.1", 0))
-            port = sock.getsockname()[1]
-        self.endpoint = f"tcp/127.0.0.1:{port}"
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", "router", "--listen", self.endpoint],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        line = self.proc.stdout.readline() if self.proc.stdout else ""
-        if not re.search(r"listening on", line):
-            self.stop()
-            raise RuntimeError(f"the bench's router did not start: {line!r}")
-
-    def stop(self) -> None:
-        self.proc.terminate()
-        self.proc.communicate(timeout=10)
-
-
 def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
     """Scan publish -> cmd_vel arrival, ms, through the router."""
     policy, task = load_policy(model, cfg.robot)
@@ -190,23 +165,17 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
 def main(argv: list[str]) -> int:
     """`rnd3qn bench drive`."""
     cfg = parse(DriveBenchConfig, argv, "rnd3qn bench drive", __doc__.splitlines()[0])
-    router = None
-    session = cfg.zenoh
     with tempfile.TemporaryDirectory() as tmp:
         try:
             model = cfg.model or random_model(Path(tmp) / "random.onnx", cfg.robot)
         except ValueError as exc:
             print(f"rnd3qn bench drive: error: {exc}", file=sys.stderr)
             return 2
-        if not session.connect:
-            router = _Router()
-            session = dataclasses.replace(session, connect=(router.endpoint,))
-        try:
+        connect = cfg.zenoh.connect[0] if cfg.zenoh.connect else None
+        with router_endpoint(connect) as endpoint:
+            session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
             inference = inference_latency(model, cfg.robot, cfg.inferences)
             loop = loop_latency(cfg, model, session)
-        finally:
-            if router is not None:
-                router.stop()
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
          f"p50 < {LATENCY_TARGET_MS:g}", "yes" if loop["p50"] < LATENCY_TARGET_MS else "NO"],

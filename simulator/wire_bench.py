@@ -12,17 +12,14 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import select
 import signal
-import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
 from simulator.batch import BatchWorld
 from simulator.bench import batch_rate
@@ -70,32 +67,6 @@ def _session(endpoint: str) -> SessionConfig:
     return SessionConfig(connect=(endpoint,), namespace=NAMESPACE, connect_timeout=10.0)
 
 
-def _child(args: list[str], ready_prefix: str) -> subprocess.Popen[str]:
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rnd3qn.cli", *args],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
-    ready, _, _ = select.select([proc.stdout], [], [], 60)
-    line = proc.stdout.readline() if ready else ""
-    if not line.startswith(ready_prefix):
-        proc.kill()
-        raise RuntimeError(f"{' '.join(args[:2])} did not start: {line!r} {proc.stderr.read()}")
-    return proc
-
-
-def _stop(proc: subprocess.Popen[str]) -> str:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        out, _ = proc.communicate(timeout=15)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
 def run_echo(endpoint: str) -> int:
     """Echo every scan as a cmd_vel with its stamp; print one-way latencies (µs) at exit."""
     one_way: list[float] = []
@@ -119,7 +90,7 @@ def run_echo(endpoint: str) -> int:
 
 def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
     """p50/p99 of scan one-way and scan -> cmd_vel round trip through the router, µs."""
-    echo = _child(["bench", "wire", "--echo", "--connect", endpoint], "echo ready")
+    echo = start_child(["bench", "wire", "--echo", "--connect", endpoint], "echo ready")
     round_trip: list[float] = []
     try:
         with open_node(_session(endpoint), "bench", "pinger") as node:
@@ -140,7 +111,7 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
                 got.acquire(timeout=1.0)
                 time.sleep(max(0.0, period - 1e-4) if i else 0.2)
     finally:
-        one_way = json.loads(_stop(echo).strip().splitlines()[-1])
+        one_way = json.loads(stop_child(echo).strip().splitlines()[-1])
     warm = max(1, len(one_way) // 20)  # drop the first 5 %: connection warm-up
     ow, rt = np.array(one_way[warm:]), np.array(round_trip[warm:])
     return {
@@ -155,7 +126,7 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
 
 def lockstep_rate(endpoint: str, stage_number: int, n: int, seconds: float, repeats: int) -> float:
     """World-steps/s of step queries to a lockstep sim child process of N worlds."""
-    sim = _child(
+    sim = start_child(
         [
             "sim",
             "--lockstep",
@@ -190,7 +161,7 @@ def lockstep_rate(endpoint: str, stage_number: int, n: int, seconds: float, repe
                     decisions += n
                 rates.append(decisions / (time.perf_counter() - t0))
     finally:
-        _stop(sim)
+        stop_child(sim)
     return float(np.median(rates))
 
 
@@ -200,12 +171,7 @@ def main(argv: list[str]) -> int:
         if cfg.connect is None:
             raise SystemExit("rnd3qn bench wire: --echo needs --connect")
         return run_echo(cfg.connect)
-    router = None
-    endpoint = cfg.connect
-    try:
-        if endpoint is None:
-            endpoint = _free_endpoint()
-            router = _child(["router", "--listen", endpoint], "rnd3qn router: listening")
+    with router_endpoint(cfg.connect) as endpoint:
         lat = latency(endpoint, cfg.messages, cfg.rate)
         rows, results = [], []
         world = stage(cfg.stage)
@@ -221,9 +187,6 @@ def main(argv: list[str]) -> int:
                 }
             )
             rows.append([n, local, remote, f"{100 * remote / local:.0f} %"])
-    finally:
-        if router is not None:
-            _stop(router)
     print_table(
         f"robot plane through the router ({lat['messages']} scans of 360 beams, µs)",
         ["path", "p50", "p99"],
@@ -253,11 +216,3 @@ def main(argv: list[str]) -> int:
         cfg.json,
     )
     return 0
-
-
-def _free_endpoint() -> str:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
