@@ -268,7 +268,7 @@ def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
     """Train, evaluate and probe one job; write and return its result.json."""
     from agent.evaluate import evaluate
     from agent.learn import AlgoOptions
-    from agent.train import TrainConfig, _read_jsonl, train_in_process
+    from agent.train import TrainConfig, read_jsonl, train_in_process
 
     started, clock = time.time(), time.monotonic()
     run_dir = job_dir / "run"
@@ -286,7 +286,7 @@ def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
     )
     summary = train_in_process(cfg, run_dir)
     train_seconds = summary["seconds"]
-    episodes = _read_jsonl(run_dir / "episodes.jsonl")
+    episodes = read_jsonl(run_dir / "episodes.jsonl")
     robust = {}
     for condition in spec.robust:
         result, _ = evaluate(
@@ -506,7 +506,7 @@ def plot_stage_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from agent.train import _read_jsonl
+    from agent.train import read_jsonl
 
     curves.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -515,7 +515,7 @@ def plot_stage_curves(
         for index, variant in enumerate(PRESETS):
             for n, r in enumerate(groups.get((stage, variant), [])):
                 spec = JobSpec(**{**r["spec"], "robust": tuple(r["spec"]["robust"])})
-                episodes = _read_jsonl(spec.folder(runs) / "run" / "episodes.jsonl")
+                episodes = read_jsonl(spec.folder(runs) / "run" / "episodes.jsonl")
                 if not episodes:
                     continue
                 # Episodes end in order, so the running sum of their lengths tracks env steps.

@@ -174,8 +174,8 @@ def plot_curves(run_dir: Path) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    episodes = _read_jsonl(run_dir / "episodes.jsonl")
-    learner = _read_jsonl(run_dir / "learner.jsonl")
+    episodes = read_jsonl(run_dir / "episodes.jsonl")
+    learner = read_jsonl(run_dir / "learner.jsonl")
     if not episodes and not learner:
         return None
     fig, axes = plt.subplots(2, 2, figsize=(11, 7))
@@ -201,7 +201,7 @@ def plot_curves(run_dir: Path) -> Path | None:
     return path
 
 
-def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+def read_jsonl(path: Path) -> list[dict[str, Any]]:
     if not path.exists():
         return []
     rows = []
