@@ -4,8 +4,9 @@
   (one-way latency, measured by the echo from the header stamp, same host clock), which answers
   with a TwistStamped carrying the same stamp (round trip, measured here) — the scan -> cmd_vel
   path a driver closes;
-- training plane: lockstep world-steps/s of `rnd3qn sim --lockstep --worlds N` over Zenoh, against
-  the same batched world stepped in this process, for each N.
+- training plane: lockstep world-steps/s of N worlds over Zenoh — one `rnd3qn sim --lockstep
+  --worlds N`, and two sims of N/2 worlds with their queries in flight together — against the
+  same N-world batch stepped in this process, for each N.
 """
 
 from __future__ import annotations
@@ -31,6 +32,8 @@ from wire.session import Flow, SessionConfig, open_node
 from wire.train import StepCommand
 
 NAMESPACE = "bench"
+OMEGAS = (-1.5, -0.75, 0.0, 0.75, 1.5)
+"""The five turn rates, rad/s."""
 
 
 @dataclass
@@ -124,44 +127,64 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
     }
 
 
-def lockstep_rate(endpoint: str, stage_number: int, n: int, seconds: float, repeats: int) -> float:
-    """World-steps/s of step queries to a lockstep sim child process of N worlds."""
-    sim = start_child(
-        [
-            "sim",
-            "--lockstep",
-            "--worlds",
-            str(n),
-            "--stage",
-            str(stage_number),
-            "--connect",
-            endpoint,
-            "--namespace",
-            NAMESPACE,
-            "--sim-id",
-            f"b{n}",
-        ],
-        "sim ",
-    )
+def lockstep_rate(
+    endpoint: str, stage_number: int, n: int, sims: int, seconds: float, repeats: int
+) -> float:
+    """World-steps/s of N worlds over Zenoh, served by `sims` lockstep sim child processes of
+    N / sims worlds each (one physics thread each). With several sims the queries to all of
+    them are in flight together, so one sim steps while another's reply crosses the router."""
+    per_sim = n // sims
+    ids = [f"b{n}x{sims}s{k}" for k in range(sims)]
+    children = [
+        start_child(
+            [
+                "sim",
+                "--lockstep",
+                "--worlds",
+                str(per_sim),
+                "--stage",
+                str(stage_number),
+                "--threads",
+                str(max(1, 2 // sims)),
+                "--connect",
+                endpoint,
+                "--namespace",
+                NAMESPACE,
+                "--sim-id",
+                sim_id,
+            ],
+            "sim ",
+        )
+        for sim_id in ids
+    ]
     rates = []
     try:
         with open_node(_session(endpoint), "bench", "stepper") as node:
-            step = node.client(node.keys.sim_step(f"b{n}"), types.STEP_REPLY, timeout=10.0)
+            steps = [
+                node.client(node.keys.sim_step(i), types.STEP_REPLY, timeout=10.0) for i in ids
+            ]
             rng = np.random.default_rng(0)
-            v = np.full(n, 0.15, dtype=np.float32)
-            reset = np.zeros(n, dtype=bool)
-            step.call(StepCommand(0, v, np.zeros(n)).to_msg())
+            v = np.full(per_sim, 0.15, dtype=np.float32)
+            resets = [np.zeros(per_sim, dtype=bool) for _ in ids]
+            for step in steps:
+                step.call(StepCommand(0, v, np.zeros(per_sim)).to_msg())
             for _ in range(repeats):
                 t0, decisions, seq = time.perf_counter(), 0, 0
                 while time.perf_counter() - t0 < seconds:
                     seq += 1
-                    omega = rng.choice([-1.5, -0.75, 0.0, 0.75, 1.5], n)
-                    reply = step.call(StepCommand(seq, v, omega, reset=reset).to_msg())
-                    reset = np.asarray(reply.contact, dtype=bool) | (reply.sim_time > 100.0)
+                    pending = [
+                        step.send(
+                            StepCommand(seq, v, rng.choice(OMEGAS, per_sim), reset=r).to_msg()
+                        )
+                        for step, r in zip(steps, resets, strict=True)
+                    ]
+                    for k, reply in enumerate(p.result() for p in pending):
+                        resets[k] = np.asarray(reply.contact, dtype=bool) | (reply.sim_time > 100.0)
                     decisions += n
                 rates.append(decisions / (time.perf_counter() - t0))
     finally:
-        stop_child(sim)
+        for child in children:
+            stop_child(child)
     return float(np.median(rates))
 
 
@@ -177,16 +200,18 @@ def main(argv: list[str]) -> int:
         world = stage(cfg.stage)
         for n in cfg.worlds:
             local = batch_rate(BatchWorld(world, "waffle_pi", n, seed=0), cfg.seconds, cfg.repeats)
-            remote = lockstep_rate(endpoint, cfg.stage, n, cfg.seconds, cfg.repeats)
-            results.append(
-                {
-                    "worlds": n,
-                    "in_process_world_steps_per_s": local,
-                    "over_zenoh_world_steps_per_s": remote,
-                    "ratio": remote / local,
-                }
-            )
-            rows.append([n, local, remote, f"{100 * remote / local:.0f} %"])
+            for sims in (1, 2) if n % 2 == 0 else (1,):
+                remote = lockstep_rate(endpoint, cfg.stage, n, sims, cfg.seconds, cfg.repeats)
+                results.append(
+                    {
+                        "worlds": n,
+                        "sims": sims,
+                        "in_process_world_steps_per_s": local,
+                        "over_zenoh_world_steps_per_s": remote,
+                        "ratio": remote / local,
+                    }
+                )
+                rows.append([n, sims, local, remote, f"{100 * remote / local:.0f} %"])
     print_table(
         f"robot plane through the router ({lat['messages']} scans of 360 beams, µs)",
         ["path", "p50", "p99"],
@@ -201,7 +226,7 @@ def main(argv: list[str]) -> int:
     )
     print_table(
         f"lockstep, stage {cfg.stage}, 24 beams (median of {cfg.repeats} x {cfg.seconds:g} s)",
-        ["worlds", "in-process steps/s", "over Zenoh steps/s", "ratio"],
+        ["worlds", "sims", "in-process steps/s", "over Zenoh steps/s", "ratio"],
         rows,
     )
     emit(

@@ -41,6 +41,8 @@ def test_bench_wire_reports_latency_and_lockstep_throughput() -> None:
     assert latency["lost"] == 0
     assert 0 < latency["scan_one_way_p50_us"] <= latency["scan_one_way_p99_us"]
     assert latency["scan_one_way_p50_us"] < latency["scan_to_cmd_vel_round_trip_p99_us"]
-    (row,) = report["lockstep"]
-    assert row["worlds"] == 2
-    assert row["in_process_world_steps_per_s"] > 0 and row["over_zenoh_world_steps_per_s"] > 0
+    one_sim, two_sims = report["lockstep"]
+    assert (one_sim["worlds"], one_sim["sims"]) == (2, 1)
+    assert (two_sims["worlds"], two_sims["sims"]) == (2, 2)
+    for row in (one_sim, two_sims):
+        assert row["in_process_world_steps_per_s"] > 0 and row["over_zenoh_world_steps_per_s"] > 0
