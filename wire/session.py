@@ -424,7 +424,7 @@ class Node:
                 self.drops.drop("handler_error", str(query.key_expr))
                 query.reply_err(f"{type(exc).__name__}: {exc}")
                 return
-            query.reply(key, payload, priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+            query.reply(key, payload, express=True)
 
         return self.session.declare_queryable(key, on_query)
 
