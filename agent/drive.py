@@ -273,6 +273,7 @@ class DriveNode:
         keys = node.keys
         self.cmd_pub = node.publisher(keys.cmd_vel, Flow.CONTROL)
         self._scan_ready = threading.Event()
+        self._publishing = threading.Lock()  # scans (Zenoh thread) and stops (loop) both publish
         self.status = ""
         self._subs = [
             node.subscribe(keys.scan, types.LASER_SCAN, self._guard(self._on_scan)),
@@ -291,8 +292,13 @@ class DriveNode:
         return call
 
     def _on_scan(self, msg: Any) -> None:
+        # Decide right here, on the Zenoh thread that delivered the scan: handing it to the loop
+        # thread would add a thread wake-up to every scan -> cmd_vel.
         self.driver.on_scan(msg)
         self._scan_ready.set()
+        decision = self.driver.decide(new_scan=True)
+        if decision is not None:
+            self.publish(decision)
 
     def _on_odom(self, msg: Any) -> None:
         self.driver.on_odom(msg)
@@ -304,6 +310,10 @@ class DriveNode:
 
     def publish(self, decision: Decision) -> None:
         """Send one command (TwistStamped, header stamp = the scan's)."""
+        with self._publishing:
+            self._publish(decision)
+
+    def _publish(self, decision: Decision) -> None:
         self.cmd_pub.put(
             robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns)
         )
@@ -314,15 +324,17 @@ class DriveNode:
             self.log(f"{decision.status}{where}")
 
     def run(self, stop: threading.Event) -> None:
-        """Decide on every scan; publish stops at the decision rate; until `stop` is set."""
+        """Scans are decided on as they arrive; this loop publishes the stops (stale sensors,
+        e-stop, no goal) at the decision rate while no scan comes, until `stop` is set."""
         while not stop.is_set():
             fresh = self._scan_ready.wait(DECISION_PERIOD)
             if stop.is_set():
                 break
             self._scan_ready.clear()
-            decision = self.driver.decide(new_scan=fresh)
-            if decision is not None:
-                self.publish(decision)
+            if not fresh:
+                decision = self.driver.decide(new_scan=False)
+                if decision is not None:
+                    self.publish(decision)
         self.publish(Decision(0.0, 0.0, "stopped"))
 
 
