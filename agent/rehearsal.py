@@ -124,6 +124,8 @@ class _Plane:
         self.pose: tuple[float, float, float] | None = None
         self.path = 0.0
         self.actions: dict[int, int] = {}
+        self.drive_heard = threading.Event()
+        """Set by the drive's first cmd_vel: its subscriptions are declared, goals reach it."""
         self._lock = threading.Lock()
         keys = node.keys
         self._subs = [
@@ -140,6 +142,7 @@ class _Plane:
             self.pose = (x, y, yaw)
 
     def _on_cmd(self, msg: Any, _: Any) -> None:
+        self.drive_heard.set()
         v, omega = robot_msgs.twist_values(msg)
         if v == 0.0 and omega == 0.0:
             return  # a stop, not an action
@@ -220,6 +223,12 @@ def rehearse(
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"no sim answered within {startup_timeout} s") from None
         world = world_from_dict(info["world"])
+        # A goal published before the drive subscribed would be lost (episode 0 would time out
+        # with the robot parked): wait for its first command, a stop while it has no goal.
+        while not plane.drive_heard.wait(0.5):
+            drive.check()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the drive sent no cmd_vel within {startup_timeout} s")
         reset = node.client(node.keys.sim_reset(sim_id), types.RESET_REPLY, timeout=10.0)
         estop = node.publisher(node.keys.estop, Flow.CONTROL)
         goal_pub = node.publisher(node.keys.goal_pose, Flow.CONTROL)
