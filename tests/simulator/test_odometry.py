@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from simulator.odometry import WheelOdometry, wrap_angle
+from agent.task import wrap_angle
+from simulator.odometry import WheelOdometry
 
 R, L = 0.033, 0.160
 
