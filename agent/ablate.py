@@ -73,10 +73,10 @@ class Profile:
 
 
 PROFILES = {
-    # 42 jobs on 2 cores, 21 per core: 300,000 steps at the ~1,000-2,000 env steps/s one
-    # thread gave per job (shared machine, replay ratio 0.25), ~20 s of evaluation each and
-    # ~2 min of probes for 4 of them: 2.5-5.5 min a job, under two hours even when shared.
-    "default": Profile(steps=300_000, seeds=2, jobs=2),
+    # 42 jobs on 2 cores, 21 per core. A reduced run (150,000 steps, 28 jobs, shared machine)
+    # took 47.7 min, ~1,470 env steps/s summed over both jobs including evaluation and probes:
+    # 42 x 200,000 steps is then ~95 min, under two hours with room for a slower VM.
+    "default": Profile(steps=200_000, seeds=2, jobs=2),
     "full": Profile(steps=2_000_000, seeds=5, jobs=max(1, os.cpu_count() or 1)),
 }
 """The named profiles (`--full` picks "full")."""

@@ -294,11 +294,12 @@ class DriveNode:
     def _on_scan(self, msg: Any) -> None:
         # Decide right here, on the Zenoh thread that delivered the scan: handing it to the loop
         # thread would add a thread wake-up to every scan -> cmd_vel.
+        # The loop is told only after cmd_vel is out, so its wake-up does not compete for the GIL.
         self.driver.on_scan(msg)
-        self._scan_ready.set()
         decision = self.driver.decide(new_scan=True)
         if decision is not None:
             self.publish(decision)
+        self._scan_ready.set()
 
     def _on_odom(self, msg: Any) -> None:
         self.driver.on_odom(msg)

@@ -1,9 +1,9 @@
 """`rnd3qn bench drive`: the deployed policy's latencies, both figures from one run.
 
-- scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams) and odometry; the drive
-  (`agent.drive.DriveNode`, in this process but on its own Zenoh session) decides on each and
-  publishes its cmd_vel, which carries the scan's stamp back. Both sessions are clients of one
-  router, so every sample crosses it twice: what the robot's drive does, minus the lidar.
+- scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams) and odometry; an
+  `rnd3qn drive` child process decides on each and publishes its cmd_vel, which carries the
+  scan's stamp back. Both are clients of one router, so every sample crosses it twice: what the
+  robot's drive does, minus the lidar.
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it.
 
 Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
@@ -24,9 +24,9 @@ from typing import Any
 
 import numpy as np
 
-from agent.drive import DriveNode, Driver, load_policy
+from agent.drive import load_policy
 from agent.task import TaskConfig
-from rnd3qn.bench import emit, machine, print_table, router_endpoint
+from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
 from wire import robot as robot_msgs
 from wire import types
@@ -115,10 +115,9 @@ def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
 
 
 def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
-    """Scan publish -> cmd_vel arrival, ms, through the router."""
-    policy, task = load_policy(model, cfg.robot)
-    driver = Driver(policy, task, cfg.robot)
-    driver.set_goal(5.0, 1.0)
+    """Scan publish -> cmd_vel arrival, ms, through the router, against an `rnd3qn drive`
+    child process (as on the robot: its own process, Zenoh runtime and GIL)."""
+    endpoint = session.connect[0]
     sent: dict[int, float] = {}
     latencies: list[float] = []
     done = threading.Event()
@@ -131,32 +130,31 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
             if len(latencies) >= cfg.scans:
                 done.set()
 
-    with (
-        open_node(session, "drive", "bench") as drive_node,
-        open_node(session, "bench", "drive") as node,
-    ):
-        stop = threading.Event()
-        drive = DriveNode(drive_node, driver, log=lambda _: None)
-        thread = threading.Thread(target=drive.run, args=(stop,), daemon=True)
-        thread.start()
-        node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
-        scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
-        odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
-        ranges = np.full(360, 2.5, dtype=np.float32)
-        period = 1.0 / cfg.rate
-        time.sleep(0.5)  # let the subscriptions reach the router
-        for k in range(cfg.scans + 20):  # the first 20 warm up the path
-            odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
-            stamp = 1_000_000_000 + k
-            scan = robot_msgs.laser_scan(ranges, stamp_ns=stamp)
-            if k == 20:
-                latencies.clear()
-            sent[stamp] = time.perf_counter()
-            scan_pub.put(scan)
-            time.sleep(period)
-        done.wait(2.0)
-        stop.set()
-        thread.join(timeout=5)
+    drive = start_child(
+        ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
+         "--connect", endpoint, "--namespace", session.namespace, "--no-record"],
+        "drive: ",
+    )  # fmt: skip
+    try:
+        with open_node(session, "bench", "drive") as node:
+            node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
+            scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+            odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
+            ranges = np.full(360, 2.5, dtype=np.float32)
+            period = 1.0 / cfg.rate
+            time.sleep(0.5)  # let the subscriptions reach the router
+            for k in range(cfg.scans + 20):  # the first 20 warm up the path
+                odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+                stamp = 1_000_000_000 + k
+                scan = robot_msgs.laser_scan(ranges, stamp_ns=stamp)
+                if k == 20:
+                    latencies.clear()
+                sent[stamp] = time.perf_counter()
+                scan_pub.put(scan)
+                time.sleep(period)
+            done.wait(2.0)
+    finally:
+        stop_child(drive)
     if len(latencies) < cfg.scans // 2:
         raise RuntimeError(f"only {len(latencies)} of {cfg.scans} scans got a cmd_vel back")
     return percentiles(latencies)

@@ -5,8 +5,8 @@
   with a TwistStamped carrying the same stamp (round trip, measured here) — the scan -> cmd_vel
   path a driver closes;
 - training plane: lockstep world-steps/s of N worlds over Zenoh — one `rnd3qn sim --lockstep
-  --worlds N`, and two sims of N/2 worlds with their queries in flight together — against the
-  same N-world batch stepped in this process, for each N.
+  --worlds N`, and two sims of N/2 worlds stepped independently — against the same N-world batch
+  stepped in this process, measured alternately, for each N.
 """
 
 from __future__ import annotations
@@ -127,65 +127,75 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
     }
 
 
-def lockstep_rate(
+def _stepper(step, per_sim: int, deadline: float, counts: list[int], k: int) -> None:
+    """Step one sim in lockstep until `deadline`: random turn rates, resets on contact."""
+    rng = np.random.default_rng(k)
+    v = np.full(per_sim, 0.15, dtype=np.float32)
+    reset = np.zeros(per_sim, dtype=bool)
+    seq = 0
+    while time.perf_counter() < deadline:
+        seq += 1
+        reply = step.call(StepCommand(seq, v, rng.choice(OMEGAS, per_sim), reset=reset).to_msg())
+        reset = np.asarray(reply.contact, dtype=bool) | (reply.sim_time > 100.0)
+        counts[k] += per_sim
+
+
+def lockstep_rates(
     endpoint: str, stage_number: int, n: int, sims: int, seconds: float, repeats: int
-) -> float:
-    """World-steps/s of N worlds over Zenoh, served by `sims` lockstep sim child processes of
-    N / sims worlds each (one physics thread each). With several sims the queries to all of
-    them are in flight together, so one sim steps while another's reply crosses the router."""
+) -> dict[str, float]:
+    """World-steps/s of N worlds in this process and over Zenoh, measured alternately.
+
+    Over Zenoh, `sims` lockstep sim child processes of N / sims worlds each (two physics threads
+    each) are stepped by one thread per sim, as independent actors would: while one sim's reply
+    crosses the router, another can use both cores. The in-process figure is the same N-world
+    batch with two physics threads. Each repeat measures one then the other, seconds apart, so
+    their ratio is not skewed by the VM's speed drifting between them; figures are medians over
+    the repeats (the ratio: median of the per-repeat ratios).
+    """
     per_sim = n // sims
     ids = [f"b{n}x{sims}s{k}" for k in range(sims)]
     children = [
         start_child(
-            [
-                "sim",
-                "--lockstep",
-                "--worlds",
-                str(per_sim),
-                "--stage",
-                str(stage_number),
-                "--threads",
-                str(max(1, 2 // sims)),
-                "--connect",
-                endpoint,
-                "--namespace",
-                NAMESPACE,
-                "--sim-id",
-                sim_id,
-            ],
+            ["sim", "--lockstep", "--worlds", str(per_sim), "--stage", str(stage_number),
+             "--threads", "2", "--connect", endpoint, "--namespace", NAMESPACE,
+             "--sim-id", sim_id],
             "sim ",
         )
         for sim_id in ids
-    ]
-    rates = []
+    ]  # fmt: skip
+    local = BatchWorld(stage(stage_number), "waffle_pi", n, seed=0)
+    pairs = []
     try:
         with open_node(_session(endpoint), "bench", "stepper") as node:
             steps = [
                 node.client(node.keys.sim_step(i), types.STEP_REPLY, timeout=10.0) for i in ids
             ]
-            rng = np.random.default_rng(0)
-            v = np.full(per_sim, 0.15, dtype=np.float32)
-            resets = [np.zeros(per_sim, dtype=bool) for _ in ids]
-            for step in steps:
-                step.call(StepCommand(0, v, np.zeros(per_sim)).to_msg())
+            for step in steps:  # warm-up: every sim answers before the clock starts
+                step.call(StepCommand(0, np.zeros(per_sim), np.zeros(per_sim)).to_msg())
             for _ in range(repeats):
-                t0, decisions, seq = time.perf_counter(), 0, 0
-                while time.perf_counter() - t0 < seconds:
-                    seq += 1
-                    pending = [
-                        step.send(
-                            StepCommand(seq, v, rng.choice(OMEGAS, per_sim), reset=r).to_msg()
-                        )
-                        for step, r in zip(steps, resets, strict=True)
-                    ]
-                    for k, reply in enumerate(p.result() for p in pending):
-                        resets[k] = np.asarray(reply.contact, dtype=bool) | (reply.sim_time > 100.0)
-                    decisions += n
-                rates.append(decisions / (time.perf_counter() - t0))
+                in_process = batch_rate(local, seconds, 1)
+                counts = [0] * sims
+                t0 = time.perf_counter()
+                threads = [
+                    threading.Thread(target=_stepper, args=(step, per_sim, t0 + seconds, counts, k))
+                    for k, step in enumerate(steps)
+                ]
+                for thread in threads:
+                    thread.start()
+                for thread in threads:
+                    thread.join()
+                pairs.append((in_process, sum(counts) / (time.perf_counter() - t0)))
     finally:
         for child in children:
             stop_child(child)
-    return float(np.median(rates))
+    in_process, over_zenoh = np.median(np.array(pairs), axis=0)
+    return {
+        "worlds": n,
+        "sims": sims,
+        "in_process_world_steps_per_s": float(in_process),
+        "over_zenoh_world_steps_per_s": float(over_zenoh),
+        "ratio": float(np.median([remote / local for local, remote in pairs])),
+    }
 
 
 def main(argv: list[str]) -> int:
@@ -196,22 +206,21 @@ def main(argv: list[str]) -> int:
         return run_echo(cfg.connect)
     with router_endpoint(cfg.connect) as endpoint:
         lat = latency(endpoint, cfg.messages, cfg.rate)
-        rows, results = [], []
-        world = stage(cfg.stage)
-        for n in cfg.worlds:
-            local = batch_rate(BatchWorld(world, "waffle_pi", n, seed=0), cfg.seconds, cfg.repeats)
-            for sims in (1, 2) if n % 2 == 0 else (1,):
-                remote = lockstep_rate(endpoint, cfg.stage, n, sims, cfg.seconds, cfg.repeats)
-                results.append(
-                    {
-                        "worlds": n,
-                        "sims": sims,
-                        "in_process_world_steps_per_s": local,
-                        "over_zenoh_world_steps_per_s": remote,
-                        "ratio": remote / local,
-                    }
-                )
-                rows.append([n, sims, local, remote, f"{100 * remote / local:.0f} %"])
+        results = [
+            lockstep_rates(endpoint, cfg.stage, n, sims, cfg.seconds, cfg.repeats)
+            for n in cfg.worlds
+            for sims in ((1, 2) if n % 2 == 0 else (1,))
+        ]
+    rows = [
+        [
+            r["worlds"],
+            r["sims"],
+            r["in_process_world_steps_per_s"],
+            r["over_zenoh_world_steps_per_s"],
+            f"{100 * r['ratio']:.0f} %",
+        ]
+        for r in results
+    ]
     print_table(
         f"robot plane through the router ({lat['messages']} scans of 360 beams, µs)",
         ["path", "p50", "p99"],

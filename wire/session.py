@@ -51,6 +51,14 @@ PEER_LISTEN = "tcp/127.0.0.1:0"
 """Where a peer listens unless configured otherwise: loopback, any free port."""
 
 OVERRIDE_ENV = "ZENOH_CONFIG_OVERRIDE"
+RUNTIME_ENV = "ZENOH_RUNTIME"
+SMALL_RUNTIME = (
+    "(app: (worker_threads: 1), acc: (worker_threads: 1), net: (worker_threads: 1),"
+    " rx: (worker_threads: 1), tx: (worker_threads: 1))"
+)
+"""The Zenoh runtime every process gets unless `ZENOH_RUNTIME` is set: one worker thread per
+pool. On a 2-core machine Zenoh's default pools compete with the physics and learner threads
+(docs/benchmarks.md, wire section); one thread per pool carries 20,000 msg/s."""
 SESSION_CONFIG_ENV = "ZENOH_SESSION_CONFIG_URI"
 ROUTER_CONFIG_ENV = "ZENOH_ROUTER_CONFIG_URI"
 
@@ -233,6 +241,8 @@ def open_session(cfg: SessionConfig, *, retry: bool = True) -> zenoh.Session:
     deadline. `retry=False` makes one attempt (a router binding its port).
     """
     config = build_config(cfg)
+    # Read once, when the first session starts Zenoh's runtime; children inherit it.
+    os.environ.setdefault(RUNTIME_ENV, SMALL_RUNTIME)
     deadline = time.monotonic() + (cfg.connect_timeout if retry else 0.0)
     delay = 0.1
     while True:
@@ -317,6 +327,8 @@ class ServiceClient:
         self._querier = node.session.declare_querier(
             key,
             target=zenoh.QueryTarget.BEST_MATCHING,
+            # one server answers: deliver its reply on arrival, not when the query closes
+            consolidation=zenoh.ConsolidationMode.NONE,
             timeout=timeout,
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.INTERACTIVE_HIGH,
