@@ -205,15 +205,21 @@ def clean_ranges(ranges: np.ndarray, config: TaskConfig = DEFAULT) -> np.ndarray
 
 
 @functools.lru_cache(maxsize=16)
-def _sector_geometry(
+def _sector_candidates(
     n: int, angle_min: float, angle_increment: float, beams: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Angular distance from each target direction to each scan beam, and sector membership."""
+    """The scan beams in each target's sector, nearest in angle first: indices [beams, K] and
+    whether each slot holds one (sectors differ in size; short ones are padded)."""
     beam = angle_min + angle_increment * np.arange(n)
     target = np.linspace(0.0, 2.0 * math.pi, beams)
     gap = np.abs(wrap_angle(beam[None, :] - target[:, None]))
     half_sector = max(math.pi / (beams - 1), abs(angle_increment) / 2.0) + 1e-9
-    return gap, gap <= half_sector
+    in_sector = gap <= half_sector
+    # Stable sort: among beams at the same angular gap the lower index comes first.
+    order = np.argsort(np.where(in_sector, gap, np.inf), axis=1, kind="stable")
+    width = max(1, int(in_sector.sum(axis=1).max()))
+    index = order[:, :width]
+    return index, np.take_along_axis(in_sector, index, axis=1)
 
 
 def resample_scan(
@@ -247,7 +253,7 @@ def resample_scan(
         raise ValueError(f"angle_increment must be finite and non-zero, got {angle_increment}")
     if not math.isfinite(angle_min):
         raise ValueError(f"angle_min must be finite, got {angle_min}")
-    gap, in_sector = _sector_geometry(r.size, float(angle_min), float(angle_increment), beams)
+    index, slot = _sector_candidates(r.size, float(angle_min), float(angle_increment), beams)
 
     no_data = np.isnan(r)
     if config.no_return_code is not None:
@@ -261,12 +267,11 @@ def resample_scan(
     else:
         no_data |= too_close
 
-    usable = in_sector & ~no_data[None, :]
-    if mode == "nearest":
-        pick = np.where(usable, gap, np.inf).argmin(axis=1)
-        out = value[pick]
+    usable = slot & ~no_data[index]
+    if mode == "nearest":  # candidates are sorted by angle: the first usable one
+        out = value[np.take_along_axis(index, usable.argmax(axis=1)[:, None], axis=1)[:, 0]]
     else:
-        out = np.where(usable, value[None, :], np.inf).min(axis=1)
+        out = np.where(usable, value[index], np.inf).min(axis=1)
     out = np.where(usable.any(axis=1), out, config.range_max)
     return np.minimum(out, config.range_max).astype(np.float32)
 

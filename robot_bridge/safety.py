@@ -20,6 +20,7 @@ clamped, and leave the previous command and its watchdog untouched. Pure numpy, 
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 import time
@@ -67,6 +68,13 @@ class SafetyConfig:
             raise ValueError(f"safety reject_factor must be >= 1, got {self.reject_factor}")
 
 
+@functools.lru_cache(maxsize=8)
+def _beam_directions(n: int, angle_min: float, angle_increment: float) -> tuple[np.ndarray, ...]:
+    """cos and sin of every beam angle of a scan layout (the same for every scan of a lidar)."""
+    angles = angle_min + angle_increment * np.arange(n)
+    return np.cos(angles), np.sin(angles)
+
+
 def obstacle_ahead(
     ranges: np.ndarray,
     angle_min: float,
@@ -82,10 +90,10 @@ def obstacle_ahead(
     range_min still is (something is there).
     """
     r = np.asarray(ranges, dtype=np.float64).reshape(-1)
-    angles = angle_min + angle_increment * np.arange(r.size)
+    cos, sin = _beam_directions(r.size, float(angle_min), float(angle_increment))
     valid = np.isfinite(r) & (r > 0.0)
-    x = np.where(valid, r * np.cos(angles), np.inf)
-    y = np.where(valid, r * np.sin(angles), np.inf)
+    x = np.where(valid, r * cos, np.inf)
+    y = np.where(valid, r * sin, np.inf)
     inside = (x > 0.0) & (x <= stop_distance) & (np.abs(y) <= half_width)
     return float(x[inside].min()) if inside.any() else None
 
