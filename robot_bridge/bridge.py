@@ -1,7 +1,7 @@
 """`rnd3qn bridge`: the robot plane on one side, a TurtleBot3 on the other, safety in between.
 
     rnd3qn bridge --backend serial [--serial.opencr-port /dev/ttyACM0 --serial.lidar lds02]
-    rnd3qn bridge --backend ros2 [--ros2.transport rmw_zenoh --ros2.cmd-vel-type twist]
+    rnd3qn bridge --backend ros2 [--ros2.transport rmw_zenoh --ros2.distro humble]
 
 Backends (`Backend`): `serial` talks to the OpenCR board and the lidar itself, no ROS at all
 (`robot_bridge.serial_backend`); `ros2` reaches a TurtleBot3 running its own ROS 2 stack through

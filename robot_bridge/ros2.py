@@ -6,21 +6,24 @@ Two ways the robot's ROS 2 topics appear on Zenoh (robot-protocols.md §5):
   without the leading `/`, prefixed by the bridge's `namespace` option (`--ros2.robot-namespace`):
   `/scan` -> `robot/scan`. Plain CDR payloads, no attachment. That namespace must differ from
   the robot plane's (`--namespace`), or the bridge would hear its own output.
-- `rmw_zenoh`: the robot's nodes use rmw_zenoh (Jazzy). Key
-  `<domain>/<namespace>/<topic>/<dds type>/<RIHS01 hash>`; every sample this bridge publishes
-  carries the 33-byte attachment (int64 sequence number from 1, int64 source timestamp in ns,
-  0x10, 16-byte GID), and the bridge declares rmw_zenoh liveliness tokens for itself (a node
-  `rnd3qn_bridge`) and its two subscriptions and one publisher, so `ros2 node list` and
-  `ros2 topic info` on the robot see it. The GID is the first 16 bytes of the BLAKE2b hash of
-  the publisher's liveliness key (**choice**: rmw_zenoh uses XXH3-128, but a subscriber only
-  copies the GID, so any stable, unique 16 bytes do).
+- `rmw_zenoh`: the robot's nodes use rmw_zenoh. Key
+  `<domain>/<namespace>/<topic>/<dds type>/<type hash>`: the RIHS01 hash on Jazzy, the
+  placeholder `TypeHashNotSupported` on Humble. Every sample this bridge publishes carries the
+  attachment: int64 sequence number from 1, int64 source timestamp in ns, the GID's LEB128
+  length and the GID (33 bytes with Jazzy's 16-byte GIDs; 41 with Humble's 24-byte ones,
+  **inferred** from Humble's RMW_GID_STORAGE_SIZE, not checked against a Humble robot). The
+  bridge declares rmw_zenoh liveliness tokens for itself (a node `rnd3qn_bridge`), its two
+  subscriptions and its publisher, so `ros2 node list` and `ros2 topic info` on the robot see
+  it. The GID is a BLAKE2b hash of the publisher's liveliness key (**choice**: rmw_zenoh uses
+  XXH3-128, but a subscriber only copies the GID, so any stable, unique bytes do).
 
 The robot's scan and odometry are decoded (a malformed sample is counted and dropped), given to
 the safety layer and forwarded byte for byte on `<ns>/scan` and `<ns>/odom`. The safe velocity
 goes to the robot's `/cmd_vel` as TwistStamped (Jazzy, `enable_stamped_cmd_vel: true`) or Twist
-(Humble): every control period while it is non-zero and for `idle_zeros` s after it became zero
-(turtlebot3_node keeps the last velocity it got), then the bridge falls silent so that other
-ROS tools can drive the robot.
+(Humble); `--ros2.distro` picks, `--ros2.cmd-vel-type` overrides. It is sent every control
+period while it is non-zero and for `idle_zeros` s after it became zero (turtlebot3_node keeps
+the last velocity it got), then the bridge falls silent so that other ROS tools can drive the
+robot.
 """
 
 from __future__ import annotations
@@ -39,7 +42,15 @@ import zenoh
 from wire import robot as robot_msgs
 from wire import types
 from wire.codec import DecodeError, decode, encode, payload_bytes
-from wire.keys import Keys, dds_type_name, rmw_zenoh_key, ros2dds_key, validate_namespace
+from wire.keys import (
+    Distro,
+    Keys,
+    dds_type_name,
+    rmw_zenoh_key,
+    ros2dds_key,
+    type_hash,
+    validate_namespace,
+)
 from wire.session import Node
 
 if TYPE_CHECKING:
@@ -51,23 +62,17 @@ QOS_SENSOR_DATA = "2::,5:,:,:,,"
 """rmw_zenoh QoS string of SensorDataQoS (best effort, keep last 5): the scan."""
 QOS_DEFAULT_10 = "::,10:,:,:,,"
 """rmw_zenoh QoS string of KeepLast(10) reliable: odom and cmd_vel."""
-ATTACHMENT_SIZE = 33
-"""rmw_zenoh's attachment: int64 seq, int64 timestamp ns, LEB128 length 0x10, 16-byte GID."""
+GID_SIZE: dict[Distro, int] = {"jazzy": 16, "humble": 24}
+"""RMW_GID_STORAGE_SIZE: 16 bytes since Iron, 24 on Humble."""
 
 
 def rmw_attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
-    """The 33-byte attachment rmw_zenoh (Jazzy >= 0.2.4) requires on every sample."""
-    if len(gid) != 16:
-        raise ValueError(f"a GID has 16 bytes, got {len(gid)}")
-    return struct.pack("<qqB", sequence, timestamp_ns, 16) + gid
-
-
-def parse_rmw_attachment(data: bytes) -> tuple[int, int, bytes]:
-    """(sequence, timestamp ns, GID) of an attachment; ValueError if it is not the 33-byte form."""
-    if len(data) != ATTACHMENT_SIZE or data[16] != 16:
-        raise ValueError(f"not an rmw_zenoh attachment: {len(data)} bytes")
-    sequence, stamp = struct.unpack_from("<qq", data)
-    return sequence, stamp, bytes(data[17:])
+    """The attachment rmw_zenoh requires on every sample: int64 sequence number, int64 source
+    timestamp ns, the GID as a LEB128-length-prefixed array (33 bytes with Jazzy's 16-byte GID,
+    41 with Humble's 24)."""
+    if len(gid) not in GID_SIZE.values():
+        raise ValueError(f"a GID has 16 (Jazzy) or 24 (Humble) bytes, got {len(gid)}")
+    return struct.pack("<qqB", sequence, timestamp_ns, len(gid)) + gid
 
 
 def _mangle(name: str) -> str:
@@ -92,8 +97,12 @@ class Ros2Options:
     robot's nodes (e.g. /tb3_0, empty for none)."""
     domain: int = 0
     """ROS_DOMAIN_ID of the robot (rmw_zenoh keys start with it)."""
-    cmd_vel_type: Literal["stamped", "twist"] = "stamped"
-    """What the robot subscribes on /cmd_vel: stamped = TwistStamped (Jazzy), twist (Humble)."""
+    distro: Distro = "jazzy"
+    """ROS 2 release on the robot: jazzy (TwistStamped cmd_vel; under rmw_zenoh RIHS01 type
+    hashes and 16-byte GIDs) or humble (Twist; `TypeHashNotSupported` and 24-byte GIDs)."""
+    cmd_vel_type: Literal["stamped", "twist"] | None = None
+    """What the robot subscribes on /cmd_vel: stamped = TwistStamped, twist = Twist; default
+    the distro's (turtlebot3_node's `enable_stamped_cmd_vel`)."""
     idle_zeros: float = 1.0
     """Keep sending zero velocity this long after motion stops, s, then fall silent."""
 
@@ -115,9 +124,16 @@ class Ros2Options:
             )
 
     @property
+    def stamped(self) -> bool:
+        """Whether the robot's /cmd_vel takes TwistStamped (else Twist)."""
+        if self.cmd_vel_type is None:
+            return self.distro == "jazzy"
+        return self.cmd_vel_type == "stamped"
+
+    @property
     def cmd_vel_typename(self) -> str:
         """Message type of the robot's /cmd_vel."""
-        return types.TWIST_STAMPED if self.cmd_vel_type == "stamped" else types.TWIST
+        return types.TWIST_STAMPED if self.stamped else types.TWIST
 
 
 def robot_keys(options: Ros2Options) -> dict[str, str]:
@@ -131,7 +147,9 @@ def robot_keys(options: Ros2Options) -> dict[str, str]:
         return {t: ros2dds_key(f"/{t}", options.robot_namespace) for t in typenames}
     namespace = _ros_namespace(options.robot_namespace)
     return {
-        t: rmw_zenoh_key(f"/{t}", typename, domain=options.domain, namespace=namespace)
+        t: rmw_zenoh_key(
+            f"/{t}", typename, domain=options.domain, namespace=namespace, distro=options.distro
+        )
         for t, typename in typenames.items()
     }
 
@@ -181,13 +199,14 @@ class Ros2Backend:
         for entity, kind, topic, typename, qos in endpoints:
             keys.append(
                 f"{head}/{entity}/{kind}/{node_part}/{_mangle(f'{namespace}/{topic}')}/"
-                f"{dds_type_name(typename)}/{types.rihs01(typename)}/{qos}"
+                f"{dds_type_name(typename)}/{type_hash(typename, o.distro)}/{qos}"
             )
         return keys
 
     def _declare_liveliness(self) -> None:
         tokens = self.liveliness_keys()
-        self._gid = hashlib.blake2b(tokens[-1].encode(), digest_size=16).digest()
+        size = GID_SIZE[self.options.distro]
+        self._gid = hashlib.blake2b(tokens[-1].encode(), digest_size=size).digest()
         liveliness = self.node.session.liveliness()
         self._tokens = [liveliness.declare_token(key) for key in tokens]
 
@@ -222,7 +241,7 @@ class Ros2Backend:
 
     def command_payload(self, v: float, omega: float) -> bytes:
         """CDR bytes of the robot's cmd_vel for (v, omega)."""
-        if self.options.cmd_vel_type == "stamped":
+        if self.options.stamped:
             return encode(robot_msgs.twist_stamped(v, omega, stamp_ns=time.time_ns()))
         return encode(robot_msgs.twist(v, omega))
 

@@ -28,6 +28,11 @@ from wire import types
 DEFAULT_NAMESPACE = "tb3"
 """Namespace of every key unless configured otherwise (what zenoh-bridge-ros2dds gets as `/tb3`)."""
 
+Distro = Literal["jazzy", "humble"]
+"""The ROS 2 release on the robot, where the wire formats differ."""
+HUMBLE_TYPE_HASH = "TypeHashNotSupported"
+"""What rmw_zenoh on Humble puts where later releases put the RIHS01 type hash."""
+
 _CHUNK = re.compile(r"[A-Za-z0-9_.\-]+")
 _NAME_HINT = "letters, digits, '_', '.' and '-'"
 
@@ -289,8 +294,10 @@ def dds_type_name(typename: str) -> str:
     return f"{package}::{kind}::dds_::{name}_"
 
 
-def rmw_zenoh_key(topic: str, typename: str, *, domain: int = 0, namespace: str = "") -> str:
-    """rmw_zenoh's data key: `<domain>/<namespace>/<topic>/<dds type>/<RIHS01 hash>`.
+def rmw_zenoh_key(
+    topic: str, typename: str, *, domain: int = 0, namespace: str = "", distro: Distro = "jazzy"
+) -> str:
+    """rmw_zenoh's data key: `<domain>/<namespace>/<topic>/<dds type>/<type hash>`.
 
     `topic` is a ROS name (`/scan`); `namespace` the node namespace (`/tb3_0`, may be empty);
     `domain` is ROS_DOMAIN_ID. Example: `0/scan/sensor_msgs::msg::dds_::LaserScan_/RIHS01_64c1...`.
@@ -298,4 +305,10 @@ def rmw_zenoh_key(topic: str, typename: str, *, domain: int = 0, namespace: str 
     if not isinstance(domain, int) or not 0 <= domain <= 232:
         raise ValueError(f"ROS domain id {domain!r} must be an integer in 0..232")
     name = ros2dds_key(topic, namespace)
-    return f"{domain}/{name}/{dds_type_name(typename)}/{types.rihs01(typename)}"
+    return f"{domain}/{name}/{dds_type_name(typename)}/{type_hash(typename, distro)}"
+
+
+def type_hash(typename: str, distro: Distro = "jazzy") -> str:
+    """The type hash rmw_zenoh puts in keys and liveliness tokens: the RIHS01 hash since Iron,
+    the placeholder `TypeHashNotSupported` on Humble (which has no type hashes)."""
+    return HUMBLE_TYPE_HASH if distro == "humble" else types.rihs01(typename)

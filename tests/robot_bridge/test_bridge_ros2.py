@@ -11,6 +11,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Iterator
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -175,12 +176,30 @@ def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
         assert all(twist_of(p, True) != (0.2, 0.0) for p, _, _ in robot.samples)
 
 
-def test_rmw_zenoh_keys_attachment_and_liveliness(session_config: SessionConfig) -> None:
+@pytest.mark.parametrize(
+    ("distro", "cmd_vel_type", "twist_hash", "scan_hash", "gid_size"),
+    [
+        ("jazzy", "twist", TWIST_HASH, LASER_SCAN_HASH, 16),
+        ("humble", None, "TypeHashNotSupported", "TypeHashNotSupported", 24),
+    ],
+)
+def test_rmw_zenoh_keys_attachment_and_liveliness(
+    session_config: SessionConfig,
+    distro: Literal["jazzy", "humble"],
+    cmd_vel_type: Literal["twist"] | None,
+    twist_hash: str,
+    scan_hash: str,
+    gid_size: int,
+) -> None:
     ns = session_config.namespace
     robot_ns = f"/{ns}_tb3"
     domain = 17
     options = Ros2Options(
-        transport="rmw_zenoh", robot_namespace=robot_ns, domain=domain, cmd_vel_type="twist"
+        transport="rmw_zenoh",
+        robot_namespace=robot_ns,
+        domain=domain,
+        distro=distro,
+        cmd_vel_type=cmd_vel_type,
     )
     prefix = f"{domain}/{ns}_tb3"
     with ros2_bridge(session_config, options), open_node(session_config, "test", "rmw") as node:
@@ -191,19 +210,19 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(session_config: SessionConfig)
         assert len(node_tokens) == 1 and node_tokens[0].endswith(f"/%/{mangled_ns}/rnd3qn_bridge")
         pub_token = next(t for t in tokens if "/MP/" in t)
         assert pub_token.endswith(
-            f"/{mangled_ns}%cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}/::,10:,:,:,,"
+            f"/{mangled_ns}%cmd_vel/geometry_msgs::msg::dds_::Twist_/{twist_hash}/::,10:,:,:,,"
         )
         scan_token = next(t for t in tokens if "%scan/" in t)
-        assert "/MS/" in scan_token and scan_token.endswith(f"/{LASER_SCAN_HASH}/2::,5:,:,:,,")
+        assert "/MS/" in scan_token and scan_token.endswith(f"/{scan_hash}/2::,5:,:,:,,")
 
         robot = RobotSide(
-            session, f"{prefix}/cmd_vel/geometry_msgs::msg::dds_::Twist_/{TWIST_HASH}"
+            session, f"{prefix}/cmd_vel/geometry_msgs::msg::dds_::Twist_/{twist_hash}"
         )
         got: list[bytes] = []
         session.declare_subscriber(f"{ns}/scan", lambda s: got.append(s.payload.to_bytes()))
-        scan_key = f"{prefix}/scan/sensor_msgs::msg::dds_::LaserScan_/{LASER_SCAN_HASH}"
+        scan_key = f"{prefix}/scan/sensor_msgs::msg::dds_::LaserScan_/{scan_hash}"
         scan_bytes = laser_scan_cdr(np.full(360, 2.0, dtype=np.float32))
-        rmw_att = struct.pack("<qqB", 1, time.time_ns(), 16) + bytes(range(16))
+        rmw_att = struct.pack("<qqB", 1, time.time_ns(), gid_size) + bytes(range(gid_size))
         deadline = time.monotonic() + 5
         while not got and time.monotonic() < deadline:
             session.put(scan_key, scan_bytes, attachment=rmw_att)
@@ -219,7 +238,8 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(session_config: SessionConfig)
             assert len(payload) == 52 and twist_of(payload, stamped=False) == pytest.approx(
                 (0.1, -0.4)
             )
-            assert attachment is not None and len(attachment) == 33 and attachment[16] == 0x10
+            assert attachment is not None and len(attachment) == 17 + gid_size
+            assert attachment[16] == gid_size
             seq, stamp = struct.unpack_from("<qq", attachment)
             seqs.append(seq)
             gids.add(attachment[17:])
