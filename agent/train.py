@@ -68,8 +68,9 @@ class TrainConfig:
     """Continue the learner from --run-dir's checkpoint."""
     in_process: bool = False
     """Run sims, actors and learner in this process without Zenoh (deterministic)."""
-    no_record: bool = False
-    """Do not start the MCAP recorder."""
+    record: bool = True
+    """Record the whole run to <run dir>/recording.mcap (a recorder child process;
+    --no-record: don't)."""
     record_sample: tuple[str, ...] = ("train/transitions/*=1", "train/weights=0.1")
     """What the recorder keeps of the bulky training plane: KEY=RATE, at most RATE messages/s
     per key (as `rnd3qn record --sample`); episode summaries and learner statistics are kept in
@@ -446,7 +447,7 @@ def _child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, lis
             "--send-every", str(cfg.send_every),
             *(["--max-steps", str(per_actor)] if per_actor is not None else []), *zenoh,
         ]  # fmt: skip
-    if not cfg.no_record:
+    if cfg.record:
         children["record"] = record_command(run_dir, zenoh, cfg.record_sample)
     return children
 

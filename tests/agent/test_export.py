@@ -87,7 +87,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, np.ndarr
         steps=1_200,
         worlds=8,
         in_process=True,
-        no_record=True,
+        record=False,
         quiet=True,
         eval_episodes=0,
         algo=AlgoOptions(train_start=200, replay_capacity=5_000),
