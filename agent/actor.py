@@ -35,7 +35,7 @@ from agent.dqn import DQNConfig, build_network
 from agent.network import epsilon_greedy, load_weights_bytes
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
 from wire.session import SessionArgs, SessionConfig
-from wire.train import Transitions
+from wire.train import SensorBatch, Transitions
 
 
 def task_for(stage: int, dqn: DQNConfig) -> TaskConfig:
@@ -43,28 +43,18 @@ def task_for(stage: int, dqn: DQNConfig) -> TaskConfig:
     return TaskConfig.for_stage(stage, reward=dqn.reward_form, gamma=dqn.gamma)
 
 
-class Sensors(Protocol):
-    """What the actor reads from a sim step (a `SensorBatch` or a wire `StepResult`)."""
-
-    ranges: np.ndarray
-    odom_pose: np.ndarray
-    goal: np.ndarray
-    contact: np.ndarray
-    true_pose: np.ndarray
-
-
 class SimLink(Protocol):
     """A batch of worlds the actor can reset and step (in process or over Zenoh)."""
 
     num_worlds: int
 
-    def reset(self) -> Sensors:
+    def reset(self) -> SensorBatch:
         """Every world back at its spawn; the first observation."""
         ...
 
     def step(
         self, v: np.ndarray, omega: np.ndarray, reset: np.ndarray, new_goal: np.ndarray
-    ) -> Sensors:
+    ) -> SensorBatch:
         """One lockstep decision (flagged worlds are reset / get a new goal instead)."""
         ...
 
@@ -85,7 +75,7 @@ class LocalSim:
         self.num_worlds = num_worlds
         self._started = False
 
-    def reset(self) -> Sensors:
+    def reset(self) -> SensorBatch:
         """The first reset starts every world at time 0; later ones respawn (goals kept)."""
         if not self._started:
             self._started = True
@@ -95,7 +85,7 @@ class LocalSim:
 
     def step(
         self, v: np.ndarray, omega: np.ndarray, reset: np.ndarray, new_goal: np.ndarray
-    ) -> Sensors:
+    ) -> SensorBatch:
         """One decision of every world."""
         return self.batch.step(v, omega, reset=reset, new_goal=new_goal)
 
@@ -226,10 +216,10 @@ class Actor:
 
     # ---------------------------------------------------------------- stepping
 
-    def _observe_states(self, sensors: Sensors) -> np.ndarray:
+    def _observe_states(self, sensors: SensorBatch) -> np.ndarray:
         return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.task)
 
-    def start(self, sensors: Sensors) -> None:
+    def start(self, sensors: SensorBatch) -> None:
         """Begin episodes everywhere from a sim reset (also after the sim came back)."""
         if np.shape(sensors.ranges)[0] != self.num_worlds:
             raise ValueError(
@@ -257,7 +247,7 @@ class Actor:
         self._stream_step[rows] += 1
         self._rows.append((rows, steps, obs, action, reward, next_obs, terminated, truncated))
 
-    def observe(self, plan: Plan, sensors: Sensors) -> list[EpisodeRecord]:
+    def observe(self, plan: Plan, sensors: SensorBatch) -> list[EpisodeRecord]:
         """Score the decision `plan` led to; returns the episodes it ended."""
         assert self.states is not None
         b = self.task.beams
@@ -366,18 +356,18 @@ class RemoteSim:
         self.num_worlds = int(info.num_worlds)
         return info
 
-    def reset(self) -> Sensors:
+    def reset(self) -> SensorBatch:
         """Respawn every world (random streams kept)."""
         from wire.train import ResetResult, reset_request
 
         result = ResetResult.from_msg(self._reset.call(reset_request(None)))
         if result.error:
             raise RuntimeError(f"sim {self.sim_id} refused the reset: {result.error}")
-        return result.observation
+        return result.observation.sensors
 
     def step(
         self, v: np.ndarray, omega: np.ndarray, reset: np.ndarray, new_goal: np.ndarray
-    ) -> Sensors:
+    ) -> SensorBatch:
         """One lockstep step (RuntimeError if the sim refuses it, TimeoutError if it is gone)."""
         from wire.train import StepCommand, StepResult
 
@@ -386,7 +376,7 @@ class RemoteSim:
         result = StepResult.from_msg(self._step.call(command.to_msg()))
         if result.error:
             raise RuntimeError(f"sim {self.sim_id} refused a step: {result.error}")
-        return result
+        return result.sensors
 
 
 @dataclass

@@ -35,10 +35,11 @@ from agent.task import (
     build_states,
     normalize_state,
 )
-from simulator.batch import BatchWorld, SensorBatch
+from simulator.batch import BatchWorld
 from simulator.lidar import LidarConfig
 from simulator.worlds import World, resolve_world
 from simulator.worlds import stage as stage_world
+from wire.train import SensorBatch
 
 ENV_ID = "rnd3qn/TurtleBot3Nav-v0"
 """The gymnasium id of both envs."""

@@ -14,7 +14,6 @@ already in the odometry frame.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 
 import mujoco
 import mujoco.batch
@@ -25,34 +24,13 @@ from simulator.lidar import Lidar, LidarConfig
 from simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
 from simulator.odometry import WheelOdometry
 from simulator.worlds import World
+from wire.train import SensorBatch
 
 ODOM_PERIOD = 0.05
 """turtlebot3_node integrates odometry at 20 Hz; the sim does the same when decisions allow."""
 
 _CONTROL = int(mujoco.mjtState.mjSTATE_CTRL)
 _CONTROL_MOVERS = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS)
-
-
-@dataclass
-class SensorBatch:
-    """Raw sensor data of every world after a reset or step (no reward, no state building)."""
-
-    ranges: np.ndarray
-    """float32 [N, beams]: lidar ranges as the sensor reports them, no-return code included."""
-    odom_pose: np.ndarray
-    """float64 [N, 3]: x, y, yaw from wheel odometry (odometry frame = world frame)."""
-    odom_twist: np.ndarray
-    """float64 [N, 2]: v (m/s), omega (rad/s) from the last odometry update."""
-    true_pose: np.ndarray
-    """float64 [N, 3]: ground-truth x, y, yaw of base_footprint."""
-    goal: np.ndarray
-    """float64 [N, 2]: the current goal in the odometry frame."""
-    contact: np.ndarray
-    """bool [N]: the robot touched a wall or obstacle during this step."""
-    sim_time: np.ndarray
-    """float64 [N]: simulated time since the world's last reset, s."""
-    mover_xy: np.ndarray
-    """float64 [N, M, 2]: current positions of the world's moving obstacles (M may be 0)."""
 
 
 class BatchWorld:

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from simulator.batch import BatchWorld, SensorBatch
+from simulator.batch import BatchWorld
 from simulator.worlds import World, world_to_dict
 from wire import robot as robot_msgs
 from wire import types
@@ -31,22 +31,6 @@ log = logging.getLogger(__name__)
 
 MAX_COMMAND_BYTES = 4096
 """Largest cmd_vel or goal_pose payload accepted: a real one is under 100 bytes."""
-
-
-def step_result(sensors: SensorBatch, sim_id: str, seq: int) -> StepResult:
-    """The wire form of a batch of sensor data."""
-    return StepResult(
-        seq=seq,
-        sim_id=sim_id,
-        ranges=sensors.ranges,
-        odom_pose=sensors.odom_pose,
-        odom_twist=sensors.odom_twist,
-        true_pose=sensors.true_pose,
-        goal=sensors.goal,
-        contact=sensors.contact,
-        sim_time=sensors.sim_time,
-        mover_xy=sensors.mover_xy,
-    )
 
 
 def world_info(sim: BatchWorld, sim_id: str, extra: dict[str, Any]) -> Any:
@@ -109,14 +93,14 @@ class LockstepSim:
                 new_goal=command.new_goal,
             )
             self.steps += 1
-        return step_result(sensors, self.sim_id, command.seq).to_msg()
+        return StepResult(command.seq, self.sim_id, sensors).to_msg()
 
     def reset(self, request: Any) -> Any:
         seed = int(request.seed)
         with self._lock:
             sensors = self.sim.reset(None if seed < 0 else seed)
         return types.ResetReply(
-            seed=seed, observation=step_result(sensors, self.sim_id, 0).to_msg(), error=""
+            seed=seed, observation=StepResult(0, self.sim_id, sensors).to_msg(), error=""
         )
 
 
@@ -207,7 +191,7 @@ class RealtimeSim:
             sensors = self.sensors
         return types.ResetReply(
             seed=int(request.seed),
-            observation=step_result(sensors, self.sim_id, 0).to_msg(),
+            observation=StepResult(0, self.sim_id, sensors).to_msg(),
             error="",
         )
 

@@ -1,10 +1,11 @@
 """Numpy views of the project's batch messages (lockstep steps, transitions) and small builders.
 
 The messages carry flat arrays (one message per batch, never one per world); the dataclasses here
-give them their shapes: `StepCommand` <-> StepRequest, `StepResult` <-> StepReply,
-`Transitions` <-> TransitionBatch. `to_msg` converts without copying arrays that already have
-the field's dtype; `from_msg` returns read-only reshaped views of the decoded buffers and raises
-`DecodeError` when the array lengths disagree with the declared counts.
+give them their shapes: `StepCommand` <-> StepRequest, `StepResult` (seq, sim id and a
+`SensorBatch`) <-> StepReply, `Transitions` <-> TransitionBatch. `to_msg` converts without
+copying arrays that already have the field's dtype; `from_msg` returns read-only reshaped views
+of the decoded buffers and raises `DecodeError` when the array lengths disagree with the
+declared counts.
 """
 
 from __future__ import annotations
@@ -101,31 +102,26 @@ class StepCommand:
 
 
 @dataclass(frozen=True)
-class StepResult:
-    """Raw sensor data of N worlds after a step (the arrays of a StepReply)."""
+class SensorBatch:
+    """Raw sensor data of N worlds after a reset or step: what the batched simulator produces and
+    a StepReply carries (no reward, no state building: the task module does those)."""
 
-    seq: int
-    """The StepRequest.seq this answers (0 after a reset)."""
-    sim_id: str
-    """The sim that produced it."""
     ranges: np.ndarray
-    """(N, B) float32 lidar ranges, m."""
+    """(N, B) float32 lidar ranges as the sensor reports them (no-return code included), m."""
     odom_pose: np.ndarray
-    """(N, 3) float64 (x, y, yaw) in the odometry frame."""
+    """(N, 3) float64 (x, y, yaw) from wheel odometry, in the odometry frame."""
     odom_twist: np.ndarray
-    """(N, 2) float64 (v, omega) from odometry."""
+    """(N, 2) float64 (v, omega) from the last odometry update, m/s and rad/s."""
     true_pose: np.ndarray
-    """(N, 3) float64 ground-truth (x, y, yaw) in the world frame."""
+    """(N, 3) float64 ground-truth (x, y, yaw) of base_footprint in the world frame."""
     goal: np.ndarray
     """(N, 2) float64 goal (x, y) in the odometry frame."""
     contact: np.ndarray
-    """(N,) bool: the robot touches a wall or obstacle."""
+    """(N,) bool: the robot touched a wall or obstacle during this step."""
     sim_time: np.ndarray
     """(N,) float64 simulated seconds since the world's last reset."""
     mover_xy: np.ndarray | None = None
     """(N, M, 2) float64 moving obstacle centres in the world frame (None: no movers)."""
-    error: str = ""
-    """Empty on success; why the step was refused otherwise (the arrays are then empty)."""
 
     def __post_init__(self) -> None:
         ranges = np.ascontiguousarray(self.ranges, dtype=np.float32)
@@ -144,6 +140,16 @@ class StepResult:
             raise ValueError(f"mover_xy has shape {movers.shape}, expected ({n}, movers, 2)")
         set_(self, "mover_xy", movers)
 
+    @classmethod
+    def empty(cls, num_beams: int = 0) -> SensorBatch:
+        """No worlds (the arrays of a refused step)."""
+        return cls(
+            np.zeros((0, num_beams), np.float32),
+            *(np.zeros((0, width)) for width in (3, 2, 3, 2)),
+            np.zeros(0, bool),
+            np.zeros(0),
+        )
+
     @property
     def num_worlds(self) -> int:
         """N."""
@@ -157,24 +163,40 @@ class StepResult:
     @property
     def num_movers(self) -> int:
         """M."""
+        assert self.mover_xy is not None  # set in __post_init__
         return self.mover_xy.shape[1]
+
+
+@dataclass(frozen=True)
+class StepResult:
+    """A StepReply: the sensor data of every world of one sim after a step (or a refusal)."""
+
+    seq: int
+    """The StepRequest.seq this answers (0 after a reset)."""
+    sim_id: str
+    """The sim that produced it."""
+    sensors: SensorBatch
+    """The worlds' sensor data (no worlds when the step was refused)."""
+    error: str = ""
+    """Empty on success; why the step was refused otherwise."""
 
     def to_msg(self) -> Any:
         """The StepReply message."""
+        s = self.sensors
         return types.StepReply(
             seq=self.seq,
             sim_id=self.sim_id,
-            num_worlds=self.num_worlds,
-            num_beams=self.num_beams,
-            num_movers=self.num_movers,
-            ranges=_flat(self.ranges),
-            odom_pose=_flat(self.odom_pose),
-            odom_twist=_flat(self.odom_twist),
-            true_pose=_flat(self.true_pose),
-            goal=_flat(self.goal),
-            contact=self.contact,
-            sim_time=self.sim_time,
-            mover_xy=_flat(self.mover_xy),
+            num_worlds=s.num_worlds,
+            num_beams=s.num_beams,
+            num_movers=s.num_movers,
+            ranges=_flat(s.ranges),
+            odom_pose=_flat(s.odom_pose),
+            odom_twist=_flat(s.odom_twist),
+            true_pose=_flat(s.true_pose),
+            goal=_flat(s.goal),
+            contact=s.contact,
+            sim_time=s.sim_time,
+            mover_xy=_flat(s.mover_xy),
             error=self.error,
         )
 
@@ -188,9 +210,7 @@ class StepResult:
                 raise ValueError(f"{len(msg.ranges)} ranges for {n} worlds x {b} beams")
             if len(msg.mover_xy) != n * m * 2:
                 raise ValueError(f"{len(msg.mover_xy)} mover coordinates for {n} x {m} movers")
-            return cls(
-                seq=msg.seq,
-                sim_id=msg.sim_id,
+            sensors = SensorBatch(
                 ranges=msg.ranges.reshape(n, b),
                 odom_pose=msg.odom_pose,
                 odom_twist=msg.odom_twist,
@@ -199,21 +219,15 @@ class StepResult:
                 contact=msg.contact,
                 sim_time=msg.sim_time,
                 mover_xy=msg.mover_xy.reshape(n, m, 2),
-                error=msg.error,
             )
+            return cls(msg.seq, msg.sim_id, sensors, msg.error)
 
         return _from_msg(build, "StepReply")
 
     @staticmethod
     def error_msg(seq: int, sim_id: str, error: str, num_beams: int = 0) -> Any:
         """A StepReply that refuses a step: no worlds, `error` says why."""
-        empty = np.zeros((0, num_beams), np.float32)
-        zeros = np.zeros((0, 3))
-        pair = np.zeros((0, 2))
-        flags, times = np.zeros(0, bool), np.zeros(0)
-        return StepResult(
-            seq, sim_id, empty, zeros, pair, zeros, pair, flags, times, None, error
-        ).to_msg()
+        return StepResult(seq, sim_id, SensorBatch.empty(num_beams), error).to_msg()
 
 
 _TRANSITION_FIELDS = (

@@ -5,8 +5,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from simulator.batch import BatchWorld, SensorBatch
+from simulator.batch import BatchWorld
 from simulator.worlds import stage
+from wire.train import SensorBatch
 
 
 def _script(num_worlds: int, steps: int, seed: int = 7):

@@ -178,7 +178,7 @@ def test_lockstep_equals_in_process_batched_world(session_config: SessionConfig)
         assert (info.num_worlds, info.num_beams, info.num_movers) == (n, 24, 4)
         step = node.client(node.keys.sim_step("0"), types.STEP_REPLY)
         reset = node.client(node.keys.sim_reset("0"), types.RESET_REPLY)
-        first = StepResult.from_msg(reset.call(types.ResetRequest(seed=seed)).observation)
+        first = StepResult.from_msg(reset.call(types.ResetRequest(seed=seed)).observation).sensors
 
         local = BatchWorld(stage(3), "waffle_pi", n, seed=seed)
         expected = local.reset()
@@ -188,13 +188,14 @@ def test_lockstep_equals_in_process_batched_world(session_config: SessionConfig)
             v = np.full(n, 0.15)
             omega = rng.choice([-1.5, -0.75, 0.0, 0.75, 1.5], n)
             flags = rng.random((2, n)) < 0.05
-            got = StepResult.from_msg(step.call(StepCommand(seq, v, omega, *flags).to_msg()))
+            reply = StepResult.from_msg(step.call(StepCommand(seq, v, omega, *flags).to_msg()))
+            got = reply.sensors
             want = local.step(
                 v.astype(np.float32).astype(np.float64),
                 omega.astype(np.float32).astype(np.float64),
                 *flags,
             )
-            assert got.seq == seq
+            assert reply.seq == seq
             for name in (
                 "ranges",
                 "odom_pose",
@@ -285,10 +286,14 @@ def test_malformed_payloads_are_counted_and_dropped(session_config: SessionConfi
     try:
         with open_node(session_config, "test", "fuzzer") as node:
             scans = Stream(node, node.keys.scan, types.LASER_SCAN)
+            # BLOCK: Zenoh's default (DROP) may discard samples queued behind the 1 MiB one under
+            # load, and the sim must see every bad payload to count it.
+            block = zenoh.CongestionControl.BLOCK
             for key in (node.keys.cmd_vel, node.keys.goal_pose):
                 for payload in bad:
-                    node.session.put(key, payload)
-            node.session.put(node.keys.goal_pose, encode(robot_msgs.pose_stamped(float("inf"), 0)))
+                    node.session.put(key, payload, congestion_control=block)
+            inf_goal = encode(robot_msgs.pose_stamped(float("inf"), 0))
+            node.session.put(node.keys.goal_pose, inf_goal, congestion_control=block)
             step_key = node.keys.sim_step("ls")
             for payload in [
                 *bad[:4],
@@ -304,7 +309,7 @@ def test_malformed_payloads_are_counted_and_dropped(session_config: SessionConfi
             ok = node.client(step_key, types.STEP_REPLY).call(
                 StepCommand(2, [0.1, 0.1], [0.0, 0.0]).to_msg()
             )
-            assert StepResult.from_msg(ok).num_worlds == 2
+            assert StepResult.from_msg(ok).sensors.num_worlds == 2
     finally:
         status_rt, err_rt = realtime.stop()
         status_ls, err_ls = lockstep.stop()

@@ -17,7 +17,7 @@ from zenoh_testing import RouterProcess, clean_env
 from wire import robot, types
 from wire.codec import CDR_LE, encode
 from wire.session import OVERRIDE_ENV, Flow, Node, SessionConfig, open_node
-from wire.train import StepCommand, StepResult
+from wire.train import SensorBatch, StepCommand, StepResult
 
 PEER = Path(__file__).with_name("peer_process.py")
 
@@ -148,9 +148,7 @@ def test_service_call_through_the_router(session_config: SessionConfig) -> None:
         if cmd.num_worlds != 3:
             raise ValueError(f"expected 3 worlds, got {cmd.num_worlds}")
         n = cmd.num_worlds
-        return StepResult(
-            seq=cmd.seq,
-            sim_id="s0",
+        sensors = SensorBatch(
             ranges=np.tile(cmd.v[:, None], (1, 24)),
             odom_pose=np.zeros((n, 3)),
             odom_twist=np.stack([cmd.v, cmd.omega], 1),
@@ -158,7 +156,8 @@ def test_service_call_through_the_router(session_config: SessionConfig) -> None:
             goal=np.zeros((n, 2)),
             contact=cmd.reset,
             sim_time=np.full(n, 0.2),
-        ).to_msg()
+        )
+        return StepResult(seq=cmd.seq, sim_id="s0", sensors=sensors).to_msg()
 
     with (
         open_node(session_config, "sim", "s0") as server,
@@ -169,9 +168,9 @@ def test_service_call_through_the_router(session_config: SessionConfig) -> None:
         client = actor.client(key, types.STEP_REPLY, timeout=2.0)
         cmd = StepCommand(8, v=[0.1, 0.2, 0.3], omega=[1, 0, -1], reset=[0, 0, 1])
         result = StepResult.from_msg(wait_for_call(lambda: client.call(cmd.to_msg())))
-        assert result.seq == 8 and result.num_beams == 24
-        np.testing.assert_array_equal(result.odom_twist[:, 1], [1, 0, -1])
-        np.testing.assert_array_equal(result.contact, [False, False, True])
+        assert result.seq == 8 and result.sensors.num_beams == 24
+        np.testing.assert_array_equal(result.sensors.odom_twist[:, 1], [1, 0, -1])
+        np.testing.assert_array_equal(result.sensors.contact, [False, False, True])
         # A handler error and a malformed request come back as error replies, counted.
         with pytest.raises(RuntimeError, match="expected 3 worlds"):
             client.call(StepCommand(9, [0.1], [0.0]).to_msg())

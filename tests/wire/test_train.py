@@ -15,6 +15,7 @@ from wire import types
 from wire.codec import DecodeError, decode, encode
 from wire.train import (
     ResetResult,
+    SensorBatch,
     StepCommand,
     StepResult,
     Transitions,
@@ -28,9 +29,7 @@ from wire.train import (
 
 def step_result(n: int = 4, beams: int = 24, movers: int = 2, seed: int = 0) -> StepResult:
     rng = np.random.default_rng(seed)
-    return StepResult(
-        seq=17,
-        sim_id="sim-0",
+    sensors = SensorBatch(
         ranges=rng.uniform(0, 3.5, (n, beams)),
         odom_pose=rng.normal(size=(n, 3)),
         odom_twist=rng.normal(size=(n, 2)),
@@ -40,6 +39,7 @@ def step_result(n: int = 4, beams: int = 24, movers: int = 2, seed: int = 0) -> 
         sim_time=rng.random(n) * 100,
         mover_xy=rng.normal(size=(n, movers, 2)),
     )
+    return StepResult(seq=17, sim_id="sim-0", sensors=sensors)
 
 
 def transitions(k: int = 5, dim: int = 28) -> Transitions:
@@ -85,15 +85,15 @@ def test_step_command_shape_errors() -> None:
 
 def test_step_result_round_trip_keeps_shapes_and_values() -> None:
     result = step_result()
-    back = StepResult.from_msg(decode(encode(result.to_msg()), types.STEP_REPLY))
+    reply = StepResult.from_msg(decode(encode(result.to_msg()), types.STEP_REPLY))
+    assert (reply.seq, reply.sim_id, reply.error) == (17, "sim-0", "")
+    back, sent = reply.sensors, result.sensors
     assert (back.num_worlds, back.num_beams, back.num_movers) == (4, 24, 2)
-    assert (back.seq, back.sim_id, back.error) == (17, "sim-0", "")
-    np.testing.assert_array_equal(back.ranges, result.ranges)
-    for name in ("odom_pose", "odom_twist", "true_pose", "goal", "contact", "sim_time", "mover_xy"):
-        np.testing.assert_array_equal(getattr(back, name), getattr(result, name), err_msg=name)
+    for name in [f.name for f in dataclasses.fields(SensorBatch)]:
+        np.testing.assert_array_equal(getattr(back, name), getattr(sent, name), err_msg=name)
     assert back.ranges.dtype == np.float32 and back.odom_pose.dtype == np.float64
-    no_movers = step_result(movers=0)
-    assert StepResult.from_msg(decode(encode(no_movers.to_msg()), types.STEP_REPLY)).num_movers == 0
+    no_movers = step_result(movers=0).to_msg()
+    assert StepResult.from_msg(decode(encode(no_movers), types.STEP_REPLY)).sensors.num_movers == 0
 
 
 def test_step_result_inconsistent_reply_is_a_decode_error() -> None:
@@ -106,13 +106,14 @@ def test_step_result_inconsistent_reply_is_a_decode_error() -> None:
     with pytest.raises(DecodeError, match="goal"):
         StepResult.from_msg(decode(encode(msg), types.STEP_REPLY))
     with pytest.raises(ValueError, match="mover_xy"):
-        dataclasses.replace(step_result(), mover_xy=np.zeros((4, 3)))
+        dataclasses.replace(step_result().sensors, mover_xy=np.zeros((4, 3)))
 
 
 def test_step_error_reply() -> None:
     msg = StepResult.error_msg(9, "sim-0", "expected 64 worlds, got 3", num_beams=24)
     back = StepResult.from_msg(decode(encode(msg), types.STEP_REPLY))
-    assert (back.seq, back.num_worlds, back.error) == (9, 0, "expected 64 worlds, got 3")
+    assert (back.seq, back.sensors.num_worlds, back.error) == (9, 0, "expected 64 worlds, got 3")
+    assert back.sensors.num_beams == 24
 
 
 def test_transitions_round_trip() -> None:
@@ -136,7 +137,7 @@ def test_transitions_round_trip() -> None:
 def test_reset_world_info_and_weights() -> None:
     reply = ResetResult(seed=42, observation=step_result(n=2)).to_msg()
     back = ResetResult.from_msg(decode(encode(reply), types.RESET_REPLY))
-    assert back.seed == 42 and back.observation.num_worlds == 2
+    assert back.seed == 42 and back.observation.sensors.num_worlds == 2
     assert decode(encode(reset_request()), types.RESET_REQUEST).seed == -1
     assert decode(encode(reset_request(7)), types.RESET_REQUEST).seed == 7
     with pytest.raises(ValueError, match="negative"):
