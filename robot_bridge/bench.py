@@ -4,7 +4,10 @@
   `rnd3qn drive` child process decides on each and publishes its cmd_vel, which carries the
   scan's stamp back. Both are clients of one router, so every sample crosses it twice: what the
   robot's drive does, minus the lidar.
-- ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it.
+- ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
+- the drive's own work per scan in this process (decoding, resampling, state, inference,
+  encoding), back to back and with the scan period of idle before each, which shows how much of
+  the scan -> cmd_vel time a core waking from idle adds.
 
 Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
 `--model` it exports a randomly initialised network first (needs torch: the training host).
@@ -24,12 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from agent.drive import load_policy
+from agent.drive import Driver, load_policy
 from agent.task import TaskConfig
 from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
 from wire import robot as robot_msgs
 from wire import types
+from wire.codec import decode, encode
 from wire.session import Flow, SessionArgs, SessionConfig, open_node
 
 LATENCY_TARGET_MS = 2.0
@@ -114,6 +118,30 @@ def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
     return percentiles(times)
 
 
+def decision_latency(model: Path, robot: str, count: int, period: float) -> dict[str, float]:
+    """The drive's own work per scan (decode scan and odom, resample, state, inference, encode
+    cmd_vel), µs, with `period` s of idle before each one (0: back to back). On a VM, a core
+    that idled between scans runs the same code several times slower: this separates that from
+    the router hops in the scan -> cmd_vel figure."""
+    policy, task = load_policy(model, robot)
+    driver = Driver(policy, task, robot)
+    driver.set_goal(5.0, 1.0)
+    scan = encode(robot_msgs.laser_scan(np.full(360, 2.5, dtype=np.float32)))
+    odom = encode(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+    times = []
+    for _ in range(count + 10):  # the first 10 warm up
+        if period:
+            time.sleep(period)
+        start = time.perf_counter()
+        driver.on_odom(decode(odom, types.ODOMETRY))
+        driver.on_scan(decode(scan, types.LASER_SCAN))
+        decision = driver.decide(new_scan=True)
+        assert decision is not None
+        encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
+        times.append((time.perf_counter() - start) * 1e6)
+    return percentiles(times[10:])
+
+
 def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
     """Scan publish -> cmd_vel arrival, ms, through the router, against an `rnd3qn drive`
     child process (as on the robot: its own process, Zenoh runtime and GIL)."""
@@ -173,6 +201,10 @@ def main(argv: list[str]) -> int:
         with router_endpoint(connect) as endpoint:
             session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
             inference = inference_latency(model, cfg.robot, cfg.inferences)
+            decision = {
+                "back_to_back": decision_latency(model, cfg.robot, cfg.scans, 0.0),
+                "idle_between": decision_latency(model, cfg.robot, cfg.scans, 1.0 / cfg.rate),
+            }
             loop = loop_latency(cfg, model, session)
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
@@ -180,6 +212,9 @@ def main(argv: list[str]) -> int:
         ["ONNX inference, batch 1", "us", inference["p50"], inference["p99"], inference["mean"],
          inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
          "yes" if inference["p50"] < INFERENCE_TARGET_US else "NO"],
+        *(["drive's own work, " + label, "us", d["p50"], d["p99"], d["mean"], d["count"], "", ""]
+          for label, d in (("back to back", decision["back_to_back"]),
+                           (f"idle {1e3 / cfg.rate:g} ms before", decision["idle_between"]))),
     ]  # fmt: skip
     print_table(
         "rnd3qn bench drive",
@@ -194,6 +229,7 @@ def main(argv: list[str]) -> int:
                        "model": str(cfg.model) if cfg.model else "random", "robot": cfg.robot},
             "scan_to_cmd_vel_ms": loop,
             "inference_us": inference,
+            "drive_work_us": decision,
             "targets": {"scan_to_cmd_vel_p50_ms": LATENCY_TARGET_MS,
                         "inference_p50_us": INFERENCE_TARGET_US},
         },

@@ -1,4 +1,4 @@
-"""`rnd3qn bench drive`: both latencies measured in one short run through a real router."""
+"""`rnd3qn bench drive`: every latency measured in one short run through a real router."""
 
 from __future__ import annotations
 
@@ -26,4 +26,7 @@ def test_bench_drive_reports_both_latencies(
     loop, inference = result["scan_to_cmd_vel_ms"], result["inference_us"]
     assert loop["count"] >= 15 and 0 < loop["p50"] <= loop["p99"] < 1000
     assert inference["count"] == 200 and 0 < inference["p50"] <= inference["p99"]
+    work = result["drive_work_us"]
+    assert work["back_to_back"]["count"] == work["idle_between"]["count"] == 30
+    assert 0 < work["back_to_back"]["p50"] < 1000 * loop["p50"]  # a part of the loop's time
     assert result["machine"]["cores"] >= 1
