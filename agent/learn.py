@@ -76,6 +76,11 @@ class AlgoOptions:
     """Factor on epsilon per decay (paper: 0.99)."""
     epsilon_min: float = 0.05
     """Floor of epsilon (paper: 0.1)."""
+    reward_threshold: float = EpsilonConfig.threshold_start
+    """Reward-based epsilon only (rnd3qn): the first reward threshold an episode's return must
+    reach to decay epsilon, in goal rewards (x the stage's goal value; the paper prints none)."""
+    reward_increment: float = EpsilonConfig.threshold_increment
+    """Reward-based epsilon only: threshold rise per decay, in goal rewards."""
     seed: int = 0
     """Seed of the network initialisation, replay sampling and exploration."""
 
@@ -101,7 +106,13 @@ class AlgoOptions:
             target_update_period=self.target_update_period,
             replay_capacity=self.replay_capacity,
             train_start=self.train_start,
-            epsilon=dataclasses.replace(base, decay=self.epsilon_decay, minimum=self.epsilon_min),
+            epsilon=dataclasses.replace(
+                base,
+                decay=self.epsilon_decay,
+                minimum=self.epsilon_min,
+                threshold_start=self.reward_threshold,
+                threshold_increment=self.reward_increment,
+            ),
             seed=self.seed,
         )
 

@@ -413,19 +413,20 @@ class Children:
         self.stop(list(self.procs), grace)
 
 
-def _child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list[str]]:
+def _cli_value(value: object) -> str:
+    # repr keeps every digit of a float; str is what tyro parses for ints and strings.
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list[str]]:
     """The command line of every child but the router."""
     zenoh = ["--connect", endpoint, "--namespace", cfg.zenoh.namespace]
     a = cfg.algo
-    algo = [
-        "--algo.preset", a.preset, "--algo.lr", repr(a.lr), "--algo.optimizer", a.optimizer,
-        "--algo.replay-ratio", repr(a.replay_ratio), "--algo.batch-size", str(a.batch_size),
-        "--algo.target-update-period", str(a.target_update_period),
-        "--algo.replay-capacity", str(a.replay_capacity),
-        "--algo.train-start", str(a.train_start),
-        "--algo.epsilon-decay", repr(a.epsilon_decay), "--algo.epsilon-min", repr(a.epsilon_min),
-        "--algo.seed", str(a.seed),
-    ]  # fmt: skip
+    algo = [  # every AlgoOptions field, so the learner runs exactly this run's options
+        arg
+        for f in dataclasses.fields(a)
+        for arg in (f"--algo.{f.name.replace('_', '-')}", _cli_value(getattr(a, f.name)))
+    ]
     children = {
         "learner": [
             "learn", "--run-dir", str(run_dir), "--stage", str(cfg.stage), *algo,
@@ -551,7 +552,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                         lambda msg, _s: progress.episode(_episode_record(msg)),
                     ),
                 ]
-                for name, args in _child_args(cfg, run_dir, endpoint).items():
+                for name, args in child_args(cfg, run_dir, endpoint).items():
                     children.start(name, args)
                 progress.started = time.monotonic()
                 _show(progress, stop, finished, cfg.quiet)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -14,8 +15,10 @@ import pytest
 from zenoh_testing import ROOT, clean_env
 
 from agent.checkpoint import read_checkpoint
-from agent.learn import checkpoint_path
+from agent.learn import AlgoOptions, LearnConfig, checkpoint_path
 from agent.policy import OnnxPolicy
+from agent.train import TrainConfig, child_args
+from rnd3qn.config import parse
 
 
 def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
@@ -110,3 +113,26 @@ def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
     summary = json.loads((run / "summary.json").read_text())
     assert summary["interrupted"] and summary["env_steps"] > 0
     assert os.path.getsize(run / "recording.mcap") > 0
+
+
+def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
+    algo = AlgoOptions(
+        preset="nd3qn",
+        lr=3.3e-4,
+        optimizer="rmsprop",
+        replay_ratio=0.5,
+        batch_size=32,
+        target_update_period=250,
+        replay_capacity=50_000,
+        train_start=500,
+        epsilon_decay=0.97,
+        epsilon_min=0.1,
+        reward_threshold=0.2,
+        reward_increment=0.05,
+        seed=7,
+    )
+    assert all(getattr(algo, f.name) != f.default for f in dataclasses.fields(AlgoOptions))
+    cfg = TrainConfig(stage=4, algo=algo)
+    args = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")["learner"]
+    assert args[0] == "learn"
+    assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == algo
