@@ -1,9 +1,9 @@
-"""`rnd3qn bench drive`: the deployed policy's latencies, both figures from one run.
+"""`rnd3qn bench drive`: the deployed policy's latencies, all figures from one run.
 
-- scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams) and odometry; an
-  `rnd3qn drive` child process decides on each and publishes its cmd_vel, which carries the
-  scan's stamp back. Both are clients of one router, so every sample crosses it twice: what the
-  robot's drive does, minus the lidar.
+- scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams), and odometry half a
+  period before each; an `rnd3qn drive` child process decides on each scan and publishes its
+  cmd_vel, which carries the scan's stamp back. Both are clients of one router, so every sample
+  crosses it twice: what the robot's drive does, minus the lidar.
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
 - the drive's own work per scan in this process (decoding, resampling, state, inference,
   encoding), back to back and with the scan period of idle before each, which shows how much of
@@ -172,14 +172,17 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
             period = 1.0 / cfg.rate
             time.sleep(0.5)  # let the subscriptions reach the router
             for k in range(cfg.scans + 20):  # the first 20 warm up the path
+                # Odometry half a period before each scan: on the robot, 20 Hz odometry lands
+                # between the 5 Hz scans, not in the same instant.
                 odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+                time.sleep(period / 2)
                 stamp = 1_000_000_000 + k
                 scan = robot_msgs.laser_scan(ranges, stamp_ns=stamp)
                 if k == 20:
                     latencies.clear()
                 sent[stamp] = time.perf_counter()
                 scan_pub.put(scan)
-                time.sleep(period)
+                time.sleep(period / 2)
             done.wait(2.0)
     finally:
         stop_child(drive)
