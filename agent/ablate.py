@@ -73,9 +73,8 @@ class Profile:
 
 
 PROFILES = {
-    # 42 jobs on 2 cores, 21 per core. A reduced run (150,000 steps, 28 jobs, shared machine)
-    # took 47.7 min, ~1,470 env steps/s summed over both jobs including evaluation and probes:
-    # 42 x 200,000 steps is then ~95 min, under two hours with room for a slower VM.
+    # 42 jobs on 2 cores, 21 per core: measured end to end in 48.7 min on the 2-core dev VM
+    # (docs/results.md), so two hours leave room for a machine twice as slow.
     "default": Profile(steps=200_000, seeds=2, jobs=2),
     "full": Profile(steps=2_000_000, seeds=5, jobs=max(1, os.cpu_count() or 1)),
 }
