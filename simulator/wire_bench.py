@@ -28,7 +28,7 @@ from simulator.worlds import stage
 from wire import robot as robot_msgs
 from wire import types
 from wire.codec import decode
-from wire.session import Flow, SessionConfig, open_node
+from wire.session import Flow, ServiceClient, SessionConfig, open_node
 from wire.train import StepCommand
 
 NAMESPACE = "bench"
@@ -127,7 +127,7 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
     }
 
 
-def _stepper(step, per_sim: int, deadline: float, counts: list[int], k: int) -> None:
+def _stepper(step: ServiceClient, per_sim: int, deadline: float, counts: list[int], k: int) -> None:
     """Step one sim in lockstep until `deadline`: random turn rates, resets on contact."""
     rng = np.random.default_rng(k)
     v = np.full(per_sim, 0.15, dtype=np.float32)

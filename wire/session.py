@@ -341,30 +341,12 @@ class ServiceClient:
         TimeoutError when nobody answers in time; RuntimeError with the server's text when it
         replies with an error; DecodeError when its reply is malformed.
         """
-        return self.send(request).result()
-
-    def send(self, request: Any = None) -> PendingReply:
-        """Send `request` without waiting: several calls (to several sims) can be in flight."""
         payload = None if request is None else encode(request)
-        return PendingReply(self, self._querier.get(payload=payload))
-
-
-class PendingReply:
-    """A sent service call; `result()` waits for its reply (see `ServiceClient.call`)."""
-
-    def __init__(self, client: ServiceClient, replies: Any) -> None:
-        self._client, self._replies = client, replies
-
-    def result(self) -> Any:
-        """The decoded reply; TimeoutError, RuntimeError or DecodeError as `call` says."""
-        client = self._client
-        for reply in self._replies:
+        for reply in self._querier.get(payload=payload):
             if reply.ok is not None:
-                return decode(reply.ok.payload, client.reply_type)
-            raise RuntimeError(f"{client.key}: {reply.err.payload.to_string()}")
-        raise TimeoutError(
-            f"no reply from {client.key} within {client.timeout:g} s: is it running?"
-        )
+                return decode(reply.ok.payload, self.reply_type)
+            raise RuntimeError(f"{self.key}: {reply.err.payload.to_string()}")
+        raise TimeoutError(f"no reply from {self.key} within {self.timeout:g} s: is it running?")
 
 
 class Node:
