@@ -23,9 +23,9 @@ import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
+import zenoh
 
 from agent.drive import Driver, load_policy
 from agent.task import TaskConfig
@@ -33,7 +33,7 @@ from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_chil
 from rnd3qn.config import parse
 from wire import robot as robot_msgs
 from wire import types
-from wire.codec import decode, encode
+from wire.codec import DecodeError, decode, encode, payload_bytes
 from wire.session import Flow, SessionArgs, SessionConfig, open_node
 
 LATENCY_TARGET_MS = 2.0
@@ -143,15 +143,21 @@ def decision_latency(model: Path, robot: str, count: int, period: float) -> dict
 
 
 def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
-    """Scan publish -> cmd_vel arrival, ms, through the router, against an `rnd3qn drive`
+    """Scan published -> cmd_vel arrived, ms, through the router, against an `rnd3qn drive`
     child process (as on the robot: its own process, Zenoh runtime and GIL)."""
     endpoint = session.connect[0]
     sent: dict[int, float] = {}
     latencies: list[float] = []
     done = threading.Event()
 
-    def on_cmd(msg: Any, _: Any) -> None:
+    # The clock stops when the sample arrives and starts when the encoded scan is handed to
+    # Zenoh: the bench's own encoding and decoding are not the drive's latency.
+    def on_cmd(sample: zenoh.Sample) -> None:
         arrived = time.perf_counter()
+        try:
+            msg = decode(payload_bytes(sample.payload), types.TWIST_STAMPED)
+        except DecodeError:
+            return
         start = sent.pop(robot_msgs.stamp_to_ns(msg.header.stamp), None)
         if start is not None:
             latencies.append((arrived - start) * 1e3)
@@ -165,7 +171,7 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
     )  # fmt: skip
     try:
         with open_node(session, "bench", "drive") as node:
-            node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
+            node.session.declare_subscriber(node.keys.cmd_vel, on_cmd)
             scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
             odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
             ranges = np.full(360, 2.5, dtype=np.float32)
@@ -177,11 +183,11 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
                 odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
                 time.sleep(period / 2)
                 stamp = 1_000_000_000 + k
-                scan = robot_msgs.laser_scan(ranges, stamp_ns=stamp)
+                scan = encode(robot_msgs.laser_scan(ranges, stamp_ns=stamp))
                 if k == 20:
                     latencies.clear()
                 sent[stamp] = time.perf_counter()
-                scan_pub.put(scan)
+                scan_pub.put_encoded(scan)
                 time.sleep(period / 2)
             done.wait(2.0)
     finally:

@@ -313,10 +313,14 @@ class Publisher:
         self._sn = itertools.count()
 
     def put(self, msg: Any) -> None:
-        """Encode and publish one message, with its source info (publisher id, sequence
-        number) so that a receiver can log who sent it (the bridge does)."""
+        """Encode and publish one message (see `put_encoded`)."""
+        self.put_encoded(encode(msg))
+
+    def put_encoded(self, payload: bytes) -> None:
+        """Publish CDR bytes with their source info (publisher id, sequence number) so that a
+        receiver can log who sent them (the bridge does)."""
         source = zenoh.SourceInfo(self.zenoh.id, next(self._sn))
-        self.zenoh.put(encode(msg), source_info=source)
+        self.zenoh.put(payload, source_info=source)
 
 
 class ServiceClient:
