@@ -4,9 +4,11 @@ Reward-based epsilon-greedy (the paper's Algorithm 1): if epsilon > epsilon_min 
 reward reached the threshold, epsilon *= decay and the threshold rises by the increment. So
 exploration only shrinks while the agent keeps doing better, and the bar rises with it. The paper
 prints neither the threshold nor the increment (**choice**): both are given in units of the
-stage's goal reward, defaults start 0.5 (an episode must net half a goal, e.g. 100 in stages 1-3)
-and increment 0.01 (about 229 decays take epsilon from 1.0 to 0.1, raising the bar by about 2.3
-goals on the way). The classic schedule (DQN ... ND3QN) decays after every episode, as ROBOTIS
+stage's goal reward, defaults start 0.0 (an episode must break even) and increment 0.01 (about
+229 decays take epsilon from 1.0 to 0.1, raising the bar by about 2.3 goals on the way). A start
+of 0.5 goals kept epsilon above 0.5 for most of a 200,000-step stage-4 run, which a partly
+trained policy rarely nets; 0.0 let RND3QN match ND3QN there (docs/results.md, the threshold
+experiment). The classic schedule (DQN ... ND3QN) decays after every episode, as ROBOTIS
 does. Epsilon never goes below epsilon_min.
 
 Many worlds, one schedule (**choice**): a single shared epsilon, updated by each episode in the
@@ -30,7 +32,7 @@ class EpsilonConfig:
     """Factor applied to epsilon at each decay."""
     minimum: float = 0.1
     """Floor of epsilon."""
-    threshold_start: float = 0.5
+    threshold_start: float = 0.0
     """Reward-based only: first reward threshold, in goal rewards (x the stage's goal value)."""
     threshold_increment: float = 0.01
     """Reward-based only: threshold rise per decay, in goal rewards."""

@@ -228,9 +228,9 @@ def test_target_net_syncs_on_its_period() -> None:
 
 def test_end_episode_drives_the_shared_reward_based_epsilon() -> None:
     learner = Learner(preset("rnd3qn", replay_capacity=100), TaskConfig.for_stage(4))
-    assert learner.exploration.threshold == 500.0  # half the stage-4 goal value
-    assert not learner.end_episode(100.0).decayed and learner.epsilon == 1.0
-    assert learner.end_episode(600.0).decayed and learner.epsilon == pytest.approx(0.99)
+    assert learner.exploration.threshold == 0.0  # an episode must break even
+    assert not learner.end_episode(-100.0).decayed and learner.epsilon == 1.0
+    assert learner.end_episode(100.0).decayed and learner.epsilon == pytest.approx(0.99)
     classic = Learner(preset("nd3qn", replay_capacity=100))
     assert classic.end_episode(-1e6).decayed
 

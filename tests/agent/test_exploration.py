@@ -8,9 +8,11 @@ import pytest
 
 from agent.exploration import EpsilonConfig, EpsilonSchedule
 
+HALF_A_GOAL = EpsilonConfig(threshold_start=0.5)
+
 
 def test_threshold_not_reached_leaves_everything_unchanged() -> None:
-    schedule = EpsilonSchedule(EpsilonConfig(), reward_based=True, goal_reward=200.0)
+    schedule = EpsilonSchedule(HALF_A_GOAL, reward_based=True, goal_reward=200.0)
     assert (schedule.epsilon, schedule.threshold, schedule.increment) == (1.0, 100.0, 2.0)
     step = schedule.end_episode(99.9)
     assert not step.decayed
@@ -18,7 +20,7 @@ def test_threshold_not_reached_leaves_everything_unchanged() -> None:
 
 
 def test_threshold_reached_decays_and_raises_the_threshold() -> None:
-    schedule = EpsilonSchedule(EpsilonConfig(), reward_based=True, goal_reward=200.0)
+    schedule = EpsilonSchedule(HALF_A_GOAL, reward_based=True, goal_reward=200.0)
     step = schedule.end_episode(100.0)
     assert step.decayed and step.epsilon == pytest.approx(0.99) and step.threshold == 102.0
     # The bar has risen: the same reward no longer decays.
@@ -29,7 +31,7 @@ def test_threshold_reached_decays_and_raises_the_threshold() -> None:
 
 
 def test_epsilon_floors_at_the_minimum_and_then_stops_raising_the_bar() -> None:
-    config = EpsilonConfig(initial=0.1005, minimum=0.1, decay=0.99)
+    config = EpsilonConfig(initial=0.1005, minimum=0.1, decay=0.99, threshold_start=0.5)
     schedule = EpsilonSchedule(config, reward_based=True, goal_reward=1000.0)
     assert (schedule.threshold, schedule.increment) == (500.0, 10.0)  # stage 4 goal value
     step = schedule.end_episode(1e6)
