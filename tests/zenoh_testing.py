@@ -1,4 +1,4 @@
-"""Helpers for tests that run real Zenoh routers: `RouterProcess`, `free_port`, `clean_env`.
+"""Helpers for tests that run real processes: `RouterProcess`, `free_port`, `clean_env`, `run_cli`.
 
 The fixtures built on them live in `tests/conftest.py`; import these directly
 (`from zenoh_testing import RouterProcess`: pytest puts `tests/` on sys.path) when a test needs
@@ -34,6 +34,18 @@ def clean_env() -> dict[str, str]:
     env = {k: v for k, v in os.environ.items() if not k.startswith("ZENOH_")}
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     return env
+
+
+def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[str]:
+    """`python -m rnd3qn.cli ARGS` run to completion in the repository, output captured."""
+    return subprocess.run(
+        [sys.executable, "-m", "rnd3qn.cli", *args],
+        capture_output=True,
+        text=True,
+        env=clean_env(),
+        cwd=ROOT,
+        timeout=timeout,
+    )
 
 
 class RouterProcess:

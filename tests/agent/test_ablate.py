@@ -3,29 +3,16 @@
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import pytest
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import run_cli
 
 from agent.ablate import LABELS, PAPER, AblateConfig, probe
 from agent.evaluate import run_episodes
 from agent.task import TaskConfig
-
-
-def _ablate(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "rnd3qn.cli", "ablate", *args],
-        capture_output=True,
-        text=True,
-        env=clean_env(),
-        cwd=ROOT,
-        timeout=240,
-    )
 
 
 def _table_rows(text: str, header: str) -> list[list[str]]:
@@ -48,7 +35,7 @@ def test_tiny_ablation_end_to_end_and_resume(tmp_path: Path) -> None:
         "--robust-conditions", "corridor,dropout:0.3,latency:1", "--robust-episodes", "4",
         "--runs", str(runs), "--out", str(out),
     ]  # fmt: skip
-    first = _ablate(*args)
+    first = run_cli("ablate", *args, timeout=240)
     assert first.returncode == 0, first.stderr
     results = {
         v: json.loads((runs / "stage2" / v / "seed0" / "result.json").read_text())
@@ -90,7 +77,7 @@ def test_tiny_ablation_end_to_end_and_resume(tmp_path: Path) -> None:
     stamps = {
         v: (runs / "stage2" / v / "seed0" / "result.json").stat().st_mtime_ns for v in results
     }
-    second = _ablate(*args)
+    second = run_cli("ablate", *args, timeout=240)
     assert second.returncode == 0, second.stderr
     assert "2 finished, 0 to run" in second.stderr
     assert stamps == {
@@ -102,7 +89,7 @@ def test_tiny_ablation_end_to_end_and_resume(tmp_path: Path) -> None:
     dqn = runs / "stage2" / "dqn" / "seed0"
     (dqn / "result.json").unlink()
     (dqn / "run" / "left-over").write_text("from the interrupted attempt")
-    third = _ablate(*args)
+    third = run_cli("ablate", *args, timeout=240)
     assert third.returncode == 0, third.stderr
     assert "1 finished, 1 to run" in third.stderr
     assert not (dqn / "run" / "left-over").exists() and (dqn / "result.json").exists()
@@ -110,7 +97,7 @@ def test_tiny_ablation_end_to_end_and_resume(tmp_path: Path) -> None:
     assert rnd.stat().st_mtime_ns == stamps["rnd3qn"]
 
     # Other training settings in the same runs folder would mix incomparable jobs.
-    clash = _ablate(*args[:-4], "--steps", "4000", "--runs", str(runs), "--out", str(out))
+    clash = run_cli("ablate", *args[:-4], "--steps", "4000", "--runs", str(runs), "--out", str(out))
     assert clash.returncode == 1 and "other settings" in clash.stderr
 
 

@@ -4,13 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import run_cli
 
 from agent.actor import task_for
 from agent.checkpoint import save_checkpoint
@@ -19,17 +17,6 @@ from agent.evaluate import run_episodes, summarize
 from agent.export import export_onnx
 from agent.policy import OnnxPolicy
 from agent.task import TaskConfig
-
-
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "rnd3qn.cli", *args],
-        capture_output=True,
-        text=True,
-        env=clean_env(),
-        cwd=ROOT,
-        timeout=120,
-    )
 
 
 def test_straight_policy_reaches_the_first_goal() -> None:
@@ -78,7 +65,9 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_export_cli_writes_a_checked_model(checkpoint: Path, tmp_path: Path) -> None:
     out = tmp_path / "model.onnx"
-    result = _cli("export", "--checkpoint", str(checkpoint), "--out", str(out), "--robot", "burger")
+    result = run_cli(
+        "export", "--checkpoint", str(checkpoint), "--out", str(out), "--robot", "burger"
+    )
     assert result.returncode == 0, result.stderr
     assert "parity" in result.stdout
     policy = OnnxPolicy(out, expect_robot="burger")
@@ -89,7 +78,7 @@ def test_export_cli_writes_a_checked_model(checkpoint: Path, tmp_path: Path) -> 
 def test_export_cli_rejects_a_bad_checkpoint(tmp_path: Path) -> None:
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
-    result = _cli("export", "--checkpoint", str(bad), "--out", str(tmp_path / "m.onnx"))
+    result = run_cli("export", "--checkpoint", str(bad), "--out", str(tmp_path / "m.onnx"))
     assert result.returncode == 2 and "not an rnd3qn checkpoint" in result.stderr
     assert not (tmp_path / "m.onnx").exists()
 
@@ -105,7 +94,7 @@ def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
     )  # fmt: skip
     table = tmp_path / "episodes.csv"
     args = ["eval", "--model", str(model), "--stage", "1", "--episodes", "6", "--worlds", "3"]
-    result = _cli(*args, "--json", "--csv", str(table))
+    result = run_cli(*args, "--json", "--csv", str(table))
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     rates = summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"]
@@ -114,7 +103,7 @@ def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
         rows = list(csv.DictReader(handle))
     assert len(rows) == 6 and {r["outcome"] for r in rows} <= {"success", "collision", "timeout"}
     # Same seed, same episodes.
-    again = _cli(*args, "--json")
+    again = run_cli(*args, "--json")
     assert json.loads(again.stdout) == summary
 
 
@@ -129,10 +118,10 @@ def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
 def test_eval_cli_rejects_bad_values(tmp_path: Path, args: list[str], message: str) -> None:
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
-    result = _cli("eval", "--model", str(model), *args)
+    result = run_cli("eval", "--model", str(model), *args)
     assert result.returncode == 2 and message in result.stderr
 
 
 def test_eval_cli_rejects_a_missing_model(tmp_path: Path) -> None:
-    result = _cli("eval", "--model", str(tmp_path / "none.onnx"))
+    result = run_cli("eval", "--model", str(tmp_path / "none.onnx"))
     assert result.returncode == 2 and "does not exist" in result.stderr

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import re
 import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 from mcap.writer import Writer
 from sessiondata import T0, assert_same, plain, session, write_session
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import run_cli
 
 from recordings.mcap_writer import Schemas, SessionWriter
 from recordings.reader import RecordingError, open_recording
@@ -88,17 +87,6 @@ def test_bad_files_raise_recording_error(tmp_path: Path) -> None:
             open_recording(path)
 
 
-def _cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "rnd3qn.cli", *args],
-        capture_output=True,
-        text=True,
-        env=clean_env(),
-        cwd=ROOT,
-        timeout=120,
-    )
-
-
 def _assert_one_line_error(proc: subprocess.CompletedProcess[str], prog: str, path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 1, proc.stderr
@@ -108,7 +96,7 @@ def _assert_one_line_error(proc: subprocess.CompletedProcess[str], prog: str, pa
 
 def test_view_cli_prints_one_line_and_fails_without_traceback(tmp_path: Path) -> None:
     for path, message in _bad_files(tmp_path).values():
-        proc = _cli("view", str(path), "--save", str(tmp_path / "o.rrd"))
+        proc = run_cli("view", str(path), "--save", str(tmp_path / "o.rrd"))
         _assert_one_line_error(proc, "view", path)
         assert re.search(message, proc.stderr)
     assert not (tmp_path / "o.rrd").exists()
@@ -117,11 +105,11 @@ def test_view_cli_prints_one_line_and_fails_without_traceback(tmp_path: Path) ->
 def test_recover_cli(tmp_path: Path) -> None:
     files = _bad_files(tmp_path)
     fixed = tmp_path / "fixed.mcap"
-    proc = _cli("record", "--recover", str(files["truncated"][0]), str(fixed))
+    proc = run_cli("record", "--recover", str(files["truncated"][0]), str(fixed))
     assert proc.returncode == 0, proc.stderr
     recovered = int(re.search(r"recovered (\d+) messages", proc.stdout).group(1))
     assert recovered == sum(open_recording(fixed).counts.values()) > 0
     not_mcap = files["not_mcap"][0]
     _assert_one_line_error(
-        _cli("record", "--recover", str(not_mcap), str(tmp_path / "x.mcap")), "record", not_mcap
+        run_cli("record", "--recover", str(not_mcap), str(tmp_path / "x.mcap")), "record", not_mcap
     )
