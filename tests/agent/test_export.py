@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import subprocess
 import sys
@@ -263,32 +264,17 @@ def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
             p.mul_(8.0)
     path = tmp_path / "policy.onnx"
     path.write_bytes(b"previous model")
+    export = functools.partial(
+        export_onnx, learner.online, path, config=learner.config, task=task, training_steps=0
+    )
     with pytest.raises(ParityError, match="not written"):
-        export_onnx(
-            learner.online,
-            path,
-            config=learner.config,
-            task=task,
-            robot="burger",
-            training_steps=0,
-            tolerance=0.0,
-        )
+        export(robot="burger", tolerance=0.0)
     assert path.read_bytes() == b"previous model"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["policy.onnx"]
     with pytest.raises(ValueError, match="unknown robot"):
-        export_onnx(
-            learner.online, path, config=learner.config, task=task, robot="kobuki", training_steps=0
-        )
+        export(robot="kobuki")
     with pytest.raises(ValueError, match="tolerance"):
-        export_onnx(
-            learner.online,
-            path,
-            config=learner.config,
-            task=task,
-            robot="burger",
-            training_steps=0,
-            tolerance=-1.0,
-        )
+        export(robot="burger", tolerance=-1.0)
 
 
 def test_policy_runs_without_torch(exported: tuple[Learner, ExportReport]) -> None:

@@ -8,21 +8,12 @@ import pty
 import sys
 import termios
 import time
-from collections.abc import Callable
 
 import pytest
+from polling import wait_for
 
 from robot_bridge.bridge import keyboard_estop
 from robot_bridge.safety import SafetyLayer
-
-
-def wait_for(condition: Callable[[], bool], timeout: float = 3.0) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if condition():
-            return True
-        time.sleep(0.01)
-    return condition()
 
 
 def test_keys_on_a_terminal_latch_and_release_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -38,12 +29,12 @@ def test_keys_on_a_terminal_latch_and_release_the_estop(monkeypatch: pytest.Monk
             time.sleep(0.3)
             assert not safety.estopped
             os.write(master, b" ")
-            assert wait_for(lambda: safety.estopped)
+            wait_for(lambda: safety.estopped, 3.0, "the SPACE e-stop")
             assert safety.output().v == 0.0 and safety.output().omega == 0.0
             os.write(master, b"r")
-            assert wait_for(lambda: not safety.estopped)
+            wait_for(lambda: not safety.estopped, 3.0, "the release")
             os.write(master, b"s")
-            assert wait_for(lambda: safety.estopped)
+            wait_for(lambda: safety.estopped, 3.0, "the s e-stop")
         assert said == [
             "e-stop engaged from the keyboard (r releases)",
             "keyboard e-stop released",

@@ -10,12 +10,13 @@ import contextlib
 import struct
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Literal
 
 import numpy as np
 import pytest
 import zenoh
+from polling import wait_for
 
 from robot_bridge.bridge import Bridge
 from robot_bridge.ros2 import Ros2Backend, Ros2Options
@@ -86,14 +87,6 @@ def twist_of(payload: bytes, stamped: bool) -> tuple[float, float]:
     values = struct.unpack_from("<6d", body, offset)
     assert len(body) == offset + 48, "trailing bytes"
     return values[0], values[5]
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out waiting for {what}")
-        time.sleep(0.02)
 
 
 @contextlib.contextmanager

@@ -13,11 +13,12 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import zenoh
+from polling import wait_for
 from zenoh_testing import ROOT, clean_env
 
 from robot_bridge.bridge import Bridge
@@ -32,16 +33,6 @@ from robot_bridge.serial_backend import SerialBackend, SerialOptions
 from wire import robot as robot_msgs
 from wire import types
 from wire.session import Flow, Node, SessionConfig, open_node
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> float:
-    """Poll until `condition()`; returns the seconds it took, fails the test on timeout."""
-    start = time.monotonic()
-    while not condition():
-        if time.monotonic() - start > timeout:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
-    return time.monotonic() - start
 
 
 class Commander:

@@ -5,12 +5,13 @@ from __future__ import annotations
 import math
 import struct
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 import serial
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, PacketHandler
+from polling import wait_for
 
 from robot_bridge import dxl_protocol as dxl
 from robot_bridge.emulators.opencr_emulator import CYCLE_S, OpenCREmulator, OpenCREmulatorConfig
@@ -33,15 +34,6 @@ def expected_units(v: float, w: float, separation: float) -> tuple[int, int]:
     )
 
 
-def wait_for(cond: Callable[[], bool], timeout: float, period: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(period)
-    return cond()
-
-
 @pytest.fixture
 def emulator() -> Iterator[OpenCREmulator]:
     emu = OpenCREmulator(OpenCREmulatorConfig(battery_voltage=11.7)).start()
@@ -62,7 +54,7 @@ def connect(client: OpenCR, emulator: OpenCREmulator) -> None:
         client.heartbeat()
         return emulator.connected
 
-    assert wait_for(beat, 1.0, 0.03)
+    wait_for(beat, 1.0, "the emulated watchdog to see the host", period=0.03)
 
 
 def test_link_check_and_model(client: OpenCR) -> None:
@@ -137,7 +129,7 @@ def test_heartbeat_watchdog(emulator: OpenCREmulator, client: OpenCR) -> None:
     assert client.poll().present_velocity == moving
     time.sleep(0.25)
     assert client.poll().present_velocity == moving  # not yet: the timeout is 500 ms
-    assert wait_for(lambda: client.poll().present_velocity == (0, 0), 1.0)
+    wait_for(lambda: client.poll().present_velocity == (0, 0), 1.0, "the watchdog stop")
     assert 0.45 <= time.monotonic() - last_beat < 0.9
     assert not emulator.connected
     # Reconnect: the command stays zero until a new velocity write.
@@ -147,7 +139,7 @@ def test_heartbeat_watchdog(emulator: OpenCREmulator, client: OpenCR) -> None:
         time.sleep(0.1)
     assert client.poll().present_velocity == (0, 0)
     client.set_velocity(0.1, 0.0)
-    assert wait_for(lambda: client.poll().present_velocity == moving, 0.2)
+    wait_for(lambda: client.poll().present_velocity == moving, 0.2, "the new velocity")
 
 
 def test_same_heartbeat_value_does_not_count(emulator: OpenCREmulator, client: OpenCR) -> None:

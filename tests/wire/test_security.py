@@ -26,13 +26,14 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
 import zenoh
 from cryptography import x509
+from polling import wait_for
 from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 
 from recordings.view import viewer_command
@@ -54,15 +55,6 @@ from wire.session import (
 
 ACL_LOG = "warn,zenoh::net::routing::interceptor::access_control=trace"
 """RUST_LOG of the secured router: TLS warnings and every access-control decision."""
-
-
-def wait_for(condition: Callable[[], bool], timeout: float, what: str) -> None:
-    """Poll until `condition()`, failing the test after `timeout` s."""
-    deadline = time.monotonic() + timeout
-    while not condition():
-        if time.monotonic() > deadline:
-            pytest.fail(f"timed out after {timeout} s waiting for {what}")
-        time.sleep(0.02)
 
 
 class LoggedProcess:

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from polling import wait_for
 from zenoh_testing import RouterProcess, clean_env
 
 from wire import robot, types
@@ -20,16 +21,6 @@ from wire.session import OVERRIDE_ENV, Flow, Node, SessionConfig, open_node
 from wire.train import SensorBatch, StepCommand, StepResult
 
 PEER = Path(__file__).with_name("peer_process.py")
-
-
-def wait_for(condition: Callable[[], bool], timeout: float = 5.0) -> float:
-    """Seconds until `condition()` held; AssertionError after `timeout`."""
-    start = time.monotonic()
-    while not condition():
-        if time.monotonic() - start > timeout:
-            raise AssertionError(f"condition not met within {timeout} s")
-        time.sleep(0.005)
-    return time.monotonic() - start
 
 
 def start_peer(endpoint: str, namespace: str, *args: str) -> subprocess.Popen[str]:
