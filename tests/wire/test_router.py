@@ -2,17 +2,20 @@
 
 from __future__ import annotations
 
+import queue
 import signal
 import socket
 import subprocess
 import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 
 import pytest
 from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 
 from rnd3qn.cli import COMMANDS
+from wire.session import SessionConfig, open_session
 
 
 def run_router(*args: str, timeout: float = 20.0) -> subprocess.CompletedProcess[str]:
@@ -90,3 +93,28 @@ def test_bad_endpoint_is_a_clear_error() -> None:
     result = run_router("--listen", "127.0.0.1:7447")
     assert result.returncode == 2
     assert "<protocol>/<address>" in result.stderr
+
+
+def test_unix_socket_endpoint_carries_samples(tmp_path: Path) -> None:
+    # Protocol names with a dash (unixsock-stream) are endpoints too: same-host nodes can use them.
+    endpoint = f"unixsock-stream/{tmp_path / 'router.sock'}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rnd3qn.cli", "router", "--listen", endpoint],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+    )  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == f"rnd3qn router: listening on {endpoint}"
+        received: queue.Queue[bytes] = queue.Queue()
+        cfg = SessionConfig(connect=(endpoint,), namespace="unixtest")
+        with open_session(cfg) as listener, open_session(cfg) as talker:
+            listener.declare_subscriber("unixtest/x", lambda s: received.put(s.payload.to_bytes()))
+            deadline = time.monotonic() + 10
+            while received.empty() and time.monotonic() < deadline:
+                talker.put("unixtest/x", b"hello")
+                time.sleep(0.1)
+            assert received.get(timeout=1) == b"hello"
+    finally:
+        proc.terminate()
+        assert proc.wait(10) == 0
+        proc.stdout.close()
+        proc.stderr.close()
