@@ -16,13 +16,17 @@ Targets: p50 scan -> cmd_vel under 2 ms, inference under 50 us.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import multiprocessing
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import zenoh
@@ -142,10 +146,61 @@ def decision_latency(model: Path, robot: str, count: int, period: float) -> dict
     return percentiles(times[10:])
 
 
-def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> dict[str, float]:
-    """Scan published -> cmd_vel arrived, ms, through the router, against an `rnd3qn drive`
-    child process (as on the robot: its own process, Zenoh runtime and GIL)."""
-    endpoint = session.connect[0]
+def echo_responder(session: SessionConfig, ready: Any, stop: Any) -> None:
+    """Child process of `echo_child`: answers every scan with a zero cmd_vel carrying its stamp,
+    and does nothing else."""
+    with open_node(session, "bench", "echo") as node:
+        cmd_pub = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+
+        def on_scan(msg: Any, _: zenoh.Sample) -> None:
+            stamp = robot_msgs.stamp_to_ns(msg.header.stamp)
+            cmd_pub.put(robot_msgs.twist_stamped(0.0, 0.0, stamp_ns=stamp))
+
+        node.subscribe(node.keys.scan, types.LASER_SCAN, on_scan)
+        ready.set()
+        stop.wait()
+
+
+@contextlib.contextmanager
+def echo_child(session: SessionConfig) -> Iterator[None]:
+    """A responder process with the drive's transport and codec but no decision: the floor of
+    scan -> cmd_vel through the router (router hops, decoding, encoding, Python callbacks)."""
+    context = multiprocessing.get_context("spawn")
+    ready, stop = context.Event(), context.Event()
+    proc = context.Process(target=echo_responder, args=(session, ready, stop), daemon=True)
+    proc.start()
+    try:
+        if not ready.wait(60.0):
+            raise RuntimeError("the echo responder did not start")
+        yield
+    finally:
+        stop.set()
+        proc.join(10.0)
+        if proc.is_alive():
+            proc.kill()
+            proc.join()
+
+
+@contextlib.contextmanager
+def drive_child(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> Iterator[None]:
+    """An `rnd3qn drive` child process (as on the robot: its own process, Zenoh runtime and
+    GIL)."""
+    drive = start_child(
+        ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
+         "--connect", session.connect[0], "--namespace", session.namespace, "--no-record"],
+        "drive: ",
+    )  # fmt: skip
+    try:
+        yield
+    finally:
+        stop_child(drive)
+
+
+def loop_latency(
+    cfg: DriveBenchConfig, session: SessionConfig, responder: contextlib.AbstractContextManager
+) -> dict[str, float]:
+    """Scan published -> cmd_vel arrived, ms, through the router, while `responder` (a drive or
+    an echo process) answers the scans."""
     sent: dict[int, float] = {}
     latencies: list[float] = []
     done = threading.Event()
@@ -164,34 +219,26 @@ def loop_latency(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> 
             if len(latencies) >= cfg.scans:
                 done.set()
 
-    drive = start_child(
-        ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
-         "--connect", endpoint, "--namespace", session.namespace, "--no-record"],
-        "drive: ",
-    )  # fmt: skip
-    try:
-        with open_node(session, "bench", "drive") as node:
-            node.session.declare_subscriber(node.keys.cmd_vel, on_cmd)
-            scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
-            odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
-            ranges = np.full(360, 2.5, dtype=np.float32)
-            period = 1.0 / cfg.rate
-            time.sleep(0.5)  # let the subscriptions reach the router
-            for k in range(cfg.scans + 20):  # the first 20 warm up the path
-                # Odometry half a period before each scan: on the robot, 20 Hz odometry lands
-                # between the 5 Hz scans, not in the same instant.
-                odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
-                time.sleep(period / 2)
-                stamp = 1_000_000_000 + k
-                scan = encode(robot_msgs.laser_scan(ranges, stamp_ns=stamp))
-                if k == 20:
-                    latencies.clear()
-                sent[stamp] = time.perf_counter()
-                scan_pub.put_encoded(scan)
-                time.sleep(period / 2)
-            done.wait(2.0)
-    finally:
-        stop_child(drive)
+    with responder, open_node(session, "bench", "drive") as node:
+        node.session.declare_subscriber(node.keys.cmd_vel, on_cmd)
+        scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+        odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
+        ranges = np.full(360, 2.5, dtype=np.float32)
+        period = 1.0 / cfg.rate
+        time.sleep(0.5)  # let the subscriptions reach the router
+        for k in range(cfg.scans + 20):  # the first 20 warm up the path
+            # Odometry half a period before each scan: on the robot, 20 Hz odometry lands
+            # between the 5 Hz scans, not in the same instant.
+            odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+            time.sleep(period / 2)
+            stamp = 1_000_000_000 + k
+            scan = encode(robot_msgs.laser_scan(ranges, stamp_ns=stamp))
+            if k == 20:
+                latencies.clear()
+            sent[stamp] = time.perf_counter()
+            scan_pub.put_encoded(scan)
+            time.sleep(period / 2)
+        done.wait(2.0)
     if len(latencies) < cfg.scans // 2:
         raise RuntimeError(f"only {len(latencies)} of {cfg.scans} scans got a cmd_vel back")
     return percentiles(latencies)
@@ -214,13 +261,16 @@ def main(argv: list[str]) -> int:
                 "back_to_back": decision_latency(model, cfg.robot, cfg.scans, 0.0),
                 "idle_between": decision_latency(model, cfg.robot, cfg.scans, 1.0 / cfg.rate),
             }
-            loop = loop_latency(cfg, model, session)
+            echo = loop_latency(cfg, session, echo_child(session))
+            loop = loop_latency(cfg, session, drive_child(cfg, model, session))
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
          f"p50 < {LATENCY_TARGET_MS:g}", "yes" if loop["p50"] < LATENCY_TARGET_MS else "NO"],
         ["ONNX inference, batch 1", "us", inference["p50"], inference["p99"], inference["mean"],
          inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
          "yes" if inference["p50"] < INFERENCE_TARGET_US else "NO"],
+        ["scan -> cmd_vel, echo (no decision)", "ms", echo["p50"], echo["p99"], echo["mean"],
+         echo["count"], "", ""],
         *(["drive's own work, " + label, "us", d["p50"], d["p99"], d["mean"], d["count"], "", ""]
           for label, d in (("back to back", decision["back_to_back"]),
                            (f"idle {1e3 / cfg.rate:g} ms before", decision["idle_between"]))),
@@ -237,6 +287,7 @@ def main(argv: list[str]) -> int:
             "config": {"scans": cfg.scans, "rate": cfg.rate, "inferences": cfg.inferences,
                        "model": str(cfg.model) if cfg.model else "random", "robot": cfg.robot},
             "scan_to_cmd_vel_ms": loop,
+            "echo_scan_to_cmd_vel_ms": echo,
             "inference_us": inference,
             "drive_work_us": decision,
             "targets": {"scan_to_cmd_vel_p50_ms": LATENCY_TARGET_MS,

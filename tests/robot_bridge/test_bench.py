@@ -11,7 +11,7 @@ from drive_models import export_steering_model
 from robot_bridge.bench import main
 
 
-def test_bench_drive_reports_both_latencies(
+def test_bench_drive_reports_every_latency(
     tmp_path: Path, router_endpoint: str, capsys: pytest.CaptureFixture[str]
 ) -> None:
     model = tmp_path / "steer.onnx"
@@ -25,6 +25,8 @@ def test_bench_drive_reports_both_latencies(
     result = json.loads(out.strip().splitlines()[-1])
     loop, inference = result["scan_to_cmd_vel_ms"], result["inference_us"]
     assert loop["count"] >= 15 and 0 < loop["p50"] <= loop["p99"] < 1000
+    echo = result["echo_scan_to_cmd_vel_ms"]  # the same path without the decision
+    assert echo["count"] >= 15 and 0 < echo["p50"] <= echo["p99"] < 1000
     assert inference["count"] == 200 and 0 < inference["p50"] <= inference["p99"]
     work = result["drive_work_us"]
     assert work["back_to_back"]["count"] == work["idle_between"]["count"] == 30
