@@ -168,7 +168,7 @@ class OnnxPolicy:
             raise ValueError(
                 f"obs must be [{self.obs_dim}] or [B, {self.obs_dim}], got {states.shape}"
             )
-        if not np.all(np.isfinite(batch)):
+        if not np.isfinite(batch).all():
             raise ValueError("obs contains NaN or inf: clean the scan before building the state")
         q = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(batch)})[0]
         return q[0] if single else q

@@ -208,8 +208,9 @@ def clean_ranges(ranges: np.ndarray, config: TaskConfig = DEFAULT) -> np.ndarray
 def _sector_candidates(
     n: int, angle_min: float, angle_increment: float, beams: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The scan beams in each target's sector, nearest in angle first: indices [beams, K] and
-    whether each slot holds one (sectors differ in size; short ones are padded)."""
+    """The scan beams in each target's sector, nearest in angle first: indices [beams, K] into
+    the readings, padded with `n` (sectors differ in size) where the caller puts a no-data; and
+    the row numbers, to pick one candidate per row."""
     beam = angle_min + angle_increment * np.arange(n)
     target = np.linspace(0.0, 2.0 * math.pi, beams)
     gap = np.abs(wrap_angle(beam[None, :] - target[:, None]))
@@ -219,7 +220,7 @@ def _sector_candidates(
     order = np.argsort(np.where(in_sector, gap, np.inf), axis=1, kind="stable")
     width = max(1, int(in_sector.sum(axis=1).max()))
     index = order[:, :width]
-    return index, np.take_along_axis(in_sector, index, axis=1)
+    return np.where(np.take_along_axis(in_sector, index, axis=1), index, n), np.arange(beams)
 
 
 def resample_scan(
@@ -253,27 +254,29 @@ def resample_scan(
         raise ValueError(f"angle_increment must be finite and non-zero, got {angle_increment}")
     if not math.isfinite(angle_min):
         raise ValueError(f"angle_min must be finite, got {angle_min}")
-    index, slot = _sector_candidates(r.size, float(angle_min), float(angle_increment), beams)
+    index, rows = _sector_candidates(r.size, float(angle_min), float(angle_increment), beams)
 
-    no_data = np.isnan(r)
+    # Every reading's value, NaN for no data; one NaN more at the end for the padding. This runs
+    # on every scan of the deployed drive: few array operations, as a core fresh from idle pays
+    # for each one.
+    value = np.empty(r.size + 1)
+    np.minimum(r, config.range_max, out=value[:-1])  # NaN stays NaN
+    value[-1] = math.nan
+    value[:-1][r > range_max] = config.range_max
+    too_close = r < range_min
+    value[:-1][too_close] = (
+        min(range_min, config.range_max) if config.below_range_min == "clamp" else math.nan
+    )
     if config.no_return_code is not None:
-        no_data |= r == config.no_return_code
-    free = ~no_data & (r > range_max)
-    too_close = ~no_data & (r < range_min)
-    value = np.minimum(r, config.range_max)
-    value[free] = config.range_max
-    if config.below_range_min == "clamp":
-        value[too_close] = range_min
-    else:
-        no_data |= too_close
+        value[:-1][r == config.no_return_code] = math.nan
 
-    usable = slot & ~no_data[index]
-    if mode == "nearest":  # candidates are sorted by angle: the first usable one
-        out = value[np.take_along_axis(index, usable.argmax(axis=1)[:, None], axis=1)[:, 0]]
+    candidates = value[index]
+    if mode == "nearest":  # candidates are sorted by angle: the first one with data
+        out = candidates[rows, np.isnan(candidates).argmin(axis=1)]
     else:
-        out = np.where(usable, value[index], np.inf).min(axis=1)
-    out = np.where(usable.any(axis=1), out, config.range_max)
-    return np.minimum(out, config.range_max).astype(np.float32)
+        out = np.fmin.reduce(candidates, axis=1)
+    out[np.isnan(out)] = config.range_max
+    return out.astype(np.float32)
 
 
 def build_states(
@@ -291,15 +294,17 @@ def build_states(
         raise ValueError(f"odom_pose must have shape [{n}, 3] (x, y, yaw), got {pose.shape}")
     if g.shape != (n, 2):
         raise ValueError(f"goal must have shape [{n}, 2] (x, y), got {g.shape}")
-    dx, dy = g[:, 0] - pose[:, 0], g[:, 1] - pose[:, 1]
-    heading = wrap_angle(np.arctan2(dy, dx) - pose[:, 2])
-    distance = np.hypot(dx, dy)
-    min_range = r.min(axis=1)
+    to_goal = g - pose[:, :2]
+    tail = np.empty((n, 4))  # heading, distance, min range, its beam; rounded in float64
+    tail[:, 0] = wrap_angle(np.arctan2(to_goal[:, 1], to_goal[:, 0]) - pose[:, 2])
+    tail[:, 1] = np.hypot(to_goal[:, 0], to_goal[:, 1])
+    tail[:, 2] = r.min(axis=1)
     if config.round_state:
-        heading, distance, min_range = (np.round(x, 2) for x in (heading, distance, min_range))
+        np.round(tail[:, :3], 2, out=tail[:, :3])
+    tail[:, 3] = r.argmin(axis=1)
     states = np.empty((n, config.state_size), dtype=np.float32)
     states[:, : config.beams] = r
-    states[:, config.beams :] = np.stack([heading, distance, min_range, r.argmin(axis=1)], axis=1)
+    states[:, config.beams :] = tail
     return states
 
 

@@ -91,10 +91,11 @@ def obstacle_ahead(
     """
     r = np.asarray(ranges, dtype=np.float64).reshape(-1)
     cos, sin = _beam_directions(r.size, float(angle_min), float(angle_increment))
-    valid = np.isfinite(r) & (r > 0.0)
-    x = np.where(valid, r * cos, np.inf)
-    y = np.where(valid, r * sin, np.inf)
-    inside = (x > 0.0) & (x <= stop_distance) & (np.abs(y) <= half_width)
+    # Non-returns become NaN, which fails every comparison below; +inf fails x <= stop_distance.
+    # Few array operations: this runs on every scan of the drive.
+    r = np.where(r > 0.0, r, np.nan)
+    x = r * cos
+    inside = (x > 0.0) & (x <= stop_distance) & (np.abs(r * sin) <= half_width)
     return float(x[inside].min()) if inside.any() else None
 
 
