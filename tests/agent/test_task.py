@@ -285,6 +285,16 @@ def test_resample_synthetic_lds01_scan() -> None:
         resample_scan(r, 0.0, inc, 0.12, 3.5, mode="mean")  # type: ignore[arg-type]
 
 
+def test_resample_free_space_above_sensor_max_and_minus_inf() -> None:
+    r = np.full(360, 2.0)
+    r[0] = 3.2  # above this sensor's range_max (3.0): free space, not a 3.2 m return
+    r[16] = -np.inf  # REP 117 'too close', the nearest beam to target 1 (15.65 deg)
+    out = resample_scan(r, 0.0, 2 * math.pi / 360, 0.12, 3.0)
+    assert out[0] == 3.5 and out[1] == pytest.approx(0.12)
+    discard = dataclasses.replace(task.DEFAULT, below_range_min="discard")
+    assert resample_scan(r, 0.0, 2 * math.pi / 360, 0.12, 3.0, config=discard)[1] == 2.0
+
+
 def test_resample_clockwise_and_offset_scan() -> None:
     # The same world seen by a scan starting at -pi and one sweeping clockwise must agree.
     angles = np.deg2rad(np.arange(360))
