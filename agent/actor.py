@@ -264,7 +264,12 @@ class Actor:
         if plan.reset.any():
             self.tracker.reset(states, plan.reset)
         reward, terminated, truncated, goal, info = self.tracker.step(
-            self.states, states, plan.actions, contact=sensors.contact, mask=acted
+            self.states,
+            states,
+            plan.actions,
+            contact=sensors.contact,
+            mask=acted,
+            physics_reset=sensors.physics_reset,
         )
         ended = terminated | truncated
         hold = goal & ~ended

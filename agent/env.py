@@ -187,7 +187,12 @@ class NavWorlds:
         states = self._observe(sensors)
         stepped = ~reset
         reward, terminated, truncated, goal, info = self.tracker.step(
-            self.states, states, actions, contact=sensors.contact, mask=stepped
+            self.states,
+            states,
+            actions,
+            contact=sensors.contact,
+            mask=stepped,
+            physics_reset=sensors.physics_reset,
         )
         if reset.any():
             self.tracker.reset(states, reset)
@@ -213,7 +218,8 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
 
     Observation: the 28-number state (`agent.task.STATE_LAYOUT`), float32, normalised only if
     the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right. Info: 'goal_reached',
-    'collision', 'pose' (odometry x, y, yaw), 'true_pose', 'goal', 'sim_time', and 'episode'
+    'collision', 'physics_reset' (the simulator reset the world for unstable physics: the episode
+    is truncated), 'pose' (odometry x, y, yaw), 'true_pose', 'goal', 'sim_time', and 'episode'
     ({'r', 'l', 'goals'}) when the episode ends.
     """
 
@@ -284,6 +290,7 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         info = {
             "goal_reached": bool(out.goal_reached[0]),
             "collision": terminated,
+            "physics_reset": bool(out.sensors.physics_reset[0]),
             **self._info(),
         }
         if terminated or truncated:
@@ -320,8 +327,9 @@ class TurtleBot3NavVectorEnv(VectorEnv):
 
     A world whose episode ended is reset by the following `step` call, which returns its first
     observation with reward 0 and no termination or truncation. Info arrays: 'goal_reached',
-    'collision', 'pose', 'true_pose', 'goal', 'sim_time', 'stepped' (False on autoreset steps),
-    and 'episode' ({'r', 'l', 'goals'}) with its '_episode' mask for the worlds that just ended.
+    'collision', 'physics_reset', 'pose', 'true_pose', 'goal', 'sim_time', 'stepped' (False on
+    autoreset steps), and 'episode' ({'r', 'l', 'goals'}) with its '_episode' mask for the
+    worlds that just ended.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}  # noqa: RUF012
@@ -384,6 +392,7 @@ class TurtleBot3NavVectorEnv(VectorEnv):
         info = {
             "goal_reached": out.goal_reached,
             "collision": out.terminated,
+            "physics_reset": out.sensors.physics_reset,
             "stepped": out.stepped,
             **self._info(),
         }

@@ -47,7 +47,8 @@ class EvalEpisode:
     world: int
     """World that ran it."""
     outcome: str
-    """'success', 'collision' or 'timeout'."""
+    """'success', 'collision', 'timeout' or 'physics_reset' (the simulator reset the world for
+    unstable physics: counted in no rate)."""
     steps: int
     """Decisions taken."""
     path_length: float
@@ -195,10 +196,20 @@ def run_episodes(
         path[stepped] += np.hypot(*(xy[stepped] - last_xy[stepped]).T)
         last_xy = xy.copy()
         _, terminated, truncated, goal, info = tracker.step(
-            states, new, actions, contact=sensors.contact, mask=stepped
+            states,
+            new,
+            actions,
+            contact=sensors.contact,
+            mask=stepped,
+            physics_reset=sensors.physics_reset,
         )
         for i in np.flatnonzero(terminated | truncated | goal):
-            outcome = "collision" if terminated[i] else "success" if goal[i] else "timeout"
+            outcome = (
+                "collision" if terminated[i]
+                else "success" if goal[i]
+                else "physics_reset" if sensors.physics_reset[i]
+                else "timeout"
+            )  # fmt: skip
             done.append(
                 EvalEpisode(
                     index=len(done),

@@ -444,10 +444,13 @@ class TaskTracker:
         actions: np.ndarray,
         contact: np.ndarray | None = None,
         mask: np.ndarray | None = None,
+        physics_reset: np.ndarray | None = None,
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, np.ndarray]]:
         """Score one decision in every world of `mask` (all by default; the others get zeros).
 
         States are the raw (un-normalised) `build_states` output before and after the action.
+        A world the simulator reset for unstable physics (`physics_reset`) scores nothing: its
+        episode is truncated there, with reward 0, neither collision nor goal.
         Returns reward float64[N], terminated, truncated, goal_reached bool[N] and info with
         'collision', 'episode_return', 'episode_length' and 'episode_goals' (after this step).
         """
@@ -466,8 +469,9 @@ class TaskTracker:
         collision = ((ranges > 0) & (ranges < c.collision_distance)).any(axis=1)
         if contact is not None and c.contact_is_collision:
             collision |= np.asarray(contact, dtype=bool)
-        collision &= m
-        goal = m & ~collision & (distance < c.goal_distance)
+        cut = m & (False if physics_reset is None else np.asarray(physics_reset, dtype=bool))
+        collision &= m & ~cut
+        goal = m & ~cut & ~collision & (distance < c.goal_distance)
 
         if c.reward == "robotis":
             shaped = np.round(c.angle_scale * angle_reward(heading, a, c), 2) * distance_rate(
@@ -482,14 +486,14 @@ class TaskTracker:
         if c.reward != "sparse":
             shaped = shaped + np.where(min_range < c.proximity_distance, c.proximity_penalty, 0.0)
         reward = np.where(collision, c.collision_value, np.where(goal, c.goal_value, shaped))
-        reward = np.where(m, reward, 0.0)
+        reward = np.where(m & ~cut, reward, 0.0)
 
         self.episode_steps[m] += 1
         self.goal_steps[m] += 1
         self.episode_return[m] += reward[m]
         self.episode_goals[goal] += 1
         clock = self.goal_steps if c.timeout_resets_on_goal else self.episode_steps
-        truncated = m & ~collision & (clock >= c.timeout)
+        truncated = m & ~collision & ((clock >= c.timeout) | cut)
         info = {
             "collision": collision,
             "episode_return": self.episode_return.copy(),

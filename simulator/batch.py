@@ -13,6 +13,7 @@ already in the odometry frame.
 
 from __future__ import annotations
 
+import logging
 import os
 
 import mujoco
@@ -25,6 +26,8 @@ from simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
 from simulator.odometry import WheelOdometry
 from simulator.worlds import World
 from wire.train import SensorBatch
+
+log = logging.getLogger(__name__)
 
 ODOM_PERIOD = 0.05
 """turtlebot3_node integrates odometry at 20 Hz; the sim does the same when decisions allow."""
@@ -147,10 +150,14 @@ class BatchWorld:
         self._substep_offsets = np.arange(substeps)
 
         self._qpos = self._batch.bind("qpos")
+        self._time = self._batch.bind("time")
         self._mocap = self._batch.bind("mocap_pos")
         self._steps = np.zeros(self.num_worlds, dtype=np.int64)
         self._goal = np.zeros((self.num_worlds, 2))
         self._contact = np.zeros(self.num_worlds, dtype=bool)
+        self._physics_reset = np.zeros(self.num_worlds, dtype=bool)
+        self.physics_resets = 0
+        """Worlds MuJoCo has reset for unstable physics since construction."""
         self._spawn = np.array([world.spawn.x, world.spawn.y, world.spawn.yaw], dtype=np.float64)
         self._seed(seed)
 
@@ -179,6 +186,7 @@ class BatchWorld:
         new_goal = self._flags(new_goal, "new_goal")
         run = ~(reset | new_goal)
         self._contact[:] = False
+        self._physics_reset[:] = False
         if run.all():
             self._advance(slice(None), None, v, omega)
         elif run.any():
@@ -283,6 +291,20 @@ class BatchWorld:
         self._contact[rows] = touched.any(axis=(1, 2))
         steps = steps + self.substeps
         self._steps[rows] = steps
+        # MuJoCo resets a world whose state blows up (NaN or huge qacc/qvel) and carries on from
+        # the model's defaults: its clock then lags the substep count. Put it back properly
+        # (odometry and movers too) and report it, rather than let it go on as if nothing
+        # happened.
+        unstable = np.abs(self._time[rows] - steps * self.physics_dt) > self.physics_dt / 2
+        if unstable.any():
+            faulted = np.zeros(self.num_worlds, dtype=bool)
+            faulted[np.arange(self.num_worlds)[rows][unstable]] = True
+            log.warning("unstable physics reset worlds %s", np.flatnonzero(faulted).tolist())
+            self._reset_worlds(faulted)
+            self._contact[faulted] = False
+            self._physics_reset |= faulted
+            self.physics_resets += int(faulted.sum())
+            steps = self._steps[rows]
         if self._movers:
             # The state after the last substep: movers at the worlds' new time.
             self._mocap[rows] = self._mover_positions(steps)
@@ -315,6 +337,7 @@ class BatchWorld:
             true_pose=np.stack([position[:, 0], position[:, 1], yaw], axis=1),
             goal=self._goal.copy(),
             contact=self._contact.copy(),
+            physics_reset=self._physics_reset.copy(),
             sim_time=self._steps * self.physics_dt,
             mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
         )

@@ -148,6 +148,10 @@ def serve(cfg: SimConfig) -> int:
             node.stop.wait()
         if node.drops.total:
             print(f"sim {cfg.sim_id}: {node.drops}", file=sys.stderr)
+        if sim.physics_resets:
+            print(
+                f"sim {cfg.sim_id}: {sim.physics_resets} unstable-physics resets", file=sys.stderr
+            )
         return 0
 
     return run_node(cfg.zenoh, "sim", cfg.sim_id, body)

@@ -122,6 +122,9 @@ class SensorBatch:
     """(N,) float64 simulated seconds since the world's last reset."""
     mover_xy: np.ndarray | None = None
     """(N, M, 2) float64 moving obstacle centres in the world frame (None: no movers)."""
+    physics_reset: np.ndarray | None = None
+    """(N,) bool: MuJoCo found the physics unstable during this step and reset the world; the
+    simulator put it back at the spawn, and the episode is cut (None: in none)."""
 
     def __post_init__(self) -> None:
         ranges = np.ascontiguousarray(self.ranges, dtype=np.float32)
@@ -139,6 +142,8 @@ class SensorBatch:
         if movers.ndim != 3 or movers.shape[0] != n or movers.shape[2] != 2:
             raise ValueError(f"mover_xy has shape {movers.shape}, expected ({n}, movers, 2)")
         set_(self, "mover_xy", movers)
+        faults = np.zeros(n, dtype=bool) if self.physics_reset is None else self.physics_reset
+        set_(self, "physics_reset", _array(faults, bool, (n,), "physics_reset"))
 
     @classmethod
     def empty(cls, num_beams: int = 0) -> SensorBatch:
@@ -195,6 +200,7 @@ class StepResult:
             true_pose=_flat(s.true_pose),
             goal=_flat(s.goal),
             contact=s.contact,
+            physics_reset=s.physics_reset,
             sim_time=s.sim_time,
             mover_xy=_flat(s.mover_xy),
             error=self.error,
@@ -219,6 +225,7 @@ class StepResult:
                 contact=msg.contact,
                 sim_time=msg.sim_time,
                 mover_xy=msg.mover_xy.reshape(n, m, 2),
+                physics_reset=msg.physics_reset,
             )
             return cls(msg.seq, msg.sim_id, sensors, msg.error)
 

@@ -182,6 +182,20 @@ def test_collision_ignores_zeros_and_uses_contact() -> None:
     assert not term.any()
 
 
+def test_a_physics_reset_truncates_with_nothing_scored() -> None:
+    tracker = TaskTracker(TaskConfig.for_stage(1), 3)
+    prev = np.repeat(state(0.0, 1.0), 3, axis=0)
+    tracker.reset(prev)
+    at_goal = np.repeat(state(0.0, 0.1), 3, axis=0)  # inside goal_distance, and touching
+    cut = np.array([False, True, False])
+    reward, term, trunc, goal, info = tracker.step(
+        prev, at_goal, np.array([2, 2, 2]), contact=np.array([False, True, True]), physics_reset=cut
+    )
+    assert term.tolist() == [False, False, True] and trunc.tolist() == [False, True, False]
+    assert goal.tolist() == [True, False, False] and reward[1] == 0.0
+    assert info["episode_length"][1] == 1 and info["episode_return"][1] == 0.0
+
+
 def test_stage4_proximity_penalty() -> None:
     near = np.full(24, 2.0)
     near[10] = 0.45

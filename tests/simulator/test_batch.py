@@ -1,6 +1,7 @@
 """BatchWorld: seeded determinism, reset/new_goal flag semantics, movers, goals, bad input."""
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -91,6 +92,31 @@ def test_reset_flag_puts_a_world_back_and_does_not_step_it() -> None:
     sensed = world.step(0.15, 0.0)
     assert sensed.sim_time[1] == pytest.approx(0.2)
     assert 0.02 < sensed.odom_pose[1, 0] < 0.15 * 0.2
+
+
+def test_unstable_physics_resets_only_that_world_and_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
+    steady = BatchWorld(stage(3), "burger", 3, seed=4)
+    shaken = BatchWorld(stage(3), "burger", 3, seed=4)
+    for world in (steady, shaken):
+        world.reset()
+        for _ in range(4):
+            world.step(0.15, np.array([0.75, 0.0, -0.75]))
+    shaken._batch.bind("qvel")[1, :] = 1e30  # MuJoCo resets a world with a huge qvel
+    calm, hit = steady.step(0.15, 0.0), shaken.step(0.15, 0.0)
+    np.testing.assert_array_equal(hit.physics_reset, [False, True, False])
+    assert not calm.physics_reset.any() and shaken.physics_resets == 1
+    # Back at the spawn with odometry restarted there, not where MuJoCo's reset left it.
+    spawn = stage(3).spawn
+    np.testing.assert_allclose(hit.true_pose[1], [spawn.x, spawn.y, spawn.yaw], atol=1e-12)
+    np.testing.assert_array_equal(hit.odom_pose[1], [spawn.x, spawn.y, spawn.yaw])
+    assert hit.sim_time[1] == 0.0 and not hit.contact[1]
+    for field in ("ranges", "true_pose", "odom_pose", "sim_time"):  # the others never noticed
+        np.testing.assert_array_equal(getattr(hit, field)[[0, 2]], getattr(calm, field)[[0, 2]])
+    again = shaken.step(0.15, 0.0)
+    assert not again.physics_reset.any() and again.sim_time[1] == pytest.approx(0.2)
 
 
 def test_new_goal_flag_draws_a_goal_and_only_re_senses() -> None:

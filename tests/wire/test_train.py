@@ -38,6 +38,7 @@ def step_result(n: int = 4, beams: int = 24, movers: int = 2, seed: int = 0) -> 
         contact=rng.random(n) < 0.5,
         sim_time=rng.random(n) * 100,
         mover_xy=rng.normal(size=(n, movers, 2)),
+        physics_reset=np.arange(n) == 1,
     )
     return StepResult(seq=17, sim_id="sim-0", sensors=sensors)
 

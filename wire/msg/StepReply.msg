@@ -14,6 +14,7 @@ float64[] odom_twist # N x 2 (v, omega) measured by odometry, m/s and rad/s
 float64[] true_pose  # N x 3 (x, y, yaw) ground truth in the world frame
 float64[] goal       # N x 2 (x, y) of the current goal in the odometry frame, m
 bool[] contact       # N: the robot body touches a wall or obstacle
+bool[] physics_reset # N: MuJoCo found the physics unstable and reset the world mid-step
 float64[] sim_time   # N: simulated seconds since the world's last reset
 float64[] mover_xy   # N x M x 2 moving obstacle centres in the world frame, m
 
