@@ -6,7 +6,7 @@ message and logs Rerun archetypes:
 - `world/arena/*`: walls, obstacles, mover paths and goal candidates from a sim's WorldInfo
   (static; skipped when the file holds none);
 - `world/robot`, `world/trail`, `world/lidar`, `world/goal`: the odometry pose and recent path,
-  the scan's hits placed by the pose at that time, the goal;
+  the scan's hits seen from the robot's lidar mount at the pose of that time, the goal;
 - `plots/robot/*`: cmd_vel and odometry speeds, nearest lidar range;
 - `plots/train/*`, `plots/learner/*`: rewards, actions, episode returns, epsilon, reward
   threshold, loss, mean Q, replay size;
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import collections
 import dataclasses
+import json
 import math
 import os
 import re
@@ -43,6 +44,7 @@ import rerun as rr
 import rerun.blueprint as rrb
 import tyro
 
+from agent.robots import ROBOTS, robot_spec
 from recordings.reader import RecordedMessage, RecordingError, open_recording
 from recordings.recorder import follow_namespace
 from rnd3qn.config import parse
@@ -89,6 +91,9 @@ class ViewConfig:
     headless viewer on Vulkan, e.g. Mesa's software driver)."""
     window_size: str = "1600x900"
     """With --screenshot: the viewer's size in logical points, WIDTHxHEIGHT."""
+    robot: str | None = None
+    """The robot whose lidar mount places the scan hits (burger or waffle_pi); default: the one
+    in the recording's session config; without either, the hits start at base_footprint."""
 
     def validate(self) -> None:
         """ValueError naming the bad option."""
@@ -109,6 +114,8 @@ class ViewConfig:
             value = getattr(self, name)
             if value is not None and not 0 < value < 65536:
                 raise ValueError(f"--{name.replace('_', '-')} must be a TCP port, got {value}")
+        if self.robot is not None and self.robot not in ROBOTS:
+            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
         if self.trail < 2:
             raise ValueError(f"--trail must be at least 2 poses, got {self.trail}")
 
@@ -168,14 +175,25 @@ def find_geometry(info: dict[str, Any]) -> dict[str, Any] | None:
     return next((c for c in candidates if "boxes" in c or "cylinders" in c), None)
 
 
-def lidar_hits(scan: Any, pose: tuple[float, float, float]) -> np.ndarray:
-    """World-frame (N, 2) points of a LaserScan's valid returns, seen from `pose` (x, y, yaw)."""
+def lidar_hits(scan: Any, pose: tuple[float, float, float], lidar_x: float = 0.0) -> np.ndarray:
+    """World-frame (N, 2) points of a LaserScan's valid returns, seen from a lidar `lidar_x` m
+    ahead of base_footprint at `pose` (x, y, yaw)."""
     ranges = np.asarray(scan.ranges, dtype=float)
     angles = scan.angle_min + scan.angle_increment * np.arange(len(ranges))
     valid = np.isfinite(ranges) & (ranges >= scan.range_min) & (ranges <= scan.range_max)
     x, y, yaw = pose
+    x, y = x + lidar_x * math.cos(yaw), y + lidar_x * math.sin(yaw)
     r, a = ranges[valid], angles[valid] + yaw
     return np.stack([x + r * np.cos(a), y + r * np.sin(a)], axis=1)
+
+
+def recorded_robot(metadata: dict[str, dict[str, str]]) -> str | None:
+    """The robot named in a recording's session config, if any (a drive, sim or bridge)."""
+    try:
+        name = json.loads(metadata["session"]["config"]).get("robot")
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return None
+    return name if name in ROBOTS else None
 
 
 class _Trail:
@@ -282,8 +300,16 @@ class SessionLogger:
     `flush()` at the end, or use `batch_rows=1` to send each message at once.
     """
 
-    def __init__(self, rec: rr.RecordingStream, trail: int = 600, batch_rows: int = 4096) -> None:
+    def __init__(
+        self,
+        rec: rr.RecordingStream,
+        trail: int = 600,
+        batch_rows: int = 4096,
+        robot: str | None = None,
+    ) -> None:
         self.rec = rec
+        self.lidar_x = 0.0 if robot is None else robot_spec(robot).lidar_x
+        """Where the scan starts, m ahead of base_footprint (the robot's base_scan mount)."""
         self.columns = ColumnBatches(
             rec,
             {
@@ -359,7 +385,7 @@ class SessionLogger:
         if len(valid):
             self._scalars("plots/robot/scan", min_range=valid.min())
         if self._pose is not None:
-            self.columns.add("world/lidar", "points", lidar_hits(msg, self._pose))
+            self.columns.add("world/lidar", "points", lidar_hits(msg, self._pose, self.lidar_x))
 
     def _odom(self, msg: Any) -> None:
         x, y, yaw, v, omega = robot.odometry_values(msg)
@@ -629,7 +655,9 @@ def _view_file(cfg: ViewConfig) -> int:
     with stop_on_signals(stop):
         rec, proc = open_stream(cfg, recording.counts)
         try:
-            logger = SessionLogger(rec, cfg.trail)
+            logger = SessionLogger(
+                rec, cfg.trail, robot=cfg.robot or recorded_robot(recording.metadata)
+            )
             count = 0
             for m in recording.messages():
                 if stop.is_set():
@@ -661,7 +689,7 @@ def _view_file(cfg: ViewConfig) -> int:
 
 def _view_live(cfg: ViewConfig, node: Node) -> int:
     rec, proc = open_stream(cfg)
-    logger = SessionLogger(rec, cfg.trail, batch_rows=1)  # live: draw each message at once
+    logger = SessionLogger(rec, cfg.trail, batch_rows=1, robot=cfg.robot)  # each message at once
     lock = threading.Lock()
 
     def on_payload(key: str, data: bytes, receive_ns: int) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import json
 import math
 import signal
 import subprocess
@@ -19,12 +20,14 @@ from rerun.chunk import RrdReader
 from sessiondata import fake_sim, matched_publishers, session, write_session
 from zenoh_testing import ROOT, clean_env, free_port
 
+from agent.robots import robot_spec
 from recordings.reader import RecordedMessage
 from recordings.view import (
     TRAIL_PERIOD_NS,
     SessionLogger,
     find_geometry,
     lidar_hits,
+    recorded_robot,
     viewer_command,
 )
 from wire import codec, robot, train, types
@@ -69,7 +72,8 @@ def _cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
 def test_save_draws_every_part_of_the_session(tmp_path: Path) -> None:
     messages = session("tb3", scans=10)
     mcap = tmp_path / "s.mcap"
-    write_session(mcap, messages, metadata={"session": {"namespace": "tb3"}})
+    config = json.dumps({"robot": "burger"})  # whose lidar mount places the hits
+    write_session(mcap, messages, metadata={"session": {"namespace": "tb3", "config": config}})
     rrd = tmp_path / "s.rrd"
     proc = _cli(str(mcap), "--save", str(rrd))
     assert proc.returncode == 0, proc.stderr
@@ -112,7 +116,8 @@ def test_save_draws_every_part_of_the_session(tmp_path: Path) -> None:
     decoded = codec.decode(codec.encode(scan), scan.__msgtype__)
     hits = _positions(rrd, "/world/lidar")[-1]
     assert len(hits) == 360 - len(range(0, 360, 7))
-    np.testing.assert_allclose(hits, lidar_hits(decoded, pose[:3]), rtol=1e-6)
+    burger_lidar_x = robot_spec("burger").lidar_x
+    np.testing.assert_allclose(hits, lidar_hits(decoded, pose[:3], burger_lidar_x), rtol=1e-6)
 
 
 def test_lidar_hits_are_placed_in_the_world_frame() -> None:
@@ -126,6 +131,18 @@ def test_lidar_hits_are_placed_in_the_world_frame() -> None:
     hits = lidar_hits(scan, (1.0, 2.0, math.pi / 2))
     # Beam 0 points along the robot's heading (+y here), beam 2 backwards; the rest are invalid.
     np.testing.assert_allclose(hits, [[1.0, 3.0], [1.0, 0.0]], atol=1e-12)
+    # A lidar mounted 0.064 m behind base_footprint (Waffle Pi) sees from (1, 1.936).
+    behind = lidar_hits(scan, (1.0, 2.0, math.pi / 2), lidar_x=-0.064)
+    np.testing.assert_allclose(behind, [[1.0, 2.936], [1.0, -0.064]], atol=1e-12)
+
+
+def test_the_robot_comes_from_the_session_config() -> None:
+    config = {"session": {"config": json.dumps({"robot": "waffle_pi", "model": "p.onnx"})}}
+    assert recorded_robot(config) == "waffle_pi"
+    for metadata in ({}, {"session": {}}, {"session": {"config": "not json"}},
+                     {"session": {"config": json.dumps({"robot": "r2d2"})}},
+                     {"session": {"config": "[1, 2]"}}):  # fmt: skip
+        assert recorded_robot(metadata) is None
 
 
 def test_geometry_is_found_at_top_level_or_nested() -> None:
