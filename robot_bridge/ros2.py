@@ -10,8 +10,8 @@ Two ways the robot's ROS 2 topics appear on Zenoh (robot-protocols.md §5):
   `<domain>/<namespace>/<topic>/<dds type>/<type hash>`: the RIHS01 hash on Jazzy, the
   placeholder `TypeHashNotSupported` on Humble. Every sample this bridge publishes carries the
   attachment: int64 sequence number from 1, int64 source timestamp in ns, the GID's LEB128
-  length and the GID (33 bytes with Jazzy's 16-byte GIDs; 41 with Humble's 24-byte ones,
-  **inferred** from Humble's RMW_GID_STORAGE_SIZE, not checked against a Humble robot). The
+  length and the 16-byte GID: 33 bytes on every distro (Humble's RMW_GID_STORAGE_SIZE is 24,
+  but rmw_zenoh's Humble port hard-codes 16: ros2/rmw_zenoh PR 388). The
   bridge declares rmw_zenoh liveliness tokens for itself (a node `rnd3qn_bridge`), its two
   subscriptions and its publisher, so `ros2 node list` and `ros2 topic info` on the robot see
   it. The GID is a BLAKE2b hash of the publisher's liveliness key (**choice**: rmw_zenoh uses
@@ -62,16 +62,16 @@ QOS_SENSOR_DATA = "2::,5:,:,:,,"
 """rmw_zenoh QoS string of SensorDataQoS (best effort, keep last 5): the scan."""
 QOS_DEFAULT_10 = "::,10:,:,:,,"
 """rmw_zenoh QoS string of KeepLast(10) reliable: odom and cmd_vel."""
-GID_SIZE: dict[Distro, int] = {"jazzy": 16, "humble": 24}
-"""RMW_GID_STORAGE_SIZE: 16 bytes since Iron, 24 on Humble."""
+GID_SIZE = 16
+"""Bytes of an rmw_zenoh GID, on Jazzy and Humble alike (RMW_GID_STORAGE_SIZE since Iron; the
+Humble port hard-codes it instead of Humble's 24)."""
 
 
 def rmw_attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
-    """The attachment rmw_zenoh requires on every sample: int64 sequence number, int64 source
-    timestamp ns, the GID as a LEB128-length-prefixed array (33 bytes with Jazzy's 16-byte GID,
-    41 with Humble's 24)."""
-    if len(gid) not in GID_SIZE.values():
-        raise ValueError(f"a GID has 16 (Jazzy) or 24 (Humble) bytes, got {len(gid)}")
+    """The 33-byte attachment rmw_zenoh requires on every sample: int64 sequence number, int64
+    source timestamp ns, the 16-byte GID as a LEB128-length-prefixed array."""
+    if len(gid) != GID_SIZE:
+        raise ValueError(f"an rmw_zenoh GID has {GID_SIZE} bytes, got {len(gid)}")
     return struct.pack("<qqB", sequence, timestamp_ns, len(gid)) + gid
 
 
@@ -99,7 +99,7 @@ class Ros2Options:
     """ROS_DOMAIN_ID of the robot (rmw_zenoh keys start with it)."""
     distro: Distro = "jazzy"
     """ROS 2 release on the robot: jazzy (TwistStamped cmd_vel; under rmw_zenoh RIHS01 type
-    hashes and 16-byte GIDs) or humble (Twist; `TypeHashNotSupported` and 24-byte GIDs)."""
+    hashes) or humble (Twist; `TypeHashNotSupported` in place of the hash)."""
     cmd_vel_type: Literal["stamped", "twist"] | None = None
     """What the robot subscribes on /cmd_vel: stamped = TwistStamped, twist = Twist; default
     the distro's (turtlebot3_node's `enable_stamped_cmd_vel`)."""
@@ -205,8 +205,7 @@ class Ros2Backend:
 
     def _declare_liveliness(self) -> None:
         tokens = self.liveliness_keys()
-        size = GID_SIZE[self.options.distro]
-        self._gid = hashlib.blake2b(tokens[-1].encode(), digest_size=size).digest()
+        self._gid = hashlib.blake2b(tokens[-1].encode(), digest_size=GID_SIZE).digest()
         liveliness = self.node.session.liveliness()
         self._tokens = [liveliness.declare_token(key) for key in tokens]
 

@@ -19,7 +19,7 @@ import zenoh
 from polling import wait_for
 
 from robot_bridge.bridge import Bridge
-from robot_bridge.ros2 import Ros2Backend, Ros2Options
+from robot_bridge.ros2 import Ros2Backend, Ros2Options, rmw_attachment
 from robot_bridge.safety import SafetyLayer
 from wire import robot as robot_msgs
 from wire.codec import decode
@@ -169,11 +169,19 @@ def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
         assert all(twist_of(p, True) != (0.2, 0.0) for p, _, _ in robot.samples)
 
 
+def test_rmw_attachment_layout() -> None:
+    attachment = rmw_attachment(7, 1_700_000_000_123_456_789, bytes(range(16)))
+    assert len(attachment) == 33 and attachment[16] == 16 and attachment[17:] == bytes(range(16))
+    assert struct.unpack_from("<qq", attachment) == (7, 1_700_000_000_123_456_789)
+    with pytest.raises(ValueError, match="16 bytes"):
+        rmw_attachment(1, 0, bytes(24))  # Humble's RMW_GID_STORAGE_SIZE, which rmw_zenoh ignores
+
+
 @pytest.mark.parametrize(
-    ("distro", "cmd_vel_type", "twist_hash", "scan_hash", "gid_size"),
+    ("distro", "cmd_vel_type", "twist_hash", "scan_hash"),
     [
-        ("jazzy", "twist", TWIST_HASH, LASER_SCAN_HASH, 16),
-        ("humble", None, "TypeHashNotSupported", "TypeHashNotSupported", 24),
+        ("jazzy", "twist", TWIST_HASH, LASER_SCAN_HASH),
+        ("humble", None, "TypeHashNotSupported", "TypeHashNotSupported"),
     ],
 )
 def test_rmw_zenoh_keys_attachment_and_liveliness(
@@ -182,7 +190,6 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
     cmd_vel_type: Literal["twist"] | None,
     twist_hash: str,
     scan_hash: str,
-    gid_size: int,
 ) -> None:
     ns = session_config.namespace
     robot_ns = f"/{ns}_tb3"
@@ -215,7 +222,7 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
         session.declare_subscriber(f"{ns}/scan", lambda s: got.append(s.payload.to_bytes()))
         scan_key = f"{prefix}/scan/sensor_msgs::msg::dds_::LaserScan_/{scan_hash}"
         scan_bytes = laser_scan_cdr(np.full(360, 2.0, dtype=np.float32))
-        rmw_att = struct.pack("<qqB", 1, time.time_ns(), gid_size) + bytes(range(gid_size))
+        rmw_att = struct.pack("<qqB", 1, time.time_ns(), 16) + bytes(range(16))
         deadline = time.monotonic() + 5
         while not got and time.monotonic() < deadline:
             session.put(scan_key, scan_bytes, attachment=rmw_att)
@@ -231,8 +238,8 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
             assert len(payload) == 52 and twist_of(payload, stamped=False) == pytest.approx(
                 (0.1, -0.4)
             )
-            assert attachment is not None and len(attachment) == 17 + gid_size
-            assert attachment[16] == gid_size
+            # 33 bytes on Humble too: rmw_zenoh's Humble port hard-codes 16-byte GIDs.
+            assert attachment is not None and len(attachment) == 33 and attachment[16] == 16
             seq, stamp = struct.unpack_from("<qq", attachment)
             seqs.append(seq)
             gids.add(attachment[17:])
