@@ -105,7 +105,7 @@ class EpisodeRecord:
     goals: int
     """Goals reached."""
     outcome: str
-    """'collision' or 'timeout'."""
+    """'collision', 'timeout' or 'physics_reset' (cut by the simulator: unstable physics)."""
     epsilon: float
     """Exploration rate in force."""
     reward_threshold: float
@@ -273,7 +273,10 @@ class Actor:
         )
         ended = terminated | truncated
         hold = goal & ~ended
-        now = np.flatnonzero(acted & ~hold)
+        # A step the simulator cut for unstable physics ends at the spawn, not where the action
+        # led: it is not learned from. The replay closes that world's open window at the state
+        # before it (the next episode's first state does not continue it).
+        now = np.flatnonzero(acted & ~hold & ~sensors.physics_reset)
         if now.size:
             self._emit(
                 now,
@@ -289,6 +292,7 @@ class Actor:
         records = []
         for i in np.flatnonzero(ended):
             self._episodes[i] += 1
+            outcome = "collision" if terminated[i] else "timeout"
             records.append(
                 EpisodeRecord(
                     world=int(i),
@@ -296,7 +300,7 @@ class Actor:
                     episode_return=float(info["episode_return"][i]),
                     steps=int(info["episode_length"][i]),
                     goals=int(info["episode_goals"][i]),
-                    outcome="collision" if terminated[i] else "timeout",
+                    outcome="physics_reset" if sensors.physics_reset[i] else outcome,
                     epsilon=self.epsilon,
                     reward_threshold=self.reward_threshold,
                     reward_increment=self.reward_increment,

@@ -47,8 +47,8 @@ class EvalEpisode:
     world: int
     """World that ran it."""
     outcome: str
-    """'success', 'collision', 'timeout' or 'physics_reset' (the simulator reset the world for
-    unstable physics: counted in no rate)."""
+    """'success', 'collision' or 'timeout' (an episode cut by the simulator for unstable physics
+    is not counted: its world starts another)."""
     steps: int
     """Decisions taken."""
     path_length: float
@@ -203,13 +203,10 @@ def run_episodes(
             mask=stepped,
             physics_reset=sensors.physics_reset,
         )
-        for i in np.flatnonzero(terminated | truncated | goal):
-            outcome = (
-                "collision" if terminated[i]
-                else "success" if goal[i]
-                else "physics_reset" if sensors.physics_reset[i]
-                else "timeout"
-            )  # fmt: skip
+        # An episode the simulator cut for unstable physics says nothing about the policy: it
+        # is not counted, and the world starts another.
+        for i in np.flatnonzero((terminated | truncated | goal) & ~sensors.physics_reset):
+            outcome = "collision" if terminated[i] else "success" if goal[i] else "timeout"
             done.append(
                 EvalEpisode(
                     index=len(done),

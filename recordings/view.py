@@ -193,7 +193,7 @@ def recorded_robot(metadata: dict[str, dict[str, str]]) -> str | None:
         name = json.loads(metadata["session"]["config"]).get("robot")
     except (KeyError, TypeError, ValueError, AttributeError):
         return None
-    return name if name in ROBOTS else None
+    return name if isinstance(name, str) and name in ROBOTS else None
 
 
 class _Trail:

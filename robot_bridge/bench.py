@@ -4,6 +4,8 @@
   period before each; an `rnd3qn drive` child process decides on each scan and publishes its
   cmd_vel, which carries the scan's stamp back. Both are clients of one router, so every sample
   crosses it twice: what the robot's drive does, minus the lidar.
+- the same with an echo process in place of the drive (decode the scan, answer with a zero
+  cmd_vel): the floor under scan -> cmd_vel, i.e. the router's and the codec's share;
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
 - the drive's own work per scan in this process (decoding, resampling, state, inference,
   encoding), back to back and with the scan period of idle before each, which shows how much of
@@ -25,6 +27,7 @@ import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
+from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
@@ -146,9 +149,10 @@ def decision_latency(model: Path, robot: str, count: int, period: float) -> dict
     return percentiles(times[10:])
 
 
-def echo_responder(session: SessionConfig, ready: Any, stop: Any) -> None:
+def echo_responder(session: SessionConfig, conn: Connection) -> None:
     """Child process of `echo_child`: answers every scan with a zero cmd_vel carrying its stamp,
-    and does nothing else."""
+    and does nothing else. Says "ready" on `conn`, then runs until the parent closes its end
+    (or dies: the kernel closes it then)."""
     with open_node(session, "bench", "echo") as node:
         cmd_pub = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
 
@@ -157,8 +161,9 @@ def echo_responder(session: SessionConfig, ready: Any, stop: Any) -> None:
             cmd_pub.put(robot_msgs.twist_stamped(0.0, 0.0, stamp_ns=stamp))
 
         node.subscribe(node.keys.scan, types.LASER_SCAN, on_scan)
-        ready.set()
-        stop.wait()
+        conn.send("ready")
+        with contextlib.suppress(EOFError):
+            conn.recv()
 
 
 @contextlib.contextmanager
@@ -166,15 +171,19 @@ def echo_child(session: SessionConfig) -> Iterator[None]:
     """A responder process with the drive's transport and codec but no decision: the floor of
     scan -> cmd_vel through the router (router hops, decoding, encoding, Python callbacks)."""
     context = multiprocessing.get_context("spawn")
-    ready, stop = context.Event(), context.Event()
-    proc = context.Process(target=echo_responder, args=(session, ready, stop), daemon=True)
+    conn, child_conn = context.Pipe()
+    proc = context.Process(target=echo_responder, args=(session, child_conn), daemon=True)
     proc.start()
+    child_conn.close()  # only the child's copy stays open, so closing `conn` ends it
     try:
-        if not ready.wait(60.0):
-            raise RuntimeError("the echo responder did not start")
+        deadline = time.monotonic() + 60.0
+        while not conn.poll(0.2):
+            if not proc.is_alive() or time.monotonic() > deadline:
+                raise RuntimeError(f"the echo responder did not start (exit code {proc.exitcode})")
+        conn.recv()
         yield
     finally:
-        stop.set()
+        conn.close()
         proc.join(10.0)
         if proc.is_alive():
             proc.kill()
@@ -197,7 +206,9 @@ def drive_child(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> I
 
 
 def loop_latency(
-    cfg: DriveBenchConfig, session: SessionConfig, responder: contextlib.AbstractContextManager
+    cfg: DriveBenchConfig,
+    session: SessionConfig,
+    responder: contextlib.AbstractContextManager[None],
 ) -> dict[str, float]:
     """Scan published -> cmd_vel arrived, ms, through the router, while `responder` (a drive or
     an echo process) answers the scans."""

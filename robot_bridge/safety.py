@@ -91,7 +91,8 @@ def obstacle_ahead(
     """
     r = np.asarray(ranges, dtype=np.float64).reshape(-1)
     cos, sin = _beam_directions(r.size, float(angle_min), float(angle_increment))
-    # Non-returns become NaN, which fails every comparison below; +inf fails x <= stop_distance.
+    # Non-returns become NaN, which fails every comparison below; +inf gives an x of +-inf or NaN
+    # (inf * 0), which fails the box test too.
     # Few array operations: this runs on every scan of the drive.
     r = np.where(r > 0.0, r, np.nan)
     x = r * cos

@@ -169,6 +169,8 @@ class BatchWorld:
             self._seed(seed)
         self._reset_worlds(np.ones(self.num_worlds, dtype=bool))
         self._goal[:] = self.world.goals.first
+        self._contact[:] = False
+        self._physics_reset[:] = False
         return self._observe()
 
     def step(
@@ -292,14 +294,15 @@ class BatchWorld:
         steps = steps + self.substeps
         self._steps[rows] = steps
         # MuJoCo resets a world whose state blows up (NaN or huge qacc/qvel) and carries on from
-        # the model's defaults: its clock then lags the substep count. Put it back properly
-        # (odometry and movers too) and report it, rather than let it go on as if nothing
-        # happened.
-        unstable = np.abs(self._time[rows] - steps * self.physics_dt) > self.physics_dt / 2
+        # the model's defaults, and the rollout stops stepping a world that raised any warning:
+        # either way its clock lags the substep count. Put it back properly (odometry and movers
+        # too) and report it, rather than let it go on as if nothing happened. The clock is a
+        # running sum of the timestep, so it is compared in whole substeps.
+        unstable = np.rint(self._time[rows] / self.physics_dt) != steps
         if unstable.any():
             faulted = np.zeros(self.num_worlds, dtype=bool)
             faulted[np.arange(self.num_worlds)[rows][unstable]] = True
-            log.warning("unstable physics reset worlds %s", np.flatnonzero(faulted).tolist())
+            log.warning("physics warning: worlds %s reset", np.flatnonzero(faulted).tolist())
             self._reset_worlds(faulted)
             self._contact[faulted] = False
             self._physics_reset |= faulted

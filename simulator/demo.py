@@ -62,7 +62,7 @@ def drive(stage_number: int, robot: str, steps: int, seed: int) -> dict:
         sensors = sim.step(v, omega)
         next_states = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, task)
         _, terminated, truncated, reached, _ = tracker.step(
-            states, next_states, actions, sensors.contact
+            states, next_states, actions, sensors.contact, physics_reset=sensors.physics_reset
         )
         states = next_states
         path.append(sensors.true_pose[0, :2].copy())

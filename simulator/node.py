@@ -212,7 +212,12 @@ class RealtimeSim:
                 self._reset_done.notify_all()
             fresh = time.monotonic() - self.command.received <= self.cmd_timeout
             v, omega = (self.command.v, self.command.omega) if fresh else (0.0, 0.0)
+            elapsed = float(self.sensors.sim_time[0])
             self.sensors = self.sim.step(np.array([v]), np.array([omega]))
+            if self.sensors.physics_reset[0]:
+                # Back at the spawn with the sim clock at 0: the stamps go on from where they were.
+                self.epoch_ns += round((elapsed + self.sim.decision_dt) * 1e9)
+                print(f"sim {self.sim_id}: physics warning, robot back at the spawn", flush=True)
         self.ticks += 1
         s = self.sensors
         stamp = self.stamp_ns()

@@ -124,7 +124,7 @@ class SensorBatch:
     """(N, M, 2) float64 moving obstacle centres in the world frame (None: no movers)."""
     physics_reset: np.ndarray | None = None
     """(N,) bool: MuJoCo found the physics unstable during this step and reset the world; the
-    simulator put it back at the spawn, and the episode is cut (None: in none)."""
+    simulator put it back at the spawn, and the episode is cut (default: in no world)."""
 
     def __post_init__(self) -> None:
         ranges = np.ascontiguousarray(self.ranges, dtype=np.float32)

@@ -21,6 +21,7 @@ from agent.checkpoint import read_checkpoint
 from agent.dqn import preset
 from agent.evaluate import evaluate, run_episodes, summarize
 from agent.learn import AlgoOptions, checkpoint_path
+from agent.replay import ReplayMemory
 from agent.train import TrainConfig, train_in_process
 from wire import types
 from wire.session import SessionConfig, open_node
@@ -46,6 +47,36 @@ def test_actor_streams_are_continuous_across_goals() -> None:
         for a, b in itertools.pairwise(rows):
             if not (batch.terminated[a] or batch.truncated[a]):
                 assert np.array_equal(batch.next_obs[a], batch.obs[b])
+
+
+def test_a_step_cut_by_unstable_physics_is_not_learned(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
+    dqn = preset("rnd3qn")
+    task = task_for(1, dqn)
+    sim = LocalSim(1, "waffle_pi", 2, seed=3)
+    actor = Actor(task, dqn, 2, seed=1)
+    actor.set_policy(None, 1, epsilon=0.0)  # forward at the goal straight ahead: no early end
+    actor.start(sim.reset())
+    for _ in range(3):
+        actor.run_step(sim)
+    before = actor.states.copy()
+    sim.batch._batch.bind("qvel")[1, :] = 1e30
+    records = actor.run_step(sim)
+    assert [(r.world, r.outcome) for r in records] == [(1, "physics_reset")]
+    for _ in range(3):
+        actor.run_step(sim)
+    batch = actor.drain()
+    assert batch is not None
+    world1 = np.flatnonzero(batch.world == 1)
+    # Three steps before the cut, none for it, a reset, then two steps: nothing truncated.
+    assert len(world1) == 5 and not batch.truncated[world1].any()
+    np.testing.assert_array_equal(batch.next_obs[world1[2]], before[1])
+    replay = ReplayMemory(64, task.state_size, n_step=3)
+    fields = ("obs", "action", "reward", "next_obs", "terminated", "truncated")
+    replay.add_batch(*(getattr(batch, f) for f in fields), stream=batch.world)
+    assert replay.stream_breaks == 1  # the window closed at the state before the cut
 
 
 def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:

@@ -141,6 +141,7 @@ def test_the_robot_comes_from_the_session_config() -> None:
     assert recorded_robot(config) == "waffle_pi"
     for metadata in ({}, {"session": {}}, {"session": {"config": "not json"}},
                      {"session": {"config": json.dumps({"robot": "r2d2"})}},
+                     {"session": {"config": json.dumps({"robot": ["burger"]})}},
                      {"session": {"config": "[1, 2]"}}):  # fmt: skip
         assert recorded_robot(metadata) is None
 

@@ -117,6 +117,12 @@ def test_unstable_physics_resets_only_that_world_and_says_so(
         np.testing.assert_array_equal(getattr(hit, field)[[0, 2]], getattr(calm, field)[[0, 2]])
     again = shaken.step(0.15, 0.0)
     assert not again.physics_reset.any() and again.sim_time[1] == pytest.approx(0.2)
+    # Only some worlds stepped (world 0 is reset): the blown-up one among them is still found.
+    shaken._batch.bind("qvel")[2, :] = 1e30
+    mixed = shaken.step(0.15, 0.0, reset=np.array([True, False, False]))
+    np.testing.assert_array_equal(mixed.physics_reset, [False, False, True])
+    assert shaken.physics_resets == 2
+    assert not shaken.reset().physics_reset.any()  # a reset reports no cut
 
 
 def test_new_goal_flag_draws_a_goal_and_only_re_senses() -> None:

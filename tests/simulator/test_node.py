@@ -17,6 +17,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +25,7 @@ import zenoh
 from zenoh_testing import ROOT, clean_env
 
 from simulator.batch import BatchWorld
+from simulator.node import RealtimeSim
 from simulator.worlds import stage
 from wire import robot as robot_msgs
 from wire import types
@@ -325,3 +327,21 @@ def test_sigterm_stops_the_sim_cleanly(session_config: SessionConfig) -> None:
     sim.proc.send_signal(signal.SIGTERM)
     assert sim.proc.wait(timeout=10) == 0
     assert os.waitpid is not None  # the child was reaped by wait(): no zombie left behind
+
+
+def test_realtime_stamps_go_on_through_a_physics_reset(
+    session_config: SessionConfig, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
+    world = BatchWorld(stage(1), "burger", 1, seed=0, decision_dt=0.05, threads=1)
+    with open_node(session_config, "sim", "rt") as node:
+        sim = RealtimeSim(node, world, "rt", {"stage": 1})
+        stamps = []
+        for _ in range(4):
+            sim.tick()
+            stamps.append(sim.stamp_ns())
+        world._batch.bind("qvel")[0, :] = 1e30
+        sim.tick()
+        assert sim.sensors.physics_reset[0] and sim.sensors.sim_time[0] == 0.0
+        stamps.append(sim.stamp_ns())
+    assert np.diff(stamps).tolist() == [50_000_000] * 4  # one odometry period each

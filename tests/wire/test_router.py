@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import queue
+import select
 import signal
 import socket
 import subprocess
@@ -103,6 +104,7 @@ def test_unix_socket_endpoint_carries_samples(tmp_path: Path) -> None:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
     )  # fmt: skip
     try:
+        assert select.select([proc.stdout], [], [], 15)[0], "the router printed nothing"
         assert proc.stdout.readline().strip() == f"rnd3qn router: listening on {endpoint}"
         received: queue.Queue[bytes] = queue.Queue()
         cfg = SessionConfig(connect=(endpoint,), namespace="unixtest")
@@ -115,6 +117,7 @@ def test_unix_socket_endpoint_carries_samples(tmp_path: Path) -> None:
             assert received.get(timeout=1) == b"hello"
     finally:
         proc.terminate()
-        assert proc.wait(10) == 0
+        code = proc.wait(10)
         proc.stdout.close()
         proc.stderr.close()
+    assert code == 0
