@@ -362,6 +362,25 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     last_report = time.monotonic()
     counted = (learner.updates, service.received)
+    record: dict[str, Any] = {"loss": math.nan, "q_mean": math.nan}
+
+    def publish_stats(updates_per_s: float, transitions_per_s: float) -> None:
+        stats_pub.put(
+            types.LearnerStats(
+                learner_id=cfg.learner_id,
+                updates=learner.updates,
+                weights_version=service.weights_version,
+                replay_size=learner.replay.transitions,
+                transitions_received=learner.env_steps,
+                transitions_dropped=service.dropped,
+                loss=record["loss"],
+                q_mean=record["q_mean"],
+                learning_rate=learner.config.lr,
+                updates_per_s=updates_per_s,
+                transitions_per_s=transitions_per_s,
+            )
+        )
+
     with open(log_path, "a") as log:
         try:
             while not node.stop.is_set():
@@ -403,26 +422,14 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
                     last_report = now
                     log.write(json.dumps(record) + "\n")
                     log.flush()
-                    stats_pub.put(
-                        types.LearnerStats(
-                            learner_id=cfg.learner_id,
-                            updates=learner.updates,
-                            weights_version=service.weights_version,
-                            replay_size=learner.replay.transitions,
-                            transitions_received=learner.env_steps,
-                            transitions_dropped=service.dropped,
-                            loss=record["loss"],
-                            q_mean=record["q_mean"],
-                            learning_rate=learner.config.lr,
-                            updates_per_s=record["updates_per_s"],
-                            transitions_per_s=record["transitions_per_s"],
-                        )
-                    )
+                    publish_stats(record["updates_per_s"], record["transitions_per_s"])
                 if not done and not drained:
                     node.stop.wait(0.002)  # idle: nothing owed, nothing arrived
         finally:
             del declared
             path = service.save()
+            # The final counts, so that `rnd3qn train` reports every step the learner got.
+            publish_stats(0.0, 0.0)
             print(
                 f"learner {cfg.learner_id}: checkpoint at {learner.updates} updates -> {path}",
                 file=sys.stderr,

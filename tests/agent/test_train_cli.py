@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
 from agent.checkpoint import read_checkpoint
@@ -50,27 +51,6 @@ def test_bad_values_are_rejected(args: list[str], message: str) -> None:
     assert err.count("\n") == 1  # one clear line, no traceback
 
 
-def _children(pid: int) -> list[int]:
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                stat = (entry / "stat").read_text()
-            except OSError:
-                continue
-            if int(stat.rsplit(")", 1)[1].split()[1]) == pid:
-                found.append(int(entry.name))
-    return found
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
     run = tmp_path / "run"
     proc = _train(
@@ -89,9 +69,9 @@ def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
             time.sleep(0.2)
         else:
             raise AssertionError("no training within 90 s")
-        children = _children(proc.pid)
+        started = children(proc.pid)
         # router, sim, actor, learner, recorder
-        assert len(children) == 5, children
+        assert len(started) == 5, started
         proc.send_signal(signal.SIGINT)  # Ctrl-C
         out, err = proc.communicate(timeout=120)
     finally:
@@ -99,7 +79,7 @@ def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert not [pid for pid in children if _alive(pid)]  # no orphans
+    assert not [pid for pid in started if alive(pid)]  # no orphans
     assert "eval success" in out
     for name in ("config.json", "episodes.jsonl", "learner.jsonl", "curves.png", "model.onnx",
                  "eval.json", "eval.csv", "summary.json", "recording.mcap"):  # fmt: skip
@@ -112,6 +92,7 @@ def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
     assert evaluation["episodes"] == 8
     summary = json.loads((run / "summary.json").read_text())
     assert summary["interrupted"] and summary["env_steps"] > 0
+    assert summary["updates"] == updates  # the learner's last stats, sent after its checkpoint
     assert os.path.getsize(run / "recording.mcap") > 0
 
 

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 from drive_models import export_steering_model
 from polling import wait_for
+from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
 from robot_bridge.bench import main
@@ -39,19 +40,6 @@ def test_bench_drive_reports_every_latency(
     assert result["machine"]["cores"] >= 1
 
 
-def _children(pid: int) -> set[int]:
-    """Live processes whose parent is `pid`."""
-    found = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            fields = stat.read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if int(fields[1]) == pid and fields[0] != "Z":
-            found.add(int(stat.parent.name))
-    return found
-
-
 def test_sigterm_stops_the_bench_and_its_children(tmp_path: Path) -> None:
     model = tmp_path / "steer.onnx"
     export_steering_model(model, "burger")
@@ -65,14 +53,14 @@ def test_sigterm_stops_the_bench_and_its_children(tmp_path: Path) -> None:
         seen: set[int] = set()
 
         def two_children() -> bool:
-            seen.update(_children(proc.pid))
+            seen.update(children(proc.pid))
             return len(seen) >= 2
 
         wait_for(two_children, 60, "the router and a responder")
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=60)
         assert proc.returncode == 130 and "interrupted" in err, err
-        wait_for(lambda: not any(Path(f"/proc/{pid}").exists() for pid in seen), 10, "no orphans")
+        wait_for(lambda: not any(alive(pid) for pid in seen), 10, "no orphans")
     finally:
         if proc.poll() is None:
             proc.kill()
