@@ -180,10 +180,8 @@ class Driver:
         self._lock = threading.Lock()
 
     def on_scan(self, msg: Any) -> None:
-        """Take a LaserScan; RejectedInput if its angles are unusable."""
-        inc, amin = float(msg.angle_increment), float(msg.angle_min)
-        if not (math.isfinite(inc) and inc != 0.0 and math.isfinite(amin)) or not len(msg.ranges):
-            raise RejectedInput("bad_scan", f"scan with angle_min {amin}, increment {inc}")
+        """Take a LaserScan; RejectedInput if its layout is unusable (`scan_geometry`)."""
+        amin, inc = robot_msgs.scan_geometry(msg)
         scan = _Scan(
             np.asarray(msg.ranges, dtype=np.float32),
             amin,
@@ -377,9 +375,10 @@ class DriveConfig:
             parse_goal(self.goal)
         for name in ("stop_distance", "scan_timeout", "odom_timeout"):
             value = getattr(self, name)
-            if not value > 0:
-                raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"--{name.replace('_', '-')} must be a number > 0, got {value}")
         self.zenoh.validate()
+        self.rec.validate()
 
 
 def main(argv: list[str]) -> int:

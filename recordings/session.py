@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import os
 import sys
 import threading
 import time
@@ -65,6 +66,19 @@ class RecordOptions:
     """Record everything under the namespace to <run dir>/recording.mcap (--no-record: don't)."""
     run_dir: Path | None = None
     """Run folder for config.json and the recording (default runs/<command>-<UTC time>)."""
+
+    def validate(self) -> None:
+        """ValueError if `--run-dir` cannot be a folder: it, or its nearest existing parent, is
+        not a writable directory."""
+        if self.run_dir is None or not self.record:
+            return
+        existing = self.run_dir
+        while not existing.exists() and existing != existing.parent:
+            existing = existing.parent
+        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
+            raise ValueError(
+                f"--run-dir {str(self.run_dir)!r}: {str(existing)!r} is not a writable folder"
+            )
 
     def recording_dir(self, command: str) -> Path | None:
         """The run folder to record into (`--run-dir`, else a new dated one); None with

@@ -129,16 +129,4 @@ def main(argv: list[str]) -> int:
     if name not in SUITES:
         print(f"rnd3qn bench: unknown suite {name!r}: choose {', '.join(SUITES)}", file=sys.stderr)
         return 2
-    # SIGTERM unwinds like Ctrl-C, so that every suite's `finally` stops its child processes.
-    previous = signal.signal(signal.SIGTERM, _interrupt)
-    try:
-        return int(importlib.import_module(SUITES[name]).main(argv[1:]) or 0)
-    except KeyboardInterrupt:
-        print(f"rnd3qn bench {name}: interrupted", file=sys.stderr)
-        return 130
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def _interrupt(signum: int, frame: Any) -> None:
-    raise KeyboardInterrupt
+    return int(importlib.import_module(SUITES[name]).main(argv[1:]) or 0)

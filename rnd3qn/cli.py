@@ -8,8 +8,11 @@ Each subcommand lives in the package it belongs to and is imported only when it 
 from __future__ import annotations
 
 import importlib
+import signal
 import sys
+import threading
 from dataclasses import dataclass
+from typing import Any
 
 
 @dataclass(frozen=True)
@@ -60,7 +63,22 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rnd3qn: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
     module = importlib.import_module(command.module)
-    return int(module.main(rest) or 0)
+    # SIGTERM unwinds like Ctrl-C, so every `finally` runs and child processes are stopped
+    # (commands on a Zenoh node install their own handlers, which set their stop event).
+    main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
+    try:
+        return int(module.main(rest) or 0)
+    except KeyboardInterrupt:
+        print(f"rnd3qn {name}: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        if main_thread:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import math
 import os
 import select
 import sys
@@ -41,6 +42,8 @@ from wire import types
 from wire.codec import DecodeError, RejectedInput, encode
 from wire.session import Node, SessionArgs, SessionConfig, run_node
 
+WATCHDOG_LIMIT = 0.5
+"""Seconds of cmd_vel silence by which the robot has been sent zero velocity, at the latest."""
 ESTOP_KEYS = b" s"
 """Keys that latch the e-stop on the bridge's terminal."""
 RELEASE_KEYS = b"r"
@@ -107,8 +110,14 @@ class Bridge:
 
     def publish_scan(self, msg: Any, payload: bytes | None = None) -> None:
         """Publish a LaserScan on `<ns>/scan` (`payload`: its CDR bytes, if already encoded)
-        and give it to the obstacle check."""
-        self.safety.scan(msg.ranges, float(msg.angle_min), float(msg.angle_increment))
+        and give it to the obstacle check. A scan whose layout is unusable is counted and
+        dropped: it neither feeds the scan watchdog nor clears an obstacle."""
+        try:
+            angle_min, angle_increment = robot_msgs.scan_geometry(msg)
+        except RejectedInput as exc:
+            self.node.drops.drop(exc, f"scan: {exc}")
+            return
+        self.safety.scan(msg.ranges, angle_min, angle_increment)
         self.scan_pub.put(encode(msg) if payload is None else payload)
         self.scans += 1
 
@@ -208,7 +217,8 @@ class BridgeConfig:
     robot: str = "waffle_pi"
     """burger or waffle_pi: sets the velocity limits and the width of the stop box."""
     control_rate: float = 20.0
-    """Control loop rate, Hz: how often the safe velocity is sent to the robot."""
+    """Control loop rate, Hz: how often the safe velocity is sent to the robot (one period plus
+    --safety.cmd-timeout must stay within 0.5 s)."""
     safety: SafetyConfig = dataclasses.field(default_factory=SafetyConfig)
     """Safety layer limits and timeouts."""
     serial: SerialOptions = dataclasses.field(default_factory=SerialOptions)
@@ -223,9 +233,18 @@ class BridgeConfig:
         """ValueError naming the bad option."""
         if self.robot not in ROBOTS:
             raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
-        if not self.control_rate > 0:
+        if not (math.isfinite(self.control_rate) and self.control_rate > 0):
             raise ValueError(f"--control-rate must be > 0 Hz, got {self.control_rate}")
         self.safety.validate()
+        # Zero velocity within WATCHDOG_LIMIT of cmd_vel silence: the timeout plus one period.
+        worst = self.safety.cmd_timeout + 1.0 / self.control_rate
+        if worst > WATCHDOG_LIMIT + 1e-9:
+            raise ValueError(
+                f"--safety.cmd-timeout {self.safety.cmd_timeout:g} s plus one control period "
+                f"(1 / --control-rate = {1.0 / self.control_rate:g} s) is {worst:g} s: the robot "
+                f"must stop within {WATCHDOG_LIMIT:g} s of cmd_vel silence"
+            )
+        self.rec.validate()
         self.zenoh.validate()
         options = self.ros2 if self.backend == "ros2" else self.serial
         options.validate(self.zenoh.keys)

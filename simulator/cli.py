@@ -75,6 +75,7 @@ class SimConfig:
             raise ValueError(f"--cmd-timeout must be > 0 s, got {self.cmd_timeout}")
         validate_name(self.sim_id, "--sim-id")
         self.zenoh.validate()
+        self.rec.validate()
 
     def resolved_world(self):
         from simulator.worlds import resolve_world, stage

@@ -92,6 +92,23 @@ def laser_scan(
     )
 
 
+MAX_SCAN_BEAMS = 8192
+"""Most beams a LaserScan may have (LDS-01: 360, LDS-02: ~450). More is refused rather than
+resampled: the first scan of a new layout builds its resampling table, which for a million
+beams takes seconds."""
+
+
+def scan_geometry(msg: Any) -> tuple[float, float]:
+    """(angle_min, angle_increment) of a LaserScan whose layout is usable: finite angles, a
+    non-zero increment, 1 to MAX_SCAN_BEAMS ranges. RejectedInput ('bad_scan') otherwise."""
+    inc, amin, beams = float(msg.angle_increment), float(msg.angle_min), len(msg.ranges)
+    if not (math.isfinite(inc) and inc != 0.0 and math.isfinite(amin)):
+        raise RejectedInput("bad_scan", f"scan with angle_min {amin}, increment {inc}")
+    if not 0 < beams <= MAX_SCAN_BEAMS:
+        raise RejectedInput("bad_scan", f"scan with {beams} ranges (1 to {MAX_SCAN_BEAMS})")
+    return amin, inc
+
+
 def odometry(
     x: float,
     y: float,

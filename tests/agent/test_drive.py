@@ -6,6 +6,7 @@ import json
 import math
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -14,7 +15,7 @@ import numpy as np
 import onnx
 import pytest
 from drive_models import blocked_command, export_steering_model
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import ROOT, clean_env, free_port
 
 from agent.drive import Driver, load_policy, main, parse_goal
 from agent.policy import PolicyError
@@ -69,8 +70,8 @@ def test_load_policy_refuses_other_robot_actions_or_range_handling(
         load_policy(tampered, "waffle_pi")
 
 
-def test_main_exits_2_for_a_refused_model_or_bad_goal(
-    model: Path, capsys: pytest.CaptureFixture[str]
+def test_main_exits_2_for_a_refused_model_or_bad_options(
+    model: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     assert main(["--model", str(model), "--robot", "burger"]) == 2
     assert "trained for robot 'waffle_pi'" in capsys.readouterr().err
@@ -78,6 +79,23 @@ def test_main_exits_2_for_a_refused_model_or_bad_goal(
         main(["--model", str(model), "--goal", "1;2"])
     assert exc.value.code == 2
     assert parse_goal(" 1.5, -2") == (1.5, -2.0)
+    (tmp_path / "afile").write_text("")
+    for args in (["--run-dir", str(tmp_path / "afile" / "run")], ["--stop-distance", "inf"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["--model", str(model), *args])
+        assert exc.value.code == 2
+
+
+def test_ctrl_c_while_waiting_for_the_router_is_no_traceback(model: Path) -> None:
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rnd3qn.cli", "drive", "--model", str(model), "--no-record",
+         "--connect", f"tcp/127.0.0.1:{free_port()}", "--connect-timeout", "60"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+    )  # fmt: skip
+    time.sleep(2.0)  # importing, then retrying the connection
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
 
 
 def test_driver_turns_toward_the_goal_and_stops_at_it(model: Path) -> None:
@@ -137,6 +155,8 @@ def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None
     bad.angle_increment = 0.0
     with pytest.raises(RejectedInput):
         driver.on_scan(bad)
+    with pytest.raises(RejectedInput, match="ranges"):  # would take seconds to resample
+        driver.on_scan(scan_msg(np.full(robot_msgs.MAX_SCAN_BEAMS + 1, 2.0, dtype=np.float32)))
 
 
 def test_drive_process_never_imports_torch_or_mujoco(

@@ -1,19 +1,25 @@
-"""The bridge's keyboard e-stop, on a real pseudo-terminal (what a person at the robot types on)."""
+"""The bridge itself: its keyboard e-stop on a real pseudo-terminal (what a person at the robot
+types on), the scans it refuses to trust, and the options it refuses at start."""
 
 from __future__ import annotations
 
 import io
+import math
 import os
 import pty
 import sys
 import termios
 import time
 
+import numpy as np
 import pytest
 from polling import wait_for
 
-from robot_bridge.bridge import keyboard_estop
+from robot_bridge.bridge import Bridge, keyboard_estop, main
+from robot_bridge.ros2 import Ros2Backend, Ros2Options
 from robot_bridge.safety import SafetyLayer
+from wire import robot as robot_msgs
+from wire.session import SessionConfig, open_node
 
 
 def test_keys_on_a_terminal_latch_and_release_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -62,3 +68,27 @@ def test_no_terminal_means_no_key_reader(monkeypatch: pytest.MonkeyPatch) -> Non
     finally:
         sys.stdin.close()
         os.close(write)
+
+
+def test_a_scan_with_unusable_angles_is_dropped_not_trusted(session_config: SessionConfig) -> None:
+    with open_node(session_config, "bridge", "scan-test") as node:
+        safety = SafetyLayer("waffle_pi")
+        bridge = Bridge(node, safety, Ros2Backend(node, Ros2Options()))
+        bridge.publish_scan(robot_msgs.laser_scan(np.full(360, 0.1, dtype=np.float32)))
+        safety.command(0.2, 0.0)
+        assert safety.output().reason == "obstacle"
+        for field, value in (("angle_increment", math.nan), ("angle_min", math.inf)):
+            blind = robot_msgs.laser_scan(np.full(360, 3.0, dtype=np.float32))
+            setattr(blind, field, value)
+            bridge.publish_scan(blind)
+            assert safety.output().reason == "obstacle"  # it did not clear the obstacle
+        assert node.drops.total == 2 and bridge.scans == 1
+
+
+def test_options_that_break_the_watchdog_promise_are_refused(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    with pytest.raises(SystemExit) as exc:
+        main(["--backend", "ros2", "--control-rate", "0.5"])
+    assert exc.value.code == 2
+    assert "must stop within 0.5 s" in capsys.readouterr().err
