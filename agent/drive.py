@@ -38,7 +38,14 @@ import numpy as np
 
 from agent.policy import OnnxPolicy, PolicyError
 from agent.robots import ROBOTS, robot_spec
-from agent.task import ResampleMode, TaskConfig, action_to_twist, build_state, resample_scan
+from agent.task import (
+    ResampleMode,
+    TaskConfig,
+    action_to_twist,
+    build_state,
+    range_handling,
+    resample_scan,
+)
 from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from robot_bridge.safety import DEFAULT_STOP_DISTANCE, obstacle_ahead
@@ -66,8 +73,9 @@ def parse_goal(text: str) -> tuple[float, float]:
 
 
 def task_from_metadata(policy: OnnxPolicy) -> TaskConfig:
-    """The TaskConfig a model was trained with (metadata `config`), checked against its
-    `range_handling`; PolicyError if either is missing, unknown to this version or inconsistent."""
+    """The TaskConfig a model was trained with (metadata `config`), whose `range_handling` must
+    be what this version does for that config (`agent.task.range_handling`, every key); PolicyError
+    if either is missing, unknown to this version or different."""
     try:
         task_fields = json.loads(policy.metadata["config"])["task"]
     except (json.JSONDecodeError, KeyError, TypeError):
@@ -83,19 +91,15 @@ def task_from_metadata(policy: OnnxPolicy) -> TaskConfig:
     except (TypeError, ValueError) as exc:
         raise PolicyError(f"{policy.path}: its task config is invalid: {exc}") from None
     handling = policy.range_handling
-    expected = {
-        "beams": task.beams,
-        "range_max": task.range_max,
-        "nan": task.nan_value,
-        "no_return_code": task.no_return_code,
-        "below_range_min": task.below_range_min,
-        "round_state": task.round_state,
+    expected = range_handling(task)
+    keys = sorted(set(expected) | set(handling))
+    wrong = {
+        k: (handling.get(k), expected.get(k)) for k in keys if handling.get(k) != expected.get(k)
     }
-    wrong = {k: (handling.get(k), v) for k, v in expected.items() if handling.get(k) != v}
     if wrong:
         raise PolicyError(
-            f"{policy.path}: range_handling disagrees with its task config on "
-            + ", ".join(f"{k} ({a!r} vs {b!r})" for k, (a, b) in wrong.items())
+            f"{policy.path}: its range_handling is not what this version does for its task "
+            "config, on " + ", ".join(f"{k} ({a!r} vs {b!r})" for k, (a, b) in wrong.items())
         )
     return task
 

@@ -50,7 +50,7 @@ from agent.policy import (
     fingerprint_states,
 )
 from agent.robots import robot_spec
-from agent.task import STATE_LAYOUT, TaskConfig, input_scale
+from agent.task import STATE_LAYOUT, TaskConfig, input_scale, range_handling
 
 PARITY_TOLERANCE = 1e-5
 """Default largest allowed |Q_onnx - Q_torch_float64| (absolute, at any Q scale)."""
@@ -79,21 +79,6 @@ class ExportReport:
     """Number of states in the parity check (recorded plus random)."""
     metadata: dict[str, str]
     """The metadata embedded in the model."""
-
-
-def range_handling(task: TaskConfig) -> dict[str, object]:
-    """How ranges must be cleaned for this policy (embedded so the robot can check it)."""
-    return {
-        "beams": task.beams,
-        "beam_angles": "k * 2*pi / (beams - 1), counter-clockwise from forward",
-        "range_max": task.range_max,
-        "inf": "range_max",
-        "nan": task.nan_value,
-        "no_return_code": task.no_return_code,
-        "below_range_min": task.below_range_min,
-        "round_state": task.round_state,
-        "collision_distance": task.collision_distance,
-    }
 
 
 def model_metadata(

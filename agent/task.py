@@ -196,6 +196,22 @@ def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
     return (np.asarray(angle, dtype=np.float64) + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def range_handling(config: TaskConfig = DEFAULT) -> dict[str, object]:
+    """How this version turns a scan into state ranges under `config`: exported into every model
+    (metadata `range_handling`), so the drive can refuse a model that expects other handling."""
+    return {
+        "beams": config.beams,
+        "beam_angles": "k * 2*pi / (beams - 1), counter-clockwise from forward",
+        "range_max": config.range_max,
+        "inf": "range_max",
+        "nan": config.nan_value,
+        "no_return_code": config.no_return_code,
+        "below_range_min": config.below_range_min,
+        "round_state": config.round_state,
+        "collision_distance": config.collision_distance,
+    }
+
+
 def clean_ranges(ranges: np.ndarray, config: TaskConfig = DEFAULT) -> np.ndarray:
     """ROBOTIS cleaning of a `beams`-long scan: +inf -> range_max, NaN -> nan_value, others
     clipped to [0, range_max] (-inf, 'too close' in REP 117, becomes 0). Returns float64."""

@@ -58,16 +58,17 @@ def test_load_policy_refuses_other_robot_actions_or_range_handling(
         load_policy(model, "burger")
     with pytest.raises(PolicyError, match="actions"):
         load_policy(model, "waffle_pi", linear_speed=0.2)
-    proto = onnx.load(str(model))
-    for prop in proto.metadata_props:
-        if prop.key == "range_handling":
-            handling = json.loads(prop.value)
-            handling["no_return_code"] = None
-            prop.value = json.dumps(handling)
-    tampered = tmp_path / "tampered.onnx"
-    onnx.save(proto, str(tampered))
-    with pytest.raises(PolicyError, match="no_return_code"):
-        load_policy(tampered, "waffle_pi")
+    for key, value in (("no_return_code", None), ("beam_angles", "clockwise"), ("inf", "0")):
+        proto = onnx.load(str(model))
+        for prop in proto.metadata_props:
+            if prop.key == "range_handling":
+                handling = json.loads(prop.value)
+                handling[key] = value
+                prop.value = json.dumps(handling)
+        tampered = tmp_path / f"tampered-{key}.onnx"
+        onnx.save(proto, str(tampered))
+        with pytest.raises(PolicyError, match=key):
+            load_policy(tampered, "waffle_pi")
 
 
 def test_main_exits_2_for_a_refused_model_or_bad_options(
