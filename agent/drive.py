@@ -37,7 +37,7 @@ from typing import Any
 import numpy as np
 
 from agent.policy import OnnxPolicy, PolicyError
-from agent.robots import ROBOTS, robot_spec
+from agent.robots import robot_spec
 from agent.task import (
     ResampleMode,
     TaskConfig,
@@ -373,8 +373,7 @@ class DriveConfig:
         """ValueError naming the bad option."""
         if not self.model.is_file():
             raise ValueError(f"--model {str(self.model)!r} does not exist")
-        if self.robot not in ROBOTS:
-            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        robot_spec(self.robot)  # ValueError naming the robots
         if self.goal is not None:
             parse_goal(self.goal)
         for name in ("stop_distance", "scan_timeout", "odom_timeout"):

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from agent.export import ExportReport
+from agent.robots import robot_spec
 
 
 def recorded_states(learner: object, count: int, seed: int = 0) -> np.ndarray | None:
@@ -72,12 +73,11 @@ class ExportConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-        from agent.robots import ROBOTS
 
         if not self.checkpoint.is_file():
             raise ValueError(f"checkpoint {str(self.checkpoint)!r} does not exist")
-        if self.robot is not None and self.robot not in ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        if self.robot is not None:
+            robot_spec(self.robot)  # ValueError naming the robots
         if self.recorded < 0:
             raise ValueError(f"--recorded must be >= 0, got {self.recorded}")
 

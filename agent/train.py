@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learner
+from agent.robots import robot_spec
 from recordings.recorder import parse_samples
 from recordings.session import record_command
 from wire.session import SessionArgs, SessionConfig
@@ -89,12 +90,10 @@ class TrainConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-        from agent.robots import ROBOTS
 
         if self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        if self.robot not in ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        robot_spec(self.robot)  # ValueError naming the robots
         self.algo.validate()
         if self.steps is None and self.minutes is None:
             raise ValueError("give --steps or --minutes (or both): training needs a budget")

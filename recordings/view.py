@@ -114,8 +114,8 @@ class ViewConfig:
             value = getattr(self, name)
             if value is not None and not 0 < value < 65536:
                 raise ValueError(f"--{name.replace('_', '-')} must be a TCP port, got {value}")
-        if self.robot is not None and self.robot not in ROBOTS:
-            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        if self.robot is not None:
+            robot_spec(self.robot)  # ValueError naming the robots
         if self.trail < 2:
             raise ValueError(f"--trail must be at least 2 poses, got {self.trail}")
 

@@ -31,7 +31,7 @@ from typing import Any, Literal, Protocol
 
 import zenoh
 
-from agent.robots import ROBOTS
+from agent.robots import robot_spec
 from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from robot_bridge.ros2 import Ros2Backend, Ros2Options
@@ -231,8 +231,7 @@ class BridgeConfig:
 
     def validate(self) -> None:
         """ValueError naming the bad option."""
-        if self.robot not in ROBOTS:
-            raise ValueError(f"unknown --robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        robot_spec(self.robot)  # ValueError naming the robots
         if not (math.isfinite(self.control_rate) and self.control_rate > 0):
             raise ValueError(f"--control-rate must be > 0 Hz, got {self.control_rate}")
         self.safety.validate()

@@ -301,7 +301,7 @@ class BatchWorld:
         unstable = np.rint(self._time[rows] / self.physics_dt) != steps
         if unstable.any():
             faulted = np.zeros(self.num_worlds, dtype=bool)
-            faulted[np.arange(self.num_worlds)[rows][unstable]] = True
+            faulted[rows] = unstable
             log.warning("physics warning: worlds %s reset", np.flatnonzero(faulted).tolist())
             self._reset_worlds(faulted)
             self._contact[faulted] = False

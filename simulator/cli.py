@@ -13,7 +13,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
-from agent.robots import ROBOTS
+from agent.robots import robot_spec
 from recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.config import parse
 from wire.keys import validate_name
@@ -63,8 +63,7 @@ class SimConfig:
             raise ValueError("choose exactly one of --render FILE.png, --realtime, --lockstep")
         if self.world is None and self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        if self.robot not in ROBOTS:
-            raise ValueError(f"unknown robot {self.robot!r}: choose {' or '.join(ROBOTS)}")
+        robot_spec(self.robot)  # ValueError naming the robots
         if self.worlds < 1:
             raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
         if self.realtime and self.worlds != 1:
