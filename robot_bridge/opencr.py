@@ -35,6 +35,8 @@ from dynamixel_sdk import (
     PortHandler,
 )
 
+from wire.robot import quaternion_yaw
+
 OPENCR_ID = 200
 OPENCR_MODEL_NUMBER = 0x5000
 DEFAULT_PORT = "/dev/ttyACM0"
@@ -142,6 +144,11 @@ class OpenCRState:
     """Echo of the last cmd write: linear.x and angular.z, each ×100 as int."""
     profile_acceleration: tuple[int, int]
     """Left, right XL430 profile acceleration (raw)."""
+
+    @property
+    def imu_yaw(self) -> float:
+        """Yaw of the IMU orientation, rad in [-pi, pi] (NaN if the board reports garbage)."""
+        return quaternion_yaw(*self.imu_orientation)
 
     @classmethod
     def from_block(cls, block: bytes) -> OpenCRState:

@@ -3,8 +3,10 @@
 Per control period it does what turtlebot3_node does on the wire (robot-protocols.md §1.3),
 through `robot_bridge.opencr.OpenCR`: the heartbeat write every 100 ms (the firmware's watchdog
 stops the wheels 0.5 s after it stops changing), the 24-byte velocity write, and the 172-byte
-block read whose wheel ticks become odometry exactly as the node computes it
-(`simulator.odometry.WheelOdometry` on ticks x TICK_TO_RAD, dt from the board's clock). The
+block read whose wheel ticks become odometry as the node computes it
+(`simulator.odometry.WheelOdometry` on ticks x TICK_TO_RAD, dt from the board's clock; the
+heading change from the IMU yaw in the same block, as the node's default `odometry.use_imu`,
+or from the wheels with `--serial.no-use-imu`). The
 velocity is written every period, so the safety layer's zero reaches the board within one period
 (the firmware would otherwise keep the last velocity for as long as the heartbeat changes).
 
@@ -17,6 +19,7 @@ blind, which blocks forward motion.
 from __future__ import annotations
 
 import contextlib
+import math
 import time
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
@@ -24,6 +27,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from agent.robots import robot_spec
+from agent.task import wrap_angle
 from robot_bridge.lidar_lds import LdsError, LdsReader, Scan
 from robot_bridge.opencr import TICK_TO_RAD, OpenCR, OpenCRError, OpenCRState
 from simulator.odometry import WheelOdometry
@@ -47,6 +51,9 @@ class SerialOptions:
     """The lidar's USB serial device."""
     lidar: Literal["lds01", "lds02"] = "lds01"
     """Lidar model: lds01 (HLS-LFCD2, 230400 baud) or lds02 (LD08, 115200 baud)."""
+    use_imu: bool = True
+    """Heading change from the IMU's yaw (turtlebot3_node's `odometry.use_imu`, on in bringup);
+    off: from the wheel ticks, which slip in turns."""
     calibration_wait: float = 5.0
     """Seconds to wait for the gyro calibration at start-up, as the ROS node does."""
     reconnect_period: float = 1.0
@@ -107,6 +114,9 @@ class SerialBackend:
         self._next_opencr_try = 0.0
         self._next_lidar_try = 0.0
         self._last_millis: int | None = None
+        self._last_imu_yaw = math.nan
+        self.imu_fallbacks = 0
+        """Odometry updates that took the wheels' heading because the IMU yaw was not finite."""
 
     def _log(self, text: str) -> None:
         if self._bridge is not None:
@@ -155,20 +165,33 @@ class SerialBackend:
     def _odometry(self, state: OpenCRState) -> None:
         self.state = state
         wheels = np.array([[p * TICK_TO_RAD for p in state.present_position]])
+        imu_yaw = state.imu_yaw
         if self._last_millis is None:
-            self.odometry.reset(0, np.zeros(3), wheels[0])
+            # First poll after (re)connecting: new wheel and IMU baselines, the pose goes on (a
+            # goal is in the odometry frame). What moved during an outage is not counted.
+            self.odometry.reset(0, self.odometry.pose[0].copy(), wheels[0])
         else:
             dt = ((state.millis - self._last_millis) & 0xFFFFFFFF) / 1000.0
             if dt <= 0:  # the board refreshes its table every 20 ms: no news yet
                 return
-            self.odometry.update(wheels, dt)
-        self._last_millis = state.millis
+            self.odometry.update(wheels, dt, heading_change=self._imu_heading_change(imu_yaw))
+        self._last_millis, self._last_imu_yaw = state.millis, imu_yaw
         if self._bridge is not None:
             x, y, yaw = self.odometry.pose[0]
             v, omega = self.odometry.twist[0]
             self._bridge.publish_odom(
                 robot_msgs.odometry(x, y, yaw, v, omega, stamp_ns=time.time_ns())
             )
+
+    def _imu_heading_change(self, imu_yaw: float) -> np.ndarray | None:
+        """The IMU's yaw change since the last update, wrapped (yaw crossing +-pi is a small
+        turn, not 2 pi), or None for the wheels' heading."""
+        if not self.options.use_imu:
+            return None
+        if not (math.isfinite(imu_yaw) and math.isfinite(self._last_imu_yaw)):
+            self.imu_fallbacks += 1
+            return None
+        return wrap_angle(np.array([imu_yaw - self._last_imu_yaw]))
 
     # -- lidar --------------------------------------------------------------------------------
 

@@ -2,8 +2,9 @@
 
 robot-protocols.md §1.6: from wheel angle differences, Δs = r(Δφr+Δφl)/2, Δθ = r(Δφr−Δφl)/L,
 x += Δs·cos(θ+Δθ/2), y += Δs·sin(θ+Δθ/2), θ += Δθ; twist = (Δs/dt, Δθ/dt). The heading comes
-from the wheels (``odometry.use_imu: false``). The hardware bridge reuses this class with encoder
-ticks converted to radians, so it must not import MuJoCo.
+from the wheels (``odometry.use_imu: false``) unless the caller passes its own Δθ: the hardware
+bridge reuses this class with encoder ticks converted to radians and, as the node does by
+default, the IMU's yaw change as Δθ; so it must not import MuJoCo.
 """
 
 from __future__ import annotations
@@ -46,13 +47,18 @@ class WheelOdometry:
         self._last_wheels[index] = wheel_angles
 
     def update(
-        self, wheel_angles: np.ndarray, dt: float, index: np.ndarray | slice | None = None
+        self,
+        wheel_angles: np.ndarray,
+        dt: float,
+        index: np.ndarray | slice | None = None,
+        heading_change: np.ndarray | None = None,
     ) -> None:
         """Integrate new wheel angles (left, right in rad) measured every ``dt`` s.
 
         ``wheel_angles`` is [n, 2] for one update or [n, k, 2] for k consecutive updates (the
         same result as k calls, in one pass); ``index`` picks the robots the n rows belong to
-        (all robots when None).
+        (all robots when None). ``heading_change`` ([n] or [n, k] rad), when given, is each
+        update's Δθ in place of the wheels' (``odometry.use_imu: true``: the IMU yaw change).
         """
         index = slice(None) if index is None else index
         wheels = np.asarray(wheel_angles, dtype=np.float64)
@@ -63,7 +69,10 @@ class WheelOdometry:
         self._last_wheels[index] = wheels[:, -1]
         r = self.wheel_radius
         ds = r * (delta[..., 1] + delta[..., 0]) / 2.0
-        dtheta = r * (delta[..., 1] - delta[..., 0]) / self.wheel_separation
+        if heading_change is None:
+            dtheta = r * (delta[..., 1] - delta[..., 0]) / self.wheel_separation
+        else:
+            dtheta = np.asarray(heading_change, dtype=np.float64).reshape(ds.shape)
         pose = self.pose[index]
         # Headings after each update; each step moves along the mid-step heading.
         theta = pose[:, 2:3] + np.cumsum(dtheta, axis=1)

@@ -43,9 +43,9 @@ def yaw_quaternion(yaw: float) -> Any:
     return types.Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2), w=math.cos(yaw / 2))
 
 
-def quaternion_yaw(q: Any) -> float:
-    """Yaw (rotation about z) of a quaternion, in [-pi, pi]."""
-    return math.atan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z))
+def quaternion_yaw(w: float, x: float, y: float, z: float) -> float:
+    """Yaw (rotation about z) of the quaternion w + xi + yj + zk, in [-pi, pi]."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def laser_scan(
@@ -136,9 +136,9 @@ def odometry(
 
 def odometry_values(msg: Any) -> tuple[float, float, float, float, float]:
     """(x, y, yaw, v, omega) of an Odometry; RejectedInput if any of them is not finite."""
-    p = msg.pose.pose.position
+    p, q = msg.pose.pose.position, msg.pose.pose.orientation
     t = msg.twist.twist
-    values = (p.x, p.y, quaternion_yaw(msg.pose.pose.orientation), t.linear.x, t.angular.z)
+    values = (p.x, p.y, quaternion_yaw(q.w, q.x, q.y, q.z), t.linear.x, t.angular.z)
     if not all(math.isfinite(v) for v in values):
         raise RejectedInput("non_finite", f"odometry has a non-finite value: {values}")
     return values

@@ -157,8 +157,8 @@ def test_realtime_scan_odom_and_cmd_vel_timeout(session_config: SessionConfig) -
             assert msg.twist.twist.angular.z == pytest.approx(0.5, rel=0.05)
         # The pose moved consistently with the commands: forward and turned left.
         first, last = odom_window[0], odom_window[-1]
-        yaw0 = robot_msgs.quaternion_yaw(first.pose.pose.orientation)
-        yaw1 = robot_msgs.quaternion_yaw(last.pose.pose.orientation)
+        yaw0 = robot_msgs.odometry_values(first)[2]
+        yaw1 = robot_msgs.odometry_values(last)[2]
         assert (yaw1 - yaw0) % (2 * math.pi) == pytest.approx(0.5 * window, rel=0.15)
 
         # No command for 0.5 s: the robot stops (as the firmware's watchdog does).
