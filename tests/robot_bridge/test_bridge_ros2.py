@@ -10,7 +10,8 @@ import contextlib
 import struct
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -23,11 +24,20 @@ from robot_bridge.ros2 import Ros2Backend, Ros2Options, rmw_attachment
 from robot_bridge.safety import SafetyLayer
 from wire import robot as robot_msgs
 from wire.codec import decode
+from wire.keys import Distro
 from wire.session import Flow, SessionConfig, open_node
 
 # Published values (robot-protocols.md §5b), not computed by the code under test.
 TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
+TWIST_STAMPED_HASH = "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
 LASER_SCAN_HASH = "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"
+ODOMETRY_HASH = "RIHS01_3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0"
+HUMBLE_HASH = "TypeHashNotSupported"
+ODOMETRY_DDS = "nav_msgs::msg::dds_::Odometry_"
+LASER_SCAN_DDS = "sensor_msgs::msg::dds_::LaserScan_"
+TWIST_DDS = "geometry_msgs::msg::dds_::Twist_"
+TWIST_STAMPED_DDS = "geometry_msgs::msg::dds_::TwistStamped_"
+GARBAGE_CDR = b"\x00\x01\x00\x00garbage"
 
 
 class Cdr:
@@ -89,6 +99,24 @@ def twist_of(payload: bytes, stamped: bool) -> tuple[float, float]:
     return values[0], values[5]
 
 
+def stamp_of(payload: bytes) -> int:
+    """header.stamp of a raw TwistStamped, ns."""
+    sec, nanosec = struct.unpack_from("<iI", payload, 4)
+    return sec * 1_000_000_000 + nanosec
+
+
+def robot_attachment(sequence: int) -> bytes:
+    """The 33-byte attachment an rmw_zenoh publisher on the robot sends (spec §5b)."""
+    return struct.pack("<qqB", sequence, time.time_ns(), 16) + bytes(range(16))
+
+
+def attachment_fields(attachment: bytes | None) -> tuple[int, int, bytes]:
+    """(sequence, source timestamp ns, GID) of an rmw_zenoh attachment, checking its layout."""
+    assert attachment is not None and len(attachment) == 33 and attachment[16] == 16
+    sequence, stamp = struct.unpack_from("<qq", attachment)
+    return sequence, stamp, attachment[17:]
+
+
 @contextlib.contextmanager
 def ros2_bridge(cfg: SessionConfig, options: Ros2Options) -> Iterator[Bridge]:
     with open_node(cfg, "bridge", "r") as node:
@@ -105,8 +133,9 @@ def ros2_bridge(cfg: SessionConfig, options: Ros2Options) -> Iterator[Bridge]:
             thread.join(timeout=10)
 
 
-class RobotSide:
-    """Records what reaches the robot's cmd_vel key."""
+class Listener:
+    """Records every sample on a key (the robot's cmd_vel, the plane's odom): payload,
+    attachment, arrival time."""
 
     def __init__(self, session: zenoh.Session, key: str) -> None:
         self.samples: list[tuple[bytes, bytes | None, float]] = []
@@ -115,6 +144,60 @@ class RobotSide:
     def _on(self, sample: zenoh.Sample) -> None:
         attachment = None if sample.attachment is None else sample.attachment.to_bytes()
         self.samples.append((sample.payload.to_bytes(), attachment, time.monotonic()))
+
+
+@dataclass(frozen=True)
+class RmwRobot:
+    """A robot whose nodes use rmw_zenoh: ROS namespace `/<ns>_tb3`, in domain 17."""
+
+    ns: str
+    domain: int = 17
+
+    @property
+    def prefix(self) -> str:
+        return f"{self.domain}/{self.ns}_tb3"
+
+    @property
+    def mangled_ns(self) -> str:
+        """The namespace as liveliness tokens spell it."""
+        return f"%{self.ns}_tb3"
+
+    def options(
+        self,
+        distro: Distro = "jazzy",
+        cmd_vel_type: Literal["stamped", "twist"] | None = None,
+        idle_zeros: float = 1.0,
+    ) -> Ros2Options:
+        return Ros2Options(
+            transport="rmw_zenoh",
+            robot_namespace=f"/{self.ns}_tb3",
+            domain=self.domain,
+            distro=distro,
+            cmd_vel_type=cmd_vel_type,
+            idle_zeros=idle_zeros,
+        )
+
+    def key(self, topic: str, dds_type: str, type_hash: str) -> str:
+        return f"{self.prefix}/{topic}/{dds_type}/{type_hash}"
+
+    def tokens(self, session: zenoh.Session) -> list[str]:
+        """The liveliness tokens in this robot's domain that name its namespace."""
+        replies = session.liveliness().get(f"@ros2_lv/{self.domain}/**")
+        return [k for k in (str(r.ok.key_expr) for r in replies) if self.mangled_ns in k]
+
+    def put_until(
+        self, session: zenoh.Session, key: str, payload: bytes, done: Callable[[], bool], what: str
+    ) -> None:
+        """Publish `payload` on `key` as the robot does (with the attachment, sequence from 1)
+        every 0.1 s until `done()`: the bridge's subscription may still be on its way."""
+        deadline = time.monotonic() + 5
+        sequence = 0
+        while not done():
+            if time.monotonic() > deadline:
+                pytest.fail(f"timed out waiting for {what}")
+            sequence += 1
+            session.put(key, payload, attachment=robot_attachment(sequence))
+            time.sleep(0.1)
 
 
 def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
@@ -135,8 +218,8 @@ def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
             session.declare_subscriber(
                 f"{ns}/{topic}", lambda s, t=topic: got[t].append(s.payload.to_bytes())
             )
-        robot = RobotSide(session, f"{robot_ns}/cmd_vel")
-        session.put(f"{robot_ns}/scan", b"\x00\x01\x00\x00garbage")  # counted, dropped
+        robot = Listener(session, f"{robot_ns}/cmd_vel")
+        session.put(f"{robot_ns}/scan", GARBAGE_CDR)  # counted, dropped
         wait_for(lambda: bridge.node.drops.total == 1, 3, "the malformed scan's drop")
         deadline = time.monotonic() + 5
         while not (got["scan"] and got["odom"]) and time.monotonic() < deadline:
@@ -192,20 +275,12 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
     scan_hash: str,
 ) -> None:
     ns = session_config.namespace
-    robot_ns = f"/{ns}_tb3"
-    domain = 17
-    options = Ros2Options(
-        transport="rmw_zenoh",
-        robot_namespace=robot_ns,
-        domain=domain,
-        distro=distro,
-        cmd_vel_type=cmd_vel_type,
-    )
-    prefix = f"{domain}/{ns}_tb3"
+    rmw = RmwRobot(ns)
+    options = rmw.options(distro, cmd_vel_type)
     with ros2_bridge(session_config, options), open_node(session_config, "test", "rmw") as node:
         session = node.session
-        tokens = [str(r.ok.key_expr) for r in session.liveliness().get(f"@ros2_lv/{domain}/**")]
-        mangled_ns = f"%{ns}_tb3"
+        tokens = rmw.tokens(session)
+        mangled_ns = rmw.mangled_ns
         node_tokens = [t for t in tokens if "/NN/" in t]
         assert len(node_tokens) == 1 and node_tokens[0].endswith(f"/%/{mangled_ns}/rnd3qn_bridge")
         pub_token = next(t for t in tokens if "/MP/" in t)
@@ -215,19 +290,12 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
         scan_token = next(t for t in tokens if "%scan/" in t)
         assert "/MS/" in scan_token and scan_token.endswith(f"/{scan_hash}/2::,5:,:,:,,")
 
-        robot = RobotSide(
-            session, f"{prefix}/cmd_vel/geometry_msgs::msg::dds_::Twist_/{twist_hash}"
-        )
-        got: list[bytes] = []
-        session.declare_subscriber(f"{ns}/scan", lambda s: got.append(s.payload.to_bytes()))
-        scan_key = f"{prefix}/scan/sensor_msgs::msg::dds_::LaserScan_/{scan_hash}"
+        robot = Listener(session, rmw.key("cmd_vel", TWIST_DDS, twist_hash))
+        plane = Listener(session, f"{ns}/scan")
         scan_bytes = laser_scan_cdr(np.full(360, 2.0, dtype=np.float32))
-        rmw_att = struct.pack("<qqB", 1, time.time_ns(), 16) + bytes(range(16))
-        deadline = time.monotonic() + 5
-        while not got and time.monotonic() < deadline:
-            session.put(scan_key, scan_bytes, attachment=rmw_att)
-            time.sleep(0.1)
-        assert got[0] == scan_bytes
+        scan_key = rmw.key("scan", LASER_SCAN_DDS, scan_hash)
+        rmw.put_until(session, scan_key, scan_bytes, lambda: bool(plane.samples), "the scan")
+        assert plane.samples[0][0] == scan_bytes
         cmd = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
         for _ in range(3):
             cmd.put(robot_msgs.twist_stamped(0.1, -0.4))
@@ -239,12 +307,145 @@ def test_rmw_zenoh_keys_attachment_and_liveliness(
                 (0.1, -0.4)
             )
             # 33 bytes on Humble too: rmw_zenoh's Humble port hard-codes 16-byte GIDs.
-            assert attachment is not None and len(attachment) == 33 and attachment[16] == 16
-            seq, stamp = struct.unpack_from("<qq", attachment)
+            seq, stamp, gid = attachment_fields(attachment)
             seqs.append(seq)
-            gids.add(attachment[17:])
+            gids.add(gid)
             assert abs(stamp - time.time_ns()) < 5e9
         assert seqs == [1, 2, 3] and len(gids) == 1
+
+
+@pytest.mark.parametrize(
+    ("distro", "odom_hash"), [("jazzy", ODOMETRY_HASH), ("humble", HUMBLE_HASH)]
+)
+def test_rmw_zenoh_odometry_reaches_the_plane(
+    session_config: SessionConfig, distro: Literal["jazzy", "humble"], odom_hash: str
+) -> None:
+    ns = session_config.namespace
+    rmw = RmwRobot(ns)
+    odom_bytes = odometry_cdr(-1.25, 2.5, -2.0)
+    with (
+        ros2_bridge(session_config, rmw.options(distro)) as bridge,
+        open_node(session_config, "test", "rmw") as node,
+    ):
+        session = node.session
+        odom_tokens = [t for t in rmw.tokens(session) if "%odom/" in t]
+        assert len(odom_tokens) == 1 and "/MS/" in odom_tokens[0]
+        assert odom_tokens[0].endswith(
+            f"/{rmw.mangled_ns}/rnd3qn_bridge/{rmw.mangled_ns}%odom/{ODOMETRY_DDS}/{odom_hash}"
+            "/::,10:,:,:,,"
+        )
+        plane = Listener(session, f"{ns}/odom")
+        rmw.put_until(
+            session,
+            rmw.key("odom", ODOMETRY_DDS, odom_hash),
+            odom_bytes,
+            lambda: bool(plane.samples),
+            "odometry on the plane",
+        )
+        payload, attachment, _ = plane.samples[0]
+        # Byte for byte, and the robot's rmw_zenoh attachment stays on the robot's side.
+        assert payload == odom_bytes and attachment is None
+        values = robot_msgs.odometry_values(decode(payload, "nav_msgs/msg/Odometry"))
+        assert values == pytest.approx((-1.25, 2.5, -2.0, 0.1, 0.2))
+        wait_for(lambda: bridge.odoms == len(plane.samples), 2, "the odometry count")
+        assert bridge.scans == 0 and bridge.node.drops.total == 0
+
+
+def test_rmw_zenoh_input_malformed_dropped_foreign_ignored_other_hash_tolerated(
+    session_config: SessionConfig,
+) -> None:
+    ns = session_config.namespace
+    rmw = RmwRobot(ns)
+    with (
+        ros2_bridge(session_config, rmw.options()) as bridge,
+        open_node(session_config, "test", "rmw") as node,
+    ):
+        session = node.session
+        plane_odom, plane_scan = Listener(session, f"{ns}/odom"), Listener(session, f"{ns}/scan")
+        foreign = (
+            rmw.key("odom", TWIST_DDS, TWIST_HASH),  # another type on the robot's /odom
+            RmwRobot(ns, rmw.domain + 1).key("odom", ODOMETRY_DDS, ODOMETRY_HASH),
+            RmwRobot(f"{ns}x").key("odom", ODOMETRY_DDS, ODOMETRY_HASH),  # another namespace
+        )
+        for i, key in enumerate(foreign):
+            session.put(key, odometry_cdr(9.0 + i, 0.0, 0.0), attachment=robot_attachment(1))
+        session.put(
+            rmw.key("odom", ODOMETRY_DDS, ODOMETRY_HASH),
+            GARBAGE_CDR,
+            attachment=robot_attachment(2),
+        )
+        scan_key = rmw.key("scan", LASER_SCAN_DDS, LASER_SCAN_HASH)
+        session.put(scan_key, GARBAGE_CDR, attachment=robot_attachment(1))
+        wait_for(lambda: bridge.node.drops.total == 2, 3, "the malformed odom's and scan's drops")
+        # A Humble robot's placeholder hash on a Jazzy bridge: still the robot's odometry.
+        odom_bytes = odometry_cdr(1.5, 0.25, 0.5)
+        humble_key = rmw.key("odom", ODOMETRY_DDS, HUMBLE_HASH)
+        rmw.put_until(
+            session, humble_key, odom_bytes, lambda: bool(plane_odom.samples), "the humble odom"
+        )
+        time.sleep(0.2)
+        assert [p for p, _, _ in plane_odom.samples] == [odom_bytes] * len(plane_odom.samples)
+        assert plane_scan.samples == [] and bridge.scans == 0
+        assert bridge.node.drops.total == 2 and bridge.odoms == len(plane_odom.samples)
+
+
+def test_rmw_zenoh_jazzy_default_cmd_vel_is_twist_stamped(session_config: SessionConfig) -> None:
+    ns = session_config.namespace
+    rmw = RmwRobot(ns)
+    options = rmw.options()  # distro and cmd_vel_type left at their defaults
+    assert (options.distro, options.cmd_vel_type) == ("jazzy", None)
+    with ros2_bridge(session_config, options), open_node(session_config, "test", "rmw") as node:
+        session = node.session
+        pub_tokens = [t for t in rmw.tokens(session) if "/MP/" in t]
+        assert len(pub_tokens) == 1 and pub_tokens[0].endswith(
+            f"/{rmw.mangled_ns}%cmd_vel/{TWIST_STAMPED_DDS}/{TWIST_STAMPED_HASH}/::,10:,:,:,,"
+        )
+        robot = Listener(session, rmw.key("cmd_vel", TWIST_STAMPED_DDS, TWIST_STAMPED_HASH))
+        unstamped = Listener(session, rmw.key("cmd_vel", TWIST_DDS, TWIST_HASH))
+        cmd = node.publisher(node.keys.cmd_vel, Flow.CONTROL)
+        for _ in range(3):  # reversing and turning: allowed without a scan
+            cmd.put(robot_msgs.twist(-0.08, 0.6))
+            time.sleep(0.1)
+        wait_for(lambda: len(robot.samples) >= 3, 3, "TwistStamped cmd_vel at the robot")
+        seqs, gids = [], set()
+        for payload, attachment, _ in robot.samples[:3]:
+            # 68 bytes: header with an empty frame_id, then the twist (twist_of checks the end).
+            assert len(payload) == 68 and payload[:4] == b"\x00\x01\x00\x00"
+            assert twist_of(payload, stamped=True) == pytest.approx((-0.08, 0.6))
+            seq, stamp, gid = attachment_fields(attachment)
+            assert abs(stamp - time.time_ns()) < 5e9
+            assert abs(stamp_of(payload) - stamp) < 1e9, "header.stamp is the send time"
+            seqs.append(seq)
+            gids.add(gid)
+        assert seqs == [1, 2, 3] and len(gids) == 1
+        assert unstamped.samples == []
+
+
+def test_rmw_zenoh_close_sends_a_final_zero_and_withdraws_the_tokens(
+    session_config: SessionConfig,
+) -> None:
+    ns = session_config.namespace
+    rmw = RmwRobot(ns)
+    with open_node(session_config, "test", "rmw") as node:
+        session = node.session
+        robot = Listener(session, rmw.key("cmd_vel", TWIST_DDS, HUMBLE_HASH))
+        with ros2_bridge(session_config, rmw.options("humble", idle_zeros=0.2)):
+            wait_for(lambda: len(rmw.tokens(session)) == 4, 3, "the bridge's four tokens")
+            node.publisher(node.keys.cmd_vel, Flow.CONTROL).put(robot_msgs.twist(-0.05, 0.3))
+            wait_for(lambda: len(robot.samples) >= 1, 3, "cmd_vel at the robot")
+            assert twist_of(robot.samples[0][0], stamped=False) == pytest.approx((-0.05, 0.3))
+            # The cmd_vel watchdog (0.4 s), zeros for idle_zeros (0.2 s), then silence.
+            wait_for(lambda: twist_of(robot.samples[-1][0], False) == (0.0, 0.0), 2, "zeros")
+            time.sleep(0.5)
+            silent = len(robot.samples)
+            time.sleep(0.3)
+            assert len(robot.samples) == silent, "the bridge fell silent"
+        wait_for(lambda: len(robot.samples) == silent + 1, 3, "the final zero")
+        assert twist_of(robot.samples[-1][0], stamped=False) == (0.0, 0.0)
+        seqs = [attachment_fields(a)[0] for _, a, _ in robot.samples]
+        assert seqs == list(range(1, silent + 2)), "one sequence, no gaps, through the silence"
+        wait_for(lambda: rmw.tokens(session) == [], 3, "the tokens withdrawn")
+        assert len(robot.samples) == silent + 1
 
 
 def test_robot_keys_must_differ_from_the_robot_plane(session_config: SessionConfig) -> None:
