@@ -122,7 +122,13 @@ class Bridge:
         self.scans += 1
 
     def publish_odom(self, msg: Any, payload: bytes | None = None) -> None:
-        """Publish an Odometry on `<ns>/odom`."""
+        """Publish an Odometry on `<ns>/odom`; one with a NaN or infinite pose or twist is
+        counted and dropped."""
+        try:
+            robot_msgs.odometry_values(msg)
+        except RejectedInput as exc:
+            self.node.drops.drop(exc, f"odom: {exc}")
+            return
         self.odom_pub.put(encode(msg) if payload is None else payload)
         self.odoms += 1
 

@@ -19,6 +19,7 @@ from robot_bridge.bridge import Bridge, keyboard_estop, main
 from robot_bridge.ros2 import Ros2Backend, Ros2Options
 from robot_bridge.safety import SafetyLayer
 from wire import robot as robot_msgs
+from wire import types
 from wire.session import SessionConfig, open_node
 
 
@@ -83,6 +84,27 @@ def test_a_scan_with_unusable_angles_is_dropped_not_trusted(session_config: Sess
             bridge.publish_scan(blind)
             assert safety.output().reason == "obstacle"  # it did not clear the obstacle
         assert node.drops.total == 2 and bridge.scans == 1
+
+
+def test_non_finite_odometry_is_dropped(session_config: SessionConfig) -> None:
+    with (
+        open_node(session_config, "bridge", "odom-test") as node,
+        open_node(session_config, "test", "odom-test") as listener,
+    ):
+        got: list[tuple[float, ...]] = []
+
+        def on_odom(msg: object, _: object) -> None:
+            got.append(robot_msgs.odometry_values(msg))
+
+        listener.subscribe(listener.keys.odom, types.ODOMETRY, on_odom)
+        bridge = Bridge(node, SafetyLayer("waffle_pi"), Ros2Backend(node, Ros2Options()))
+        time.sleep(0.3)  # let the subscription reach the router
+        for bad in ((math.nan, 0.0), (0.0, math.inf)):
+            bridge.publish_odom(robot_msgs.odometry(1.0, bad[0], 0.0, bad[1], 0.0))
+        bridge.publish_odom(robot_msgs.odometry(1.0, 2.0, 0.5, 0.1, 0.0))
+        wait_for(lambda: len(got) == 1, 3, "the good odometry")
+        assert got[0] == pytest.approx((1.0, 2.0, 0.5, 0.1, 0.0))
+        assert node.drops.counts == {"non_finite": 2} and bridge.odoms == 1
 
 
 def test_options_that_break_the_watchdog_promise_are_refused(
