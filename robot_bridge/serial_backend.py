@@ -114,6 +114,7 @@ class SerialBackend:
         self._next_opencr_try = 0.0
         self._next_lidar_try = 0.0
         self._last_millis: int | None = None
+        self._reconnected = False
         self._last_imu_yaw = math.nan
         self.imu_fallbacks = 0
         """Odometry updates that took the wheels' heading because the IMU yaw was not finite."""
@@ -143,7 +144,7 @@ class SerialBackend:
             self.connected = False
             return
         self.connected = True
-        self._last_millis = None
+        self._reconnected = True
         self._log(f"OpenCR connected on {self.options.opencr_port}")
 
     def _exchange(self, now: float, v: float, omega: float) -> None:
@@ -166,9 +167,15 @@ class SerialBackend:
         self.state = state
         wheels = np.array([[p * TICK_TO_RAD for p in state.present_position]])
         imu_yaw = state.imu_yaw
-        if self._last_millis is None:
-            # First poll after (re)connecting: new wheel and IMU baselines, the pose goes on (a
-            # goal is in the odometry frame). What moved during an outage is not counted.
+        # A board that lost its USB link runs on (on its battery) with its clock and wheel
+        # ticks, so the first poll after a reconnect counts what it moved meanwhile; one whose
+        # clock went back has restarted: new baselines, and the pose goes on (a goal is in the
+        # odometry frame).
+        restarted = (
+            self._reconnected and self._last_millis is not None and state.millis < self._last_millis
+        )
+        self._reconnected = False
+        if self._last_millis is None or restarted:
             self.odometry.reset(0, self.odometry.pose[0].copy(), wheels[0])
         else:
             dt = ((state.millis - self._last_millis) & 0xFFFFFFFF) / 1000.0

@@ -90,3 +90,20 @@ def test_a_repeated_board_time_changes_nothing() -> None:
     b._odometry(state(0, 0, 0, 0.0))
     b._odometry(state(0, ticks(0.5), ticks(0.5), 1.0))  # table not refreshed since
     assert tuple(b.odometry.pose[0]) == (0.0, 0.0, 0.0)
+
+
+def test_after_a_reconnect_the_outage_counts_unless_the_board_restarted() -> None:
+    b = backend()
+    b._odometry(state(5000, 0, 0, 0.0))
+    b._odometry(state(5050, ticks(0.1), ticks(0.1), 0.0))
+    b._reconnected = True  # what `_connect_opencr` sets: the board ran on while away
+    b._odometry(state(6000, ticks(0.2), ticks(0.2), 0.0))
+    assert b.odometry.pose[0, 0] == pytest.approx(TICK_TO_RAD * WAFFLE.wheel_radius * ticks(0.2))
+    x = b.odometry.pose[0, 0]
+    b._reconnected = True
+    b._odometry(state(40, ticks(0.01), ticks(0.01), 1.0))  # its clock went back: it restarted
+    assert tuple(b.odometry.pose[0]) == (x, 0.0, 0.0)  # new baselines, the pose goes on
+    b._odometry(state(90, ticks(0.02), ticks(0.02), 1.0))
+    step = TICK_TO_RAD * WAFFLE.wheel_radius * (ticks(0.02) - ticks(0.01))
+    assert b.odometry.pose[0, 0] == pytest.approx(x + step)
+    assert b.odometry.pose[0, 2] == 0.0
