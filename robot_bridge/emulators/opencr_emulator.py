@@ -7,6 +7,12 @@ callbacks of §1.4 (cmd clamp to the model's limits), a 20 ms firmware cycle tha
 command into XL430 wheel units (v ± ω·L/2, × 1263.632956882, clamp ±337, truncation) and
 integrates the wheels, and the heartbeat watchdog of §1.5.
 
+The board runs on its battery, not on the USB cable: while the cable is out
+(:meth:`~robot_bridge.emulators.pty_device.PtyDevice.disconnect`) the firmware cycle goes on, the
+wheels keep the last command until the watchdog stops them ~0.5 s after the last heartbeat, and
+:meth:`~robot_bridge.emulators.pty_device.PtyDevice.reconnect` finds the table, the wheel
+positions and the clock as the firmware left them.
+
 Simplifications (documented **choices**): the wheels reach their goal velocity at once (profile
 acceleration is stored, not simulated); the IMU reports the yaw rate and yaw integrated from the
 wheel speeds, gravity on z and a zero magnetic field; the Dynamixel2Arduino default items (model
@@ -159,6 +165,9 @@ class OpenCRStats:
     """Replies sent with a corrupted byte or CRC."""
     calibrations: int = 0
     """Gyro recalibrations run."""
+    host_timeouts: list[int] = field(default_factory=list)
+    """Board time (ms) of each heartbeat timeout that counted a connected host as gone: from
+    that cycle on the command is zero."""
     melodies: list[int] = field(default_factory=list)
     """Sound numbers written to addr 50."""
 
@@ -269,6 +278,8 @@ class OpenCREmulator(PtyDevice):
             self.connected = True
         elif now_ms - self._wd_pre_time >= HEARTBEAT_TIMEOUT_MS:
             self._wd_pre_time = now_ms
+            if self.connected:
+                self.stats.host_timeouts.append(now_ms)
             self.connected = False
 
     def _cycle(self, dt: float) -> None:

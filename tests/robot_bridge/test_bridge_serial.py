@@ -1,7 +1,7 @@
 """The serial bridge against the OpenCR and LDS emulators on pseudo-terminals, through a router.
 
-Valid frames, corrupted frames, CRC errors and unplugged devices: the bridge never crashes and
-the wheels always end at zero velocity.
+Valid frames, corrupted frames, CRC errors, unplugged devices and a USB cable pulled and plugged
+back while driving: the bridge never crashes and the wheels always end at zero velocity.
 """
 
 from __future__ import annotations
@@ -28,6 +28,7 @@ from robot_bridge.emulators.opencr_emulator import (
     OpenCREmulatorConfig,
     OpenCRFaults,
 )
+from robot_bridge.opencr import TICK_TO_RAD
 from robot_bridge.safety import SafetyConfig, SafetyLayer
 from robot_bridge.serial_backend import SerialBackend, SerialOptions
 from wire import robot as robot_msgs
@@ -217,3 +218,125 @@ def test_corrupted_frames_and_unplugged_devices_never_crash_and_end_at_zero(
     finally:
         lidar.unplug()
         board.unplug()
+
+
+DRIVE = (0.15, 0.2)
+"""cmd_vel while the OpenCR's cable is pulled."""
+OUTAGE_S = 1.2
+"""How long the cable stays out: well past the firmware's 0.5 s heartbeat watchdog."""
+RECONNECT_PERIOD = 0.3
+
+
+@contextlib.contextmanager
+def driving(
+    session_config: SessionConfig,
+) -> Iterator[tuple[Bridge, SerialBackend, OpenCREmulator, Commander]]:
+    """The bridge driving the emulated board at DRIVE, commands coming at 10 Hz."""
+    with opencr() as board, Lds01Emulator(profile(2.0)) as lidar:
+        options = SerialOptions(
+            opencr_port=board.port,
+            lidar_port=lidar.port,
+            calibration_wait=0,
+            reconnect_period=RECONNECT_PERIOD,
+        )
+        with (
+            bridge_in_process(session_config, options) as bridge,
+            open_node(session_config, "test", "cable") as node,
+        ):
+            backend = bridge.backend
+            assert isinstance(backend, SerialBackend)
+            commander = Commander(node)
+            try:
+                commander.command = DRIVE
+                wait_for(lambda: driving_at(board, DRIVE), 10, "driving")
+                assert board.stats.calibrations == 1  # the start-up one
+                yield bridge, backend, board, commander
+            finally:
+                commander.close()
+        assert board.goal_velocity == (0.0, 0.0)  # the bridge's last words
+
+
+def driving_at(board: OpenCREmulator, command: tuple[float, float]) -> bool:
+    """The board's command is `command` and its wheels turn."""
+    return board.goal_velocity == pytest.approx(command, abs=1e-6) and board.wheel_goal != (0, 0)
+
+
+def pull_cable(board: OpenCREmulator, backend: SerialBackend) -> float:
+    """Pull the OpenCR's USB cable while driving; the board's own watchdog stops the wheels.
+    Returns when it was pulled (monotonic s)."""
+    errors = backend.errors
+    pulled_ms, pulled = board.millis(), time.monotonic()
+    board.disconnect()
+    wait_for(lambda: not backend.connected, 1, "the bridge to mark the OpenCR disconnected")
+    assert backend.errors > errors
+    wait_for(lambda: board.wheel_goal == (0, 0), 1.5, "the firmware watchdog stop")
+    # The last velocity held until the heartbeat (written every 100-150 ms: every second or
+    # third control period) had been still for 0.5 s.
+    assert len(board.stats.host_timeouts) == 1
+    assert 0.25 <= (board.stats.host_timeouts[0] - pulled_ms) / 1000 <= 0.7
+    assert board.goal_velocity == (0.0, 0.0) and not board.connected
+    return pulled
+
+
+def plug_cable_back(board: OpenCREmulator, backend: SerialBackend, pulled: float) -> None:
+    """After OUTAGE_S (reopen attempts failing meanwhile), plug the cable back in; the bridge
+    reopens the board on its own, without a second IMU calibration."""
+    time.sleep(max(0.0, pulled + OUTAGE_S - time.monotonic()))
+    errors = backend.errors
+    time.sleep(RECONNECT_PERIOD + 0.1)
+    assert not backend.connected and backend.errors > errors  # failed reopen attempts
+    assert board.wheel_goal == (0, 0)
+    board.reconnect()
+    wait_for(lambda: backend.connected, 3 * RECONNECT_PERIOD + 1, "the bridge to reconnect")
+    wait_for(lambda: board.connected, 1, "the heartbeat at the board again")
+    assert board.stats.calibrations == 1
+
+
+def test_cable_pulled_while_driving_board_stops_then_drives_on_fresh_commands(
+    session_config: SessionConfig,
+) -> None:
+    with driving(session_config) as (bridge, backend, board, commander):
+        pulled = pull_cable(board, backend)
+        assert bridge.output.reason == "ok"  # commands kept coming throughout
+        plug_cable_back(board, backend, pulled)
+        odoms = bridge.odoms
+        wait_for(lambda: driving_at(board, DRIVE), 2, "driving again")
+        assert time.monotonic() - commander.last_sent < 0.3  # on fresh commands
+        wait_for(lambda: bridge.odoms > odoms + 5, 2, "odometry again")
+        commander.command = None  # and the bridge's watchdog still stops it
+        wait_for(
+            lambda: bridge.output.reason == "cmd_timeout" and board.goal_velocity == (0.0, 0.0),
+            1,
+            "the cmd_timeout stop",
+        )
+        assert board.connected
+
+
+def test_commander_gone_during_the_outage_board_stays_stopped_after_reconnect(
+    session_config: SessionConfig,
+) -> None:
+    with driving(session_config) as (bridge, backend, board, commander):
+        pulled = pull_cable(board, backend)
+        # The last poll before the pull (the backend polls no more while disconnected).
+        assert backend.state is not None
+        pose_before, ticks_before = backend.odometry.pose[0].copy(), backend.state.present_position
+        commander.command = None
+        wait_for(lambda: bridge.output.reason == "cmd_timeout", 1, "the bridge's watchdog")
+        plug_cable_back(board, backend, pulled)
+        packets = board.stats.packets
+        for _ in range(20):  # 1 s of the bridge writing its zero every period
+            time.sleep(0.05)
+            assert board.goal_velocity == (0.0, 0.0) and board.wheel_goal == (0, 0)
+        assert board.connected and backend.connected and backend.last_velocity == (0.0, 0.0)
+        assert board.stats.packets > packets + 20
+        # Odometry counts what the board drove with its cable out (until its watchdog), from
+        # the ticks it kept: a few cm of a gentle arc, whose chord is its length to 0.1 %.
+        ticks_after = backend.state.present_position
+        outage = (
+            sum(b - a for a, b in zip(ticks_before, ticks_after, strict=True)) / 2
+            * TICK_TO_RAD * backend.robot.wheel_radius
+        )  # fmt: skip
+        moved = float(np.hypot(*(backend.odometry.pose[0, :2] - pose_before[:2])))
+        assert outage > 0.02 and moved == pytest.approx(outage, rel=0.01)
+        commander.command = DRIVE  # the link is fine: fresh commands drive again
+        wait_for(lambda: driving_at(board, DRIVE), 2, "driving on fresh commands")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import struct
 import time
 from collections.abc import Iterator
@@ -324,6 +325,56 @@ def test_unplugged_board_raises_opencr_error(emulator: OpenCREmulator, client: O
     assert not client.is_open
     with pytest.raises(OpenCRError, match="not open"):
         client.poll()
+
+
+def test_pulled_cable_the_firmware_runs_on_and_stops_by_its_watchdog(
+    emulator: OpenCREmulator, client: OpenCR
+) -> None:
+    port = emulator.port
+    assert os.path.islink(port) and os.path.realpath(port) == emulator.tty
+    connect(client, emulator)
+    client.set_velocity(0.1, 0.0)
+    moving = expected_units(0.1, 0.0, 0.160)
+    time.sleep(3 * CYCLE_S)
+    client.heartbeat()
+    beat_ms = emulator.millis()
+    before = client.poll()
+    assert before.present_velocity == moving
+    emulator.disconnect()
+    assert not emulator.plugged and emulator.tty is None and not os.path.lexists(port)
+    with pytest.raises(OpenCRError, match="serial port"):
+        client.poll()
+    client.close()
+    with pytest.raises(OpenCRError, match="cannot open"):
+        client.open()
+    # The board is on its battery: the wheels go on until its watchdog stops them.
+    wait_for(lambda: emulator.wheel_goal == (0, 0), 1.0, "the watchdog stop")
+    assert not emulator.connected and len(emulator.stats.host_timeouts) == 1
+    assert 450 <= emulator.stats.host_timeouts[0] - beat_ms <= 650
+    time.sleep(0.1)
+    emulator.reconnect()
+    assert emulator.plugged and os.path.realpath(port) == emulator.tty
+    client.open()  # the same path, now the fresh pty
+    after = client.poll()
+    # Firmware state survived: its clock ran on, the wheels kept their ticks (and turned until
+    # the watchdog stop), the table kept the last heartbeat and command.
+    assert after.millis - before.millis >= 450
+    assert after.heartbeat == before.heartbeat and after.cmd_velocity == before.cmd_velocity
+    for i in range(2):
+        assert after.present_position[i] - before.present_position[i] == pytest.approx(
+            moving[i] * 0.229 / 60 * 4096 * 0.5, rel=0.25
+        )
+    assert after.present_velocity == (0, 0)
+    assert client.check_link() == 0x5000 and emulator.stats.calibrations == 0
+    # Connected again: the command stays zero until a new velocity write.
+    connect(client, emulator)
+    assert client.poll().present_velocity == (0, 0)
+    client.set_velocity(0.1, 0.0)
+    wait_for(lambda: client.poll().present_velocity == moving, 0.5, "the new velocity")
+    emulator.unplug()
+    assert not os.path.lexists(os.path.dirname(port))
+    with pytest.raises(RuntimeError, match="unplugged"):
+        emulator.reconnect()
 
 
 def test_missing_port_raises_opencr_error() -> None:
