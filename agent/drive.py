@@ -9,6 +9,12 @@ directions, cleaned with the range handling the model's metadata names), runs th
 publishes the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header
 carries the stamp of the scan it answers (the robot ignores it; benchmarks match on it).
 
+Shortly before the next scan is due (`--prewarm`, from the median of the last scan intervals) it
+runs the whole decision once on the last scan and throws the result away. A core that idled
+through the 200 ms between scans has lost the decision's code from its caches, and running it
+cold takes several times longer; so the scan that follows finds it warm. It costs one extra
+decision per scan, and it is never more than one, however the scans come.
+
 It publishes zero velocity instead, at the same 5 Hz, while there is no goal, once the goal is
 reached (until a new goal arrives), while `<ns>/estop` holds, while a return lies inside the stop
 distance ahead (`robot_bridge.safety.obstacle_ahead`), and when the scan or the odometry goes
@@ -24,11 +30,14 @@ Importing or running this module never imports torch or MuJoCo: the robot has ne
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
+import statistics
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,11 +60,15 @@ from rnd3qn.config import parse
 from robot_bridge.safety import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from wire import robot as robot_msgs
 from wire import types
-from wire.codec import RejectedInput, validate_point
+from wire.codec import RejectedInput, encode, validate_point
 from wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
 
 DECISION_PERIOD = 0.2
 """Seconds between decisions: the LDS scan period (5 Hz), also the rate of stop commands."""
+DEFAULT_PREWARM = 0.002
+"""Seconds before the next scan is due when the drive rehearses its decision (see the module
+docstring). Rehearsing takes about 1 ms on a cold core, so less than that would run into the
+scan; much more lets the caches cool again (`rnd3qn bench drive` measures with and without)."""
 
 
 def parse_goal(text: str) -> tuple[float, float]:
@@ -237,6 +250,32 @@ class Driver:
         if not new_scan:
             return None
         assert scan is not None and pose is not None and goal is not None
+        state, ahead = self._perceive(scan, pose, goal)
+        if state[self.task.beams + 1] < self.task.goal_distance:
+            with self._lock:
+                self._arrived = self.goal == goal
+            return Decision(0.0, 0.0, "arrived", scan.stamp_ns, state=state)
+        if ahead is not None:
+            return Decision(0.0, 0.0, "obstacle", scan.stamp_ns, state=state)
+        decision = self._drive(scan, state)
+        self.decisions += 1
+        return decision
+
+    def rehearse(self) -> Decision | None:
+        """Everything `decide` computes for the latest scan and pose, the policy included, with
+        no effect on the driver (None before the first scan and odometry). Run shortly before a
+        scan is due, it brings that code back into the caches of a core that idled."""
+        with self._lock:
+            scan, pose, goal = self._scan, self.pose, self.goal
+        if scan is None or pose is None:
+            return None
+        state, _ = self._perceive(scan, pose, goal or (pose[0] + 1.0, pose[1]))
+        return self._drive(scan, state)
+
+    def _perceive(
+        self, scan: _Scan, pose: tuple[float, float, float], goal: tuple[float, float]
+    ) -> tuple[np.ndarray, float | None]:
+        """The state, and the distance of the nearest return inside the stop box (or None)."""
         ranges = resample_scan(
             scan.ranges,
             scan.angle_min,
@@ -246,11 +285,6 @@ class Driver:
             mode=self.resample,
             config=self.task,
         )
-        state = build_state(ranges, pose, goal, self.task)
-        if state[self.task.beams + 1] < self.task.goal_distance:
-            with self._lock:
-                self._arrived = self.goal == goal
-            return Decision(0.0, 0.0, "arrived", scan.stamp_ns, state=state)
         ahead = obstacle_ahead(
             scan.ranges,
             scan.angle_min,
@@ -258,20 +292,51 @@ class Driver:
             self.stop_distance,
             self.robot.footprint[1] / 2.0,
         )
-        if ahead is not None:
-            return Decision(0.0, 0.0, "obstacle", scan.stamp_ns, state=state)
+        return build_state(ranges, pose, goal, self.task), ahead
+
+    def _drive(self, scan: _Scan, state: np.ndarray) -> Decision:
         action, _ = self.policy.act(state)
-        self.decisions += 1
         v, omega = action_to_twist(action, self.task)
         return Decision(v, omega, "driving", scan.stamp_ns, action, state)
 
 
-class DriveNode:
-    """A Driver on a Zenoh node: subscriptions, the decision loop and cmd_vel publishing."""
+class ScanCadence:
+    """When the next scan is due: the last arrival plus the median of the last `window` intervals
+    (one missed or late scan does not move it)."""
 
-    def __init__(self, node: Node, driver: Driver, *, log: Callable[[str], None] | None = None):
-        self.node, self.driver = node, driver
+    def __init__(self, window: int = 8) -> None:
+        self._arrivals: deque[float] = deque(maxlen=window + 1)
+
+    def arrived(self, t: float) -> None:
+        """A scan came at monotonic time `t`."""
+        self._arrivals.append(t)
+
+    def next_due(self) -> float | None:
+        """Monotonic time the next scan should come, None until three scans have come."""
+        if len(self._arrivals) < 3:
+            return None
+        return self._arrivals[-1] + statistics.median(
+            b - a for a, b in itertools.pairwise(self._arrivals)
+        )
+
+
+class DriveNode:
+    """A Driver on a Zenoh node: subscriptions, the decision loop and cmd_vel publishing.
+    `prewarm` s before each scan is due the loop rehearses the decision (0: never)."""
+
+    def __init__(
+        self,
+        node: Node,
+        driver: Driver,
+        *,
+        prewarm: float = DEFAULT_PREWARM,
+        log: Callable[[str], None] | None = None,
+    ):
+        self.node, self.driver, self.prewarm = node, driver, prewarm
         self.log = log or (lambda text: print(f"drive: {text}", flush=True))
+        self.cadence = ScanCadence()
+        self.rehearsals = 0
+        """Decisions run ahead of a scan and thrown away."""
         keys = node.keys
         self.cmd_pub = node.publisher(keys.cmd_vel, Flow.CONTROL)
         self._scan_ready = threading.Event()
@@ -297,6 +362,7 @@ class DriveNode:
         # Decide right here, on the Zenoh thread that delivered the scan: handing it to the loop
         # thread would add a thread wake-up to every scan -> cmd_vel.
         # The loop is told only after cmd_vel is out, so its wake-up does not compete for the GIL.
+        self.cadence.arrived(self.driver.clock())
         self.driver.on_scan(msg)
         decision = self.driver.decide(new_scan=True)
         if decision is not None:
@@ -326,10 +392,26 @@ class DriveNode:
             where = "" if pose is None else f" at ({pose[0]:.2f}, {pose[1]:.2f})"
             self.log(f"{decision.status}{where}")
 
+    def _rehearse_before_next_scan(self) -> None:
+        """Wait until `prewarm` s before the next scan is due, then rehearse, unless the scan
+        comes first. Once per scan: the next call finds the due time past, until a scan comes."""
+        due = self.cadence.next_due()
+        if not self.prewarm or due is None:
+            return
+        wait = due - self.prewarm - self.driver.clock()
+        if wait <= 0 or wait > DECISION_PERIOD or self._scan_ready.wait(wait):
+            return
+        decision = self.driver.rehearse()
+        if decision is not None:
+            encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
+            self.rehearsals += 1
+
     def run(self, stop: threading.Event) -> None:
         """Scans are decided on as they arrive; this loop publishes the stops (stale sensors,
-        e-stop, no goal) at the decision rate while no scan comes, until `stop` is set."""
+        e-stop, no goal) at the decision rate while no scan comes, and rehearses the decision
+        before each scan is due, until `stop` is set."""
         while not stop.is_set():
+            self._rehearse_before_next_scan()
             fresh = self._scan_ready.wait(DECISION_PERIOD)
             if stop.is_set():
                 break
@@ -365,6 +447,9 @@ class DriveConfig:
     """Stop when no odometry came for this long, s (it comes at 20 Hz)."""
     resample: ResampleMode = "nearest"
     """How the dense scan becomes the state's beams: nearest reading, or the sector's minimum."""
+    prewarm: float = DEFAULT_PREWARM
+    """Rehearse the decision this long before the next scan is due, s, so that it runs on warm
+    caches (0: off)."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
     rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
     """The run folder and its MCAP recording, with the model's SHA-256 (`--no-record`)."""
@@ -380,6 +465,11 @@ class DriveConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"--{name.replace('_', '-')} must be a number > 0, got {value}")
+        if not 0 <= self.prewarm < DECISION_PERIOD:
+            raise ValueError(
+                f"--prewarm must be in [0, {DECISION_PERIOD:g}) s (0 turns it off), "
+                f"got {self.prewarm}"
+            )
         self.zenoh.validate()
         self.rec.validate()
 
@@ -411,14 +501,14 @@ def main(argv: list[str]) -> int:
         driver.set_goal(*parse_goal(cfg.goal))
 
     def body(node: Node) -> int:
-        drive = DriveNode(node, driver)
+        drive = DriveNode(node, driver, prewarm=cfg.prewarm)
         drive.log(
             f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
             f"{policy.training_steps} updates), namespace {node.keys.ns}"
         )
         with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
             drive.run(node.stop)
-        drive.log(f"{driver.decisions} decisions; {node.drops}")
+        drive.log(f"{driver.decisions} decisions, {drive.rehearsals} rehearsals; {node.drops}")
         return 0
 
     return run_node(cfg.zenoh, "drive", "0", body)

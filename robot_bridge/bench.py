@@ -3,13 +3,14 @@
 - scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams), and odometry half a
   period before each; an `rnd3qn drive` child process decides on each scan and publishes its
   cmd_vel, which carries the scan's stamp back. Both are clients of one router, so every sample
-  crosses it twice: what the robot's drive does, minus the lidar.
+  crosses it twice: what the robot's drive does, minus the lidar. Once as the drive runs by
+  default, rehearsing its decision shortly before each scan is due, and once with `--prewarm 0`.
 - the same with an echo process in place of the drive (decode the scan, answer with a zero
   cmd_vel): the floor under scan -> cmd_vel, i.e. the router's and the codec's share;
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
 - the drive's own work per scan in this process (decoding, resampling, state, inference,
-  encoding), back to back and with the scan period of idle before each, which shows how much of
-  the scan -> cmd_vel time a core waking from idle adds.
+  encoding), back to back and with the scan period of idle before each (rehearsed before, or
+  not), which shows how much of the scan -> cmd_vel time a core waking from idle adds.
 
 Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
 `--model` it exports a randomly initialised network first (needs torch: the training host).
@@ -34,7 +35,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agent.drive import Driver, load_policy
+from agent.drive import DEFAULT_PREWARM, Driver, load_policy
 from agent.task import TaskConfig
 from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
@@ -60,7 +61,8 @@ class DriveBenchConfig:
     scans: int = 300
     """Scans sent through the router."""
     rate: float = 25.0
-    """Scans per second (the lidar's 5 Hz would only make the run longer)."""
+    """Scans per second. The lidar's 5 Hz makes the run five times longer, and a core idles
+    longer between scans: on a VM that costs more per scan (measure it with --rate 5)."""
     inferences: int = 5000
     """Timed inference calls."""
     json: bool = False
@@ -125,11 +127,14 @@ def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
     return percentiles(times)
 
 
-def decision_latency(model: Path, robot: str, count: int, period: float) -> dict[str, float]:
+def decision_latency(
+    model: Path, robot: str, count: int, period: float, prewarm: float = 0.0
+) -> dict[str, float]:
     """The drive's own work per scan (decode scan and odom, resample, state, inference, encode
-    cmd_vel), µs, with `period` s of idle before each one (0: back to back). On a VM, a core
-    that idled between scans runs the same code several times slower: this separates that from
-    the router hops in the scan -> cmd_vel figure."""
+    cmd_vel), µs, with `period` s of idle before each one (0: back to back), the last `prewarm`
+    s of it after a rehearsal (`Driver.rehearse`, as the drive runs it). On a VM, a core that
+    idled between scans runs the same code several times slower: this separates that from the
+    router hops in the scan -> cmd_vel figure."""
     policy, task = load_policy(model, robot)
     driver = Driver(policy, task, robot)
     driver.set_goal(5.0, 1.0)
@@ -138,7 +143,10 @@ def decision_latency(model: Path, robot: str, count: int, period: float) -> dict
     times = []
     for _ in range(count + 10):  # the first 10 warm up
         if period:
-            time.sleep(period)
+            time.sleep(period - prewarm)
+        if prewarm:
+            driver.rehearse()
+            time.sleep(prewarm)
         start = time.perf_counter()
         driver.on_odom(decode(odom, types.ODOMETRY))
         driver.on_scan(decode(scan, types.LASER_SCAN))
@@ -191,12 +199,15 @@ def echo_child(session: SessionConfig) -> Iterator[None]:
 
 
 @contextlib.contextmanager
-def drive_child(cfg: DriveBenchConfig, model: Path, session: SessionConfig) -> Iterator[None]:
-    """An `rnd3qn drive` child process (as on the robot: its own process, Zenoh runtime and
-    GIL)."""
+def drive_child(
+    cfg: DriveBenchConfig, model: Path, session: SessionConfig, prewarm: float
+) -> Iterator[None]:
+    """An `rnd3qn drive --prewarm PREWARM` child process (as on the robot: its own process,
+    Zenoh runtime and GIL)."""
     drive = start_child(
         ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
-         "--connect", session.connect[0], "--namespace", session.namespace, "--no-record"],
+         "--connect", session.connect[0], "--namespace", session.namespace, "--no-record",
+         "--prewarm", str(prewarm)],
         "drive: ",
     )  # fmt: skip
     try:
@@ -268,23 +279,33 @@ def main(argv: list[str]) -> int:
         with router_endpoint(connect) as endpoint:
             session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
             inference = inference_latency(model, cfg.robot, cfg.inferences)
+            period = 1.0 / cfg.rate
             decision = {
                 "back_to_back": decision_latency(model, cfg.robot, cfg.scans, 0.0),
-                "idle_between": decision_latency(model, cfg.robot, cfg.scans, 1.0 / cfg.rate),
+                "idle_between": decision_latency(model, cfg.robot, cfg.scans, period),
+                "idle_rehearsed": decision_latency(
+                    model, cfg.robot, cfg.scans, period, DEFAULT_PREWARM
+                ),
             }
             echo = loop_latency(cfg, session, echo_child(session))
-            loop = loop_latency(cfg, session, drive_child(cfg, model, session))
+            loop = loop_latency(cfg, session, drive_child(cfg, model, session, DEFAULT_PREWARM))
+            cold = loop_latency(cfg, session, drive_child(cfg, model, session, 0.0))
+    idle = f"idle {1e3 * period:g} ms before"
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
          f"p50 < {LATENCY_TARGET_MS:g}", "yes" if loop["p50"] < LATENCY_TARGET_MS else "NO"],
         ["ONNX inference, batch 1", "us", inference["p50"], inference["p99"], inference["mean"],
          inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
          "yes" if inference["p50"] < INFERENCE_TARGET_US else "NO"],
+        ["scan -> cmd_vel, --prewarm 0", "ms", cold["p50"], cold["p99"], cold["mean"],
+         cold["count"], "", ""],
         ["scan -> cmd_vel, echo (no decision)", "ms", echo["p50"], echo["p99"], echo["mean"],
          echo["count"], "", ""],
         *(["drive's own work, " + label, "us", d["p50"], d["p99"], d["mean"], d["count"], "", ""]
           for label, d in (("back to back", decision["back_to_back"]),
-                           (f"idle {1e3 / cfg.rate:g} ms before", decision["idle_between"]))),
+                           (idle, decision["idle_between"]),
+                           (f"{idle}, rehearsed {1e3 * DEFAULT_PREWARM:g} ms before",
+                            decision["idle_rehearsed"]))),
     ]  # fmt: skip
     print_table(
         "rnd3qn bench drive",
@@ -296,8 +317,10 @@ def main(argv: list[str]) -> int:
             "suite": "drive",
             "machine": machine(),
             "config": {"scans": cfg.scans, "rate": cfg.rate, "inferences": cfg.inferences,
-                       "model": str(cfg.model) if cfg.model else "random", "robot": cfg.robot},
+                       "model": str(cfg.model) if cfg.model else "random", "robot": cfg.robot,
+                       "prewarm_s": DEFAULT_PREWARM},
             "scan_to_cmd_vel_ms": loop,
+            "scan_to_cmd_vel_no_prewarm_ms": cold,
             "echo_scan_to_cmd_vel_ms": echo,
             "inference_us": inference,
             "drive_work_us": decision,

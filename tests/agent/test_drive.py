@@ -17,7 +17,7 @@ import pytest
 from drive_models import blocked_command, export_steering_model
 from zenoh_testing import ROOT, clean_env, free_port
 
-from agent.drive import Driver, load_policy, main, parse_goal
+from agent.drive import DriveNode, Driver, ScanCadence, load_policy, main, parse_goal
 from agent.policy import PolicyError
 from wire import robot as robot_msgs
 from wire import types
@@ -81,7 +81,12 @@ def test_main_exits_2_for_a_refused_model_or_bad_options(
     assert exc.value.code == 2
     assert parse_goal(" 1.5, -2") == (1.5, -2.0)
     (tmp_path / "afile").write_text("")
-    for args in (["--run-dir", str(tmp_path / "afile" / "run")], ["--stop-distance", "inf"]):
+    for args in (
+        ["--run-dir", str(tmp_path / "afile" / "run")],
+        ["--stop-distance", "inf"],
+        ["--prewarm", "0.2"],
+        ["--prewarm", "-0.001"],
+    ):
         with pytest.raises(SystemExit) as exc:
             main(["--model", str(model), *args])
         assert exc.value.code == 2
@@ -158,6 +163,89 @@ def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None
         driver.on_scan(bad)
     with pytest.raises(RejectedInput, match="ranges"):  # would take seconds to resample
         driver.on_scan(scan_msg(np.full(robot_msgs.MAX_SCAN_BEAMS + 1, 2.0, dtype=np.float32)))
+
+
+def test_rehearsal_runs_the_policy_and_changes_nothing(model: Path) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    clock = Clock()
+    driver = Driver(policy, task, "waffle_pi", clock=clock)
+    assert driver.rehearse() is None  # nothing to rehearse on yet
+    driver.on_scan(scan_msg(stamp_ns=5))
+    driver.on_odom(odom_msg())
+    unaimed = driver.rehearse()  # no goal yet: rehearsed toward a point ahead
+    assert unaimed is not None and unaimed.action == 2
+    assert driver.decide().status == "no_goal"
+    driver.set_goal(0.0, 1.5)
+    rehearsed = driver.rehearse()
+    decided = driver.decide()
+    assert rehearsed is not None and rehearsed.action == decided.action == 0
+    assert (rehearsed.v, rehearsed.omega, rehearsed.stamp_ns) == (decided.v, decided.omega, 5)
+    assert np.array_equal(rehearsed.state, decided.state)
+    assert driver.decisions == 1  # rehearsals are not decisions
+    driver.on_odom(odom_msg(0.0, 1.45))  # at the goal: the rehearsal still runs the policy
+    assert driver.rehearse().status == "driving"
+    assert driver.decide().status == "arrived"
+    ranges = np.full(360, 2.0, dtype=np.float32)
+    ranges[[359, 0, 1]] = 0.22
+    driver.set_goal(2.0, 0.0)
+    driver.on_scan(scan_msg(ranges))
+    assert driver.rehearse().status == "driving"  # it does not latch or clear anything
+    assert driver.decide().status == "obstacle"
+    assert driver.decisions == 1
+
+
+def test_scan_cadence_is_the_median_interval() -> None:
+    cadence = ScanCadence(window=4)
+    for t in (0.0, 0.2):
+        cadence.arrived(t)
+        assert cadence.next_due() is None
+    for t in (0.4, 0.8, 1.0):  # one scan missed at 0.6
+        cadence.arrived(t)
+    assert cadence.next_due() == pytest.approx(1.2)
+    for t in (1.5, 2.0, 2.5, 3.0):  # the rate changes: the window follows it
+        cadence.arrived(t)
+    assert cadence.next_due() == pytest.approx(3.5)
+
+
+def test_drive_node_rehearses_once_before_each_scan_and_answers_each_once(
+    model: Path, session_config: SessionConfig
+) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    driver = Driver(policy, task, "waffle_pi")
+    driver.set_goal(0.0, 1.5)
+    answered: list[int] = []
+    period, scans = 0.1, 20
+
+    def on_cmd(msg: object, _: object) -> None:
+        answered.append(robot_msgs.stamp_to_ns(msg.header.stamp))
+
+    stop = threading.Event()
+    with (
+        open_node(session_config, "drive", "t") as drive_node,
+        open_node(session_config, "test", "t") as node,
+    ):
+        drive = DriveNode(drive_node, driver, prewarm=0.01, log=lambda _: None)
+        loop = threading.Thread(target=drive.run, args=(stop,), daemon=True)
+        loop.start()
+        node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
+        scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
+        odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
+        time.sleep(0.5)  # let the subscriptions reach the router
+        start = time.monotonic()
+        for k in range(1, scans + 1):
+            odom_pub.put(odom_msg())
+            scan_pub.put(scan_msg(stamp_ns=k))
+            time.sleep(max(0.0, start + k * period - time.monotonic()))
+        time.sleep(0.2)
+        stop.set()
+        loop.join(5)
+    assert not loop.is_alive()
+    driving = [s for s in answered if s > 0]
+    assert sorted(driving) == list(range(1, scans + 1))  # each scan answered once, nothing else
+    # One rehearsal per interval once the cadence is known (3 scans); a scan that comes early
+    # on a loaded machine skips one, but never more than one per scan.
+    assert scans // 2 <= drive.rehearsals <= scans - 2
+    assert driver.decisions == scans
 
 
 def test_drive_process_never_imports_torch_or_mujoco(

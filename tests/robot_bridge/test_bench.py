@@ -30,12 +30,13 @@ def test_bench_drive_reports_every_latency(
     assert "scan -> cmd_vel (router)" in out and "ONNX inference, batch 1" in out
     result = json.loads(out.strip().splitlines()[-1])
     loop, inference = result["scan_to_cmd_vel_ms"], result["inference_us"]
-    assert loop["count"] >= 15 and 0 < loop["p50"] <= loop["p99"] < 1000
     echo = result["echo_scan_to_cmd_vel_ms"]  # the same path without the decision
-    assert echo["count"] >= 15 and 0 < echo["p50"] <= echo["p99"] < 1000
+    cold = result["scan_to_cmd_vel_no_prewarm_ms"]  # the drive with --prewarm 0
+    for latency in (loop, echo, cold):
+        assert latency["count"] >= 15 and 0 < latency["p50"] <= latency["p99"] < 1000
     assert inference["count"] == 200 and 0 < inference["p50"] <= inference["p99"]
     work = result["drive_work_us"]
-    assert work["back_to_back"]["count"] == work["idle_between"]["count"] == 30
+    assert all(work[k]["count"] == 30 for k in ("back_to_back", "idle_between", "idle_rehearsed"))
     assert 0 < work["back_to_back"]["p50"] < 1000 * loop["p50"]  # a part of the loop's time
     assert result["machine"]["cores"] >= 1
 
