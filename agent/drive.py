@@ -9,11 +9,11 @@ directions, cleaned with the range handling the model's metadata names), runs th
 publishes the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header
 carries the stamp of the scan it answers (the robot ignores it; benchmarks match on it).
 
-Shortly before the next scan is due (`--prewarm`, from the median of the last scan intervals) it
-runs the whole decision once on the last scan and throws the result away. A core that idled
-through the 200 ms between scans has lost the decision's code from its caches, and running it
-cold takes several times longer; so the scan that follows finds it warm. It costs one extra
-decision per scan, and it is never more than one, however the scans come.
+Shortly before the next scan may come (`--prewarm` before the last one plus the shortest of the
+last intervals) it runs the whole decision once on the last scan and throws the result away. A
+core that idled through the 200 ms between scans has lost the decision's code from its caches,
+and running it cold takes several times longer; so the scan that follows finds it warm. It costs
+one extra decision per scan, and it is never more than one, however the scans come.
 
 It publishes zero velocity instead, at the same 5 Hz, while there is no goal, once the goal is
 reached (until a new goal arrives), while `<ns>/estop` holds, while a return lies inside the stop
@@ -301,8 +301,10 @@ class Driver:
 
 
 class ScanCadence:
-    """When the next scan is due: the last arrival plus the median of the last `window` intervals
-    (one missed or late scan does not move it)."""
+    """When the next scan can come: the last arrival plus the shortest of the last `window`
+    intervals, so that a rehearsal before it does not run into a scan that comes early. Late or
+    missed scans (longer intervals) do not move it; intervals under half the median (a scan
+    repeated at once) are ignored."""
 
     def __init__(self, window: int = 8) -> None:
         self._arrivals: deque[float] = deque(maxlen=window + 1)
@@ -311,13 +313,13 @@ class ScanCadence:
         """A scan came at monotonic time `t`."""
         self._arrivals.append(t)
 
-    def next_due(self) -> float | None:
-        """Monotonic time the next scan should come, None until three scans have come."""
+    def earliest_next(self) -> float | None:
+        """Monotonic time the next scan may come, None until three scans have come."""
         if len(self._arrivals) < 3:
             return None
-        return self._arrivals[-1] + statistics.median(
-            b - a for a, b in itertools.pairwise(self._arrivals)
-        )
+        intervals = [b - a for a, b in itertools.pairwise(self._arrivals)]
+        median = statistics.median(intervals)
+        return self._arrivals[-1] + min(i for i in intervals if i >= median / 2)
 
 
 class DriveNode:
@@ -393,9 +395,9 @@ class DriveNode:
             self.log(f"{decision.status}{where}")
 
     def _rehearse_before_next_scan(self) -> None:
-        """Wait until `prewarm` s before the next scan is due, then rehearse, unless the scan
-        comes first. Once per scan: the next call finds the due time past, until a scan comes."""
-        due = self.cadence.next_due()
+        """Wait until `prewarm` s before the next scan may come, then rehearse, unless the scan
+        comes first. Once per scan: the next call finds that time past, until a scan comes."""
+        due = self.cadence.earliest_next()
         if not self.prewarm or due is None:
             return
         wait = due - self.prewarm - self.driver.clock()

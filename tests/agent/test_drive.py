@@ -194,17 +194,19 @@ def test_rehearsal_runs_the_policy_and_changes_nothing(model: Path) -> None:
     assert driver.decisions == 1
 
 
-def test_scan_cadence_is_the_median_interval() -> None:
-    cadence = ScanCadence(window=4)
+def test_scan_cadence_expects_the_next_scan_after_the_shortest_interval() -> None:
+    cadence = ScanCadence(window=5)
     for t in (0.0, 0.2):
         cadence.arrived(t)
-        assert cadence.next_due() is None
-    for t in (0.4, 0.8, 1.0):  # one scan missed at 0.6
+        assert cadence.earliest_next() is None
+    for t in (0.397, 0.8, 1.0):  # one early by 3 ms, one missed at 0.6
         cadence.arrived(t)
-    assert cadence.next_due() == pytest.approx(1.2)
-    for t in (1.5, 2.0, 2.5, 3.0):  # the rate changes: the window follows it
+    assert cadence.earliest_next() == pytest.approx(1.0 + 0.197)
+    cadence.arrived(1.001)  # a scan repeated at once is no interval to plan by
+    assert cadence.earliest_next() == pytest.approx(1.001 + 0.197)
+    for t in (1.5, 2.0, 2.5, 3.0, 3.5):  # the rate changes: the window follows it
         cadence.arrived(t)
-    assert cadence.next_due() == pytest.approx(3.5)
+    assert cadence.earliest_next() == pytest.approx(3.5 + 0.499)  # 1.001 -> 1.5 is shortest
 
 
 def test_drive_node_rehearses_once_before_each_scan_and_answers_each_once(
