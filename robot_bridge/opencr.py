@@ -20,7 +20,6 @@ import math
 import struct
 import termios
 import threading
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import NoReturn, TypeVar
@@ -357,8 +356,9 @@ class OpenCR:
         """The robot model item: 1 Burger, 2 Waffle/Waffle Pi, 3 Waffle + OpenManipulator."""
         return int.from_bytes(self.read(Addr.MODEL_INFORMATION, 4), "little")
 
-    def recalibrate_imu(self, wait_s: float = 5.0) -> None:
-        """Write imu_re_calibration = 1, then wait `wait_s` while the gyro calibrates.
+    def recalibrate_imu(self, wait_s: float = 5.0, cancel: threading.Event | None = None) -> bool:
+        """Write imu_re_calibration = 1, then wait `wait_s` while the gyro calibrates, or until
+        `cancel` is set (then False: a shutdown need not sit out the wait).
 
         The firmware runs the calibration inside the write callback, before it answers, so the
         status packet may come too late for the SDK: a missing reply is accepted here.
@@ -370,13 +370,17 @@ class OpenCR:
         except OpenCRError as exc:
             if exc.comm_result != COMM_RX_TIMEOUT:
                 raise
-        time.sleep(wait_s)
+        return not (cancel or threading.Event()).wait(wait_s)
 
-    def start(self, calibration_wait_s: float = 5.0) -> int:
-        """The node's start-up: open, link check, IMU recalibration; returns device_status."""
+    def start(
+        self, calibration_wait_s: float = 5.0, cancel: threading.Event | None = None
+    ) -> int | None:
+        """The node's start-up: open, link check, IMU recalibration; returns device_status, or
+        None if `cancel` was set during the calibration wait."""
         self.open()
         self.check_link()
-        self.recalibrate_imu(calibration_wait_s)
+        if not self.recalibrate_imu(calibration_wait_s, cancel):
+            return None
         return int.from_bytes(self.read(Addr.DEVICE_STATUS, 1), "little", signed=True)
 
     def poll(self) -> OpenCRState:

@@ -132,7 +132,11 @@ class SerialBackend:
                 self.opencr.open()
                 self.opencr.check_link()
             else:
-                status = self.opencr.start(self.options.calibration_wait)
+                stopping = self._bridge.node.stop if self._bridge is not None else None
+                status = self.opencr.start(self.options.calibration_wait, cancel=stopping)
+                if status is None:  # the bridge is stopping: no need to sit out the wait
+                    self.opencr.close()
+                    return
                 self._calibrated = True
                 if status == -1:
                     self._log("OpenCR reports its wheel motors as not connected")

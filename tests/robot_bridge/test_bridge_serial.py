@@ -340,3 +340,26 @@ def test_commander_gone_during_the_outage_board_stays_stopped_after_reconnect(
         assert outage > 0.02 and moved == pytest.approx(outage, rel=0.01)
         commander.command = DRIVE  # the link is fine: fresh commands drive again
         wait_for(lambda: driving_at(board, DRIVE), 2, "driving on fresh commands")
+
+
+def test_sigterm_during_the_imu_calibration_stops_the_bridge_at_once(
+    session_config: SessionConfig, router_endpoint: str
+) -> None:
+    with opencr() as board, Lds01Emulator(profile(2.0)) as lidar:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
+             "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
+             "--serial.calibration-wait", "60", "--namespace", session_config.namespace,
+             "--connect", router_endpoint, "--no-record"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+        )  # fmt: skip
+        try:
+            wait_for(lambda: board.stats.calibrations == 1, 30, "the calibration write")
+            proc.send_signal(signal.SIGTERM)
+            _, err = proc.communicate(timeout=15)  # not the 60 s of the calibration wait
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode == 0 and "Traceback" not in err, err
+        assert board.goal_velocity == (0.0, 0.0)
