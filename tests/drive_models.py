@@ -13,7 +13,9 @@ importing torch or mujoco raises; it prints `imports clean` at exit if neither g
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 TARGET_STEP = 0.4
 """Heading (rad) at which each turn action becomes the best: t_a = (2 - a) * TARGET_STEP."""
@@ -43,22 +45,50 @@ def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, 
     """Export the hand-set goal-seeking network (task overrides go into its metadata)."""
     import torch
 
-    from agent.dqn import preset
-    from agent.export import export_onnx
-    from agent.network import QNetwork
-    from agent.task import HEADING, TaskConfig
+    from agent.task import HEADING
 
-    task_config = TaskConfig.for_stage(stage, **task)
-    net = QNetwork(task_config.state_size, task_config.n_actions, dueling=False)
-    targets = (2 - torch.arange(task_config.n_actions, dtype=torch.float32)) * TARGET_STEP
-    with torch.no_grad():
-        for p in net.parameters():
-            p.zero_()
+    def steer(net: Any, n_actions: int) -> None:
+        targets = (2 - torch.arange(n_actions, dtype=torch.float32)) * TARGET_STEP
         first, hidden, out = net.trunk[0], net.advantage[0], net.advantage[2]
         first.weight[0, HEADING], first.weight[1, HEADING] = 1.0, -1.0  # relu(h), relu(-h)
         hidden.weight[0, 0] = hidden.weight[1, 1] = 1.0
         out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
         out.bias[:] = -(targets**2)
+
+    return _export_hand_set(path, robot, stage, steer, task)
+
+
+def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", stage: int = 1):
+    """Export a network that always picks `action` (2: straight ahead, into whatever is there)."""
+
+    def constant(net: Any, _: int) -> None:
+        net.advantage[2].bias[action] = 1.0
+
+    return _export_hand_set(path, robot, stage, constant, {})
+
+
+def _export_hand_set(
+    path: Path,
+    robot: str,
+    stage: int,
+    set_weights: Callable[[Any, int], None],
+    task: dict[str, Any],
+) -> Any:
+    """Export a dueling-free QNetwork whose parameters are zero except what `set_weights(net,
+    n_actions)` sets."""
+    import torch
+
+    from agent.dqn import preset
+    from agent.export import export_onnx
+    from agent.network import QNetwork
+    from agent.task import TaskConfig
+
+    task_config = TaskConfig.for_stage(stage, **task)
+    net = QNetwork(task_config.state_size, task_config.n_actions, dueling=False)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        set_weights(net, task_config.n_actions)
     return export_onnx(
         net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0
     )

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import csv
+import json
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
-from drive_models import export_steering_model
+from drive_models import export_constant_model, export_steering_model
+from zenoh_testing import ROOT, clean_env
 
 from agent.rehearsal import run_rehearsal
 from wire.session import SessionConfig
@@ -34,50 +39,60 @@ def test_rehearsal_rejects_bad_arguments(tmp_path: Path, session_config: Session
         run_rehearsal(tmp_path / "none.onnx", 1, 1, session_config, pace=0.0)
 
 
+def run_eval(model: Path, *args: str) -> dict:
+    """`rnd3qn eval --model MODEL --stage 1 --json --seed 5 ARGS` in a process: its summary."""
+    result = subprocess.run(
+        [sys.executable, "-m", "rnd3qn.cli", "eval", "--model", str(model), "--stage", "1",
+         "--json", "--seed", "5", *args],
+        capture_output=True, text=True, timeout=240, cwd=ROOT,
+        env={**clean_env(), "MUJOCO_GL": "egl"}, check=False,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])
+
+
+def realtime_args(session_config: SessionConfig, episodes: int) -> list[str]:
+    """`eval` arguments for `episodes` real-time episodes at 4x through the test's router."""
+    cfg = session_config
+    return ["--episodes", str(episodes), "--realtime", "--pace", "4",
+            "--connect", cfg.connect[0], "--namespace", cfg.namespace]  # fmt: skip
+
+
 def test_eval_realtime_matches_in_process_eval(
     tmp_path: Path, session_config: SessionConfig
 ) -> None:
     """`rnd3qn eval --realtime` (drive + real-time sim over the router) and the in-process eval of
     the same model agree within statistical noise."""
-    import json
-    import subprocess
-    import sys
-
-    from zenoh_testing import ROOT, clean_env
-
     model = tmp_path / "steer.onnx"
     export_steering_model(model, "waffle_pi", stage=1)
-    common = ["eval", "--model", str(model), "--stage", "1", "--json", "--seed", "5"]
-    env = {**clean_env(), "MUJOCO_GL": "egl"}
-
-    def run(*extra: str) -> dict:
-        result = subprocess.run(
-            [sys.executable, "-m", "rnd3qn.cli", *common, *extra],
-            capture_output=True,
-            text=True,
-            timeout=240,
-            cwd=ROOT,
-            env=env,
-            check=False,
-        )
-        assert result.returncode == 0, result.stderr
-        return json.loads(result.stdout.strip().splitlines()[-1])
-
-    in_process = run("--episodes", "40")
-    rehearsal = run(
-        "--episodes",
-        "6",
-        "--realtime",
-        "--pace",
-        "4",
-        "--connect",
-        session_config.connect[0],
-        "--namespace",
-        session_config.namespace,
-        "--csv",
-        str(tmp_path / "rt.csv"),
+    in_process = run_eval(model, "--episodes", "40")
+    rehearsal = run_eval(
+        model, *realtime_args(session_config, 6), "--csv", str(tmp_path / "rt.csv")
     )
     assert rehearsal["episodes"] == 6
     # Binomial noise of 6 episodes: within 0.4 of the in-process rate (about 2.5 sigma at p=0.8).
     assert abs(rehearsal["success_rate"] - in_process["success_rate"]) <= 0.4
     assert len((tmp_path / "rt.csv").read_text().splitlines()) == 1 + 6
+
+
+def test_eval_realtime_scores_collisions_as_in_process_eval(
+    tmp_path: Path, session_config: SessionConfig
+) -> None:
+    """A policy that only drives straight ahead reaches stage 1's first goal (straight ahead),
+    then drives on into the wall (the next goal, drawn from seed 5, is off that line in both):
+    both evaluations score the same collision after the same decisions and distance."""
+    model = tmp_path / "straight.onnx"
+    export_constant_model(model, action=2)
+    run_eval(model, "--episodes", "2", "--worlds", "1", "--csv", str(tmp_path / "ip.csv"))
+    run_eval(model, *realtime_args(session_config, 2), "--csv", str(tmp_path / "rt.csv"))
+    episodes = {}
+    for name in ("ip", "rt"):
+        with (tmp_path / f"{name}.csv").open() as f:
+            episodes[name] = list(csv.DictReader(f))
+    for in_process, rehearsal in zip(episodes["ip"], episodes["rt"], strict=True):
+        assert rehearsal["outcome"] == in_process["outcome"]
+        assert abs(int(rehearsal["steps"]) - int(in_process["steps"])) <= 1
+        assert float(rehearsal["path_length"]) == pytest.approx(
+            float(in_process["path_length"]), abs=0.03
+        )
+    assert [e["outcome"] for e in episodes["rt"]] == ["success", "collision"]
