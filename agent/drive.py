@@ -448,7 +448,8 @@ class DriveConfig:
     odom_timeout: float = 0.25
     """Stop when no odometry came for this long, s (it comes at 20 Hz)."""
     resample: ResampleMode = "nearest"
-    """How the dense scan becomes the state's beams: nearest reading, or the sector's minimum."""
+    """How the dense scan becomes the state's beams: nearest reading (what the simulated lidar's
+    single rays give in training), or the sector's minimum (more cautious, unlike training)."""
     prewarm: float = DEFAULT_PREWARM
     """Rehearse the decision this long before the next scan is due, s, so that it runs on warm
     caches (0: off)."""
@@ -508,6 +509,11 @@ def main(argv: list[str]) -> int:
             f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
             f"{policy.training_steps} updates), namespace {node.keys.ns}"
         )
+        if cfg.resample != "nearest":
+            drive.log(
+                f"--resample {cfg.resample}: each state beam is its sector's minimum, shorter "
+                "than the single rays the model saw in training (those match --resample nearest)"
+            )
         with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
             drive.run(node.stop)
         drive.log(f"{driver.decisions} decisions, {drive.rehearsals} rehearsals; {node.drops}")

@@ -15,6 +15,7 @@ import numpy as np
 import onnx
 import pytest
 from drive_models import blocked_command, export_steering_model
+from polling import wait_for
 from zenoh_testing import ROOT, clean_env, free_port
 
 from agent.drive import DriveNode, Driver, ScanCadence, load_policy, main, parse_goal
@@ -238,15 +239,17 @@ def test_drive_node_rehearses_once_before_each_scan_and_answers_each_once(
             odom_pub.put(odom_msg())
             scan_pub.put(scan_msg(stamp_ns=k))
             time.sleep(max(0.0, start + k * period - time.monotonic()))
-        time.sleep(0.2)
+        wait_for(lambda: answered.count(scans) > 0, 5, "the last scan's command")
+        time.sleep(0.2)  # anything extra would come now
         stop.set()
         loop.join(5)
     assert not loop.is_alive()
     driving = [s for s in answered if s > 0]
-    assert sorted(driving) == list(range(1, scans + 1))  # each scan answered once, nothing else
-    # One rehearsal per interval once the cadence is known (3 scans); a scan that comes early
-    # on a loaded machine skips one, but never more than one per scan.
-    assert scans // 2 <= drive.rehearsals <= scans - 2
+    # Each scan answered once, nothing else.
+    assert sorted(driving) == list(range(1, scans + 1)), answered
+    # One rehearsal per interval once the cadence is known (3 scans), and one more before the
+    # scan that never comes; a scan that comes early on a loaded machine skips one.
+    assert scans // 2 <= drive.rehearsals <= scans - 2, drive.rehearsals
     assert driver.decisions == scans
 
 
