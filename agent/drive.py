@@ -66,8 +66,8 @@ from wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
 DECISION_PERIOD = 0.2
 """Seconds between decisions: the LDS scan period (5 Hz), also the rate of stop commands."""
 DEFAULT_PREWARM = 0.002
-"""Seconds before the next scan is due when the drive rehearses its decision (see the module
-docstring). Rehearsing takes about 1 ms on a cold core, so less than that would run into the
+"""Seconds before the next scan is due when the drive warms up its decision (see the module
+docstring). Warming up takes about 1 ms on a cold core, so less than that would run into the
 scan; much more lets the caches cool again (`rnd3qn bench drive` measures with and without)."""
 
 
@@ -261,7 +261,7 @@ class Driver:
         self.decisions += 1
         return decision
 
-    def rehearse(self) -> Decision | None:
+    def warm_up(self) -> Decision | None:
         """Everything `decide` computes for the latest scan and pose, the policy included, with
         no effect on the driver (None before the first scan and odometry). Run shortly before a
         scan is due, it brings that code back into the caches of a core that idled."""
@@ -302,7 +302,7 @@ class Driver:
 
 class ScanCadence:
     """When the next scan can come: the last arrival plus the shortest of the last `window`
-    intervals, so that a rehearsal before it does not run into a scan that comes early. Late or
+    intervals, so that a warm-up before it does not run into a scan that comes early. Late or
     missed scans (longer intervals) do not move it; intervals under half the median (a scan
     repeated at once) are ignored."""
 
@@ -324,7 +324,7 @@ class ScanCadence:
 
 class DriveNode:
     """A Driver on a Zenoh node: subscriptions, the decision loop and cmd_vel publishing.
-    `prewarm` s before each scan is due the loop rehearses the decision (0: never)."""
+    `prewarm` s before each scan is due the loop warms up the decision (0: never)."""
 
     def __init__(
         self,
@@ -337,7 +337,7 @@ class DriveNode:
         self.node, self.driver, self.prewarm = node, driver, prewarm
         self.log = log or (lambda text: print(f"drive: {text}", flush=True))
         self.cadence = ScanCadence()
-        self.rehearsals = 0
+        self.warm_ups = 0
         """Decisions run ahead of a scan and thrown away."""
         keys = node.keys
         self.cmd_pub = node.publisher(keys.cmd_vel, Flow.CONTROL)
@@ -394,8 +394,8 @@ class DriveNode:
             where = "" if pose is None else f" at ({pose[0]:.2f}, {pose[1]:.2f})"
             self.log(f"{decision.status}{where}")
 
-    def _rehearse_before_next_scan(self) -> None:
-        """Wait until `prewarm` s before the next scan may come, then rehearse, unless the scan
+    def _warm_up_before_next_scan(self) -> None:
+        """Wait until `prewarm` s before the next scan may come, then warm up, unless the scan
         comes first. Once per scan: the next call finds that time past, until a scan comes."""
         due = self.cadence.earliest_next()
         if not self.prewarm or due is None:
@@ -403,17 +403,17 @@ class DriveNode:
         wait = due - self.prewarm - self.driver.clock()
         if wait <= 0 or wait > DECISION_PERIOD or self._scan_ready.wait(wait):
             return
-        decision = self.driver.rehearse()
+        decision = self.driver.warm_up()
         if decision is not None:
             encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
-            self.rehearsals += 1
+            self.warm_ups += 1
 
     def run(self, stop: threading.Event) -> None:
         """Scans are decided on as they arrive; this loop publishes the stops (stale sensors,
-        e-stop, no goal) at the decision rate while no scan comes, and rehearses the decision
+        e-stop, no goal) at the decision rate while no scan comes, and warms up the decision
         before each scan is due, until `stop` is set."""
         while not stop.is_set():
-            self._rehearse_before_next_scan()
+            self._warm_up_before_next_scan()
             fresh = self._scan_ready.wait(DECISION_PERIOD)
             if stop.is_set():
                 break
@@ -451,7 +451,7 @@ class DriveConfig:
     """How the dense scan becomes the state's beams: nearest reading (what the simulated lidar's
     single rays give in training), or the sector's minimum (more cautious, unlike training)."""
     prewarm: float = DEFAULT_PREWARM
-    """Rehearse the decision this long before the next scan is due, s, so that it runs on warm
+    """Warm up the decision this long before the next scan is due, s, so that it runs on warm
     caches (0: off)."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
     rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
@@ -516,7 +516,7 @@ def main(argv: list[str]) -> int:
             )
         with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
             drive.run(node.stop)
-        drive.log(f"{driver.decisions} decisions, {drive.rehearsals} rehearsals; {node.drops}")
+        drive.log(f"{driver.decisions} decisions, {drive.warm_ups} warm-ups; {node.drops}")
         return 0
 
     return run_node(cfg.zenoh, "drive", "0", body)

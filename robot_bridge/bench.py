@@ -4,12 +4,12 @@
   period before each; an `rnd3qn drive` child process decides on each scan and publishes its
   cmd_vel, which carries the scan's stamp back. Both are clients of one router, so every sample
   crosses it twice: what the robot's drive does, minus the lidar. Once as the drive runs by
-  default, rehearsing its decision shortly before each scan is due, and once with `--prewarm 0`.
+  default, warming up its decision shortly before each scan is due, and once with `--prewarm 0`.
 - the same with an echo process in place of the drive (decode the scan, answer with a zero
   cmd_vel): the floor under scan -> cmd_vel, i.e. the router's and the codec's share;
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
 - the drive's own work per scan in this process (decoding, resampling, state, inference,
-  encoding), back to back and with the scan period of idle before each (rehearsed before, or
+  encoding), back to back and with the scan period of idle before each (warmed up before, or
   not), which shows how much of the scan -> cmd_vel time a core waking from idle adds.
 
 Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
@@ -132,7 +132,7 @@ def decision_latency(
 ) -> dict[str, float]:
     """The drive's own work per scan (decode scan and odom, resample, state, inference, encode
     cmd_vel), µs, with `period` s of idle before each one (0: back to back), the last `prewarm`
-    s of it after a rehearsal (`Driver.rehearse`, as the drive runs it). On a VM, a core that
+    s of it after a warm-up (`Driver.warm_up`, as the drive runs it). On a VM, a core that
     idled between scans runs the same code several times slower: this separates that from the
     router hops in the scan -> cmd_vel figure."""
     policy, task = load_policy(model, robot)
@@ -145,7 +145,7 @@ def decision_latency(
         if period:
             time.sleep(period - prewarm)
         if prewarm:
-            driver.rehearse()
+            driver.warm_up()
             time.sleep(prewarm)
         start = time.perf_counter()
         driver.on_odom(decode(odom, types.ODOMETRY))
@@ -283,7 +283,7 @@ def main(argv: list[str]) -> int:
             decision = {
                 "back_to_back": decision_latency(model, cfg.robot, cfg.scans, 0.0),
                 "idle_between": decision_latency(model, cfg.robot, cfg.scans, period),
-                "idle_rehearsed": decision_latency(
+                "idle_warmed_up": decision_latency(
                     model, cfg.robot, cfg.scans, period, DEFAULT_PREWARM
                 ),
             }
@@ -304,8 +304,8 @@ def main(argv: list[str]) -> int:
         *(["drive's own work, " + label, "us", d["p50"], d["p99"], d["mean"], d["count"], "", ""]
           for label, d in (("back to back", decision["back_to_back"]),
                            (idle, decision["idle_between"]),
-                           (f"{idle}, rehearsed {1e3 * DEFAULT_PREWARM:g} ms before",
-                            decision["idle_rehearsed"]))),
+                           (f"{idle}, warmed up {1e3 * DEFAULT_PREWARM:g} ms before",
+                            decision["idle_warmed_up"]))),
     ]  # fmt: skip
     print_table(
         "rnd3qn bench drive",

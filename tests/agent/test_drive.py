@@ -166,31 +166,31 @@ def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None
         driver.on_scan(scan_msg(np.full(robot_msgs.MAX_SCAN_BEAMS + 1, 2.0, dtype=np.float32)))
 
 
-def test_rehearsal_runs_the_policy_and_changes_nothing(model: Path) -> None:
+def test_warm_up_runs_the_policy_and_changes_nothing(model: Path) -> None:
     policy, task = load_policy(model, "waffle_pi")
     clock = Clock()
     driver = Driver(policy, task, "waffle_pi", clock=clock)
-    assert driver.rehearse() is None  # nothing to rehearse on yet
+    assert driver.warm_up() is None  # nothing to warm up on yet
     driver.on_scan(scan_msg(stamp_ns=5))
     driver.on_odom(odom_msg())
-    unaimed = driver.rehearse()  # no goal yet: rehearsed toward a point ahead
+    unaimed = driver.warm_up()  # no goal yet: toward a point ahead
     assert unaimed is not None and unaimed.action == 2
     assert driver.decide().status == "no_goal"
     driver.set_goal(0.0, 1.5)
-    rehearsed = driver.rehearse()
+    warmed = driver.warm_up()
     decided = driver.decide()
-    assert rehearsed is not None and rehearsed.action == decided.action == 0
-    assert (rehearsed.v, rehearsed.omega, rehearsed.stamp_ns) == (decided.v, decided.omega, 5)
-    assert np.array_equal(rehearsed.state, decided.state)
-    assert driver.decisions == 1  # rehearsals are not decisions
-    driver.on_odom(odom_msg(0.0, 1.45))  # at the goal: the rehearsal still runs the policy
-    assert driver.rehearse().status == "driving"
+    assert warmed is not None and warmed.action == decided.action == 0
+    assert (warmed.v, warmed.omega, warmed.stamp_ns) == (decided.v, decided.omega, 5)
+    assert np.array_equal(warmed.state, decided.state)
+    assert driver.decisions == 1  # warm-ups are not decisions
+    driver.on_odom(odom_msg(0.0, 1.45))  # at the goal: the warm-up still runs the policy
+    assert driver.warm_up().status == "driving"
     assert driver.decide().status == "arrived"
     ranges = np.full(360, 2.0, dtype=np.float32)
     ranges[[359, 0, 1]] = 0.22
     driver.set_goal(2.0, 0.0)
     driver.on_scan(scan_msg(ranges))
-    assert driver.rehearse().status == "driving"  # it does not latch or clear anything
+    assert driver.warm_up().status == "driving"  # it does not latch or clear anything
     assert driver.decide().status == "obstacle"
     assert driver.decisions == 1
 
@@ -210,7 +210,7 @@ def test_scan_cadence_expects_the_next_scan_after_the_shortest_interval() -> Non
     assert cadence.earliest_next() == pytest.approx(3.5 + 0.499)  # 1.001 -> 1.5 is shortest
 
 
-def test_drive_node_rehearses_once_before_each_scan_and_answers_each_once(
+def test_drive_node_warms_up_once_before_each_scan_and_answers_each_once(
     model: Path, session_config: SessionConfig
 ) -> None:
     policy, task = load_policy(model, "waffle_pi")
@@ -247,9 +247,9 @@ def test_drive_node_rehearses_once_before_each_scan_and_answers_each_once(
     driving = [s for s in answered if s > 0]
     # Each scan answered once, nothing else.
     assert sorted(driving) == list(range(1, scans + 1)), answered
-    # One rehearsal per interval once the cadence is known (3 scans), and one more before the
+    # One warm-up per interval once the cadence is known (3 scans), and one more before the
     # scan that never comes; a scan that comes early on a loaded machine skips one.
-    assert scans // 2 <= drive.rehearsals <= scans - 2, drive.rehearsals
+    assert scans // 2 <= drive.warm_ups <= scans - 2, drive.warm_ups
     assert driver.decisions == scans
 
 

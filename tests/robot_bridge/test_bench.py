@@ -36,7 +36,7 @@ def test_bench_drive_reports_every_latency(
         assert latency["count"] >= 15 and 0 < latency["p50"] <= latency["p99"] < 1000
     assert inference["count"] == 200 and 0 < inference["p50"] <= inference["p99"]
     work = result["drive_work_us"]
-    assert all(work[k]["count"] == 30 for k in ("back_to_back", "idle_between", "idle_rehearsed"))
+    assert all(work[k]["count"] == 30 for k in ("back_to_back", "idle_between", "idle_warmed_up"))
     assert 0 < work["back_to_back"]["p50"] < 1000 * loop["p50"]  # a part of the loop's time
     assert result["machine"]["cores"] >= 1
 
