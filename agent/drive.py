@@ -300,13 +300,21 @@ class Driver:
         return Decision(v, omega, "driving", scan.stamp_ns, action, state)
 
 
+def command_payload(decision: Decision) -> bytes:
+    """The CDR TwistStamped of a decision (header stamp = the scan's)."""
+    return encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
+
+
 class ScanCadence:
     """When the next scan can come: the last arrival plus the shortest of the last `window`
     intervals, so that a warm-up before it does not run into a scan that comes early. Late or
     missed scans (longer intervals) do not move it; intervals under half the median (a scan
-    repeated at once) are ignored."""
+    repeated at once) are ignored, and such a repeat does not move the arrival planned from.
+    Arrivals come from the Zenoh thread, the question from the loop thread."""
 
     def __init__(self, window: int = 8) -> None:
+        if window < 2:
+            raise ValueError(f"ScanCadence needs a window of at least 2 intervals, got {window}")
         self._arrivals: deque[float] = deque(maxlen=window + 1)
 
     def arrived(self, t: float) -> None:
@@ -315,11 +323,13 @@ class ScanCadence:
 
     def earliest_next(self) -> float | None:
         """Monotonic time the next scan may come, None until three scans have come."""
-        if len(self._arrivals) < 3:
+        arrivals = tuple(self._arrivals)  # one atomic copy: `arrived` may run meanwhile
+        if len(arrivals) < 3:
             return None
-        intervals = [b - a for a, b in itertools.pairwise(self._arrivals)]
-        median = statistics.median(intervals)
-        return self._arrivals[-1] + min(i for i in intervals if i >= median / 2)
+        intervals = [b - a for a, b in itertools.pairwise(arrivals)]
+        plausible = statistics.median(intervals) / 2
+        anchor = arrivals[-1] if intervals[-1] >= plausible else arrivals[-2]
+        return anchor + min(i for i in intervals if i >= plausible)
 
 
 class DriveNode:
@@ -333,7 +343,7 @@ class DriveNode:
         *,
         prewarm: float = DEFAULT_PREWARM,
         log: Callable[[str], None] | None = None,
-    ):
+    ) -> None:
         self.node, self.driver, self.prewarm = node, driver, prewarm
         self.log = log or (lambda text: print(f"drive: {text}", flush=True))
         self.cadence = ScanCadence()
@@ -385,44 +395,52 @@ class DriveNode:
             self._publish(decision)
 
     def _publish(self, decision: Decision) -> None:
-        self.cmd_pub.put(
-            robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns)
-        )
+        self.cmd_pub.put_encoded(command_payload(decision))
         if decision.status != self.status:
             self.status = decision.status
             pose = self.driver.pose
             where = "" if pose is None else f" at ({pose[0]:.2f}, {pose[1]:.2f})"
             self.log(f"{decision.status}{where}")
 
-    def _warm_up_before_next_scan(self) -> None:
-        """Wait until `prewarm` s before the next scan may come, then warm up, unless the scan
-        comes first. Once per scan: the next call finds that time past, until a scan comes."""
+    def _warm_up_before(self, deadline: float) -> None:
+        """If `prewarm` s before the next scan may come falls before `deadline` (clock time),
+        wait until then and warm up, unless the scan comes first. Once per scan: the next call
+        finds that time past, until a scan comes. The warm-up is only an optimisation: if it
+        fails, it is switched off (and said so) rather than taking the loop down."""
         due = self.cadence.earliest_next()
         if not self.prewarm or due is None:
             return
-        wait = due - self.prewarm - self.driver.clock()
-        if wait <= 0 or wait > DECISION_PERIOD or self._scan_ready.wait(wait):
+        start = due - self.prewarm
+        now = self.driver.clock()
+        if not now < start < deadline or self._scan_ready.wait(start - now):
             return
-        decision = self.driver.warm_up()
-        if decision is not None:
-            encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
-            self.warm_ups += 1
+        try:
+            decision = self.driver.warm_up()
+            if decision is not None:
+                command_payload(decision)
+                self.warm_ups += 1
+        except Exception as exc:
+            self.prewarm = 0.0
+            self.log(f"warm-up failed, switched off: {exc!r}")
 
     def run(self, stop: threading.Event) -> None:
         """Scans are decided on as they arrive; this loop publishes the stops (stale sensors,
         e-stop, no goal) at the decision rate while no scan comes, and warms up the decision
-        before each scan is due, until `stop` is set."""
-        while not stop.is_set():
-            self._warm_up_before_next_scan()
-            fresh = self._scan_ready.wait(DECISION_PERIOD)
-            if stop.is_set():
-                break
-            self._scan_ready.clear()
-            if not fresh:
-                decision = self.driver.decide(new_scan=False)
-                if decision is not None:
-                    self.publish(decision)
-        self.publish(Decision(0.0, 0.0, "stopped"))
+        before each scan may come, until `stop` is set; then a last zero, whatever happened."""
+        try:
+            while not stop.is_set():
+                deadline = self.driver.clock() + DECISION_PERIOD
+                self._warm_up_before(deadline)
+                fresh = self._scan_ready.wait(max(0.0, deadline - self.driver.clock()))
+                if stop.is_set():
+                    break
+                self._scan_ready.clear()
+                if not fresh:
+                    decision = self.driver.decide(new_scan=False)
+                    if decision is not None:
+                        self.publish(decision)
+        finally:
+            self.publish(Decision(0.0, 0.0, "stopped"))
 
 
 @dataclass

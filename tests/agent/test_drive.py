@@ -9,6 +9,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -18,12 +19,12 @@ from drive_models import blocked_command, export_steering_model
 from polling import wait_for
 from zenoh_testing import ROOT, clean_env, free_port
 
-from agent.drive import DriveNode, Driver, ScanCadence, load_policy, main, parse_goal
+from agent.drive import Decision, DriveNode, Driver, ScanCadence, load_policy, main, parse_goal
 from agent.policy import PolicyError
 from wire import robot as robot_msgs
 from wire import types
 from wire.codec import RejectedInput
-from wire.session import Flow, SessionConfig, open_node
+from wire.session import Flow, Node, SessionConfig, open_node
 
 
 @pytest.fixture(scope="module")
@@ -203,21 +204,19 @@ def test_scan_cadence_expects_the_next_scan_after_the_shortest_interval() -> Non
     for t in (0.397, 0.8, 1.0):  # one early by 3 ms, one missed at 0.6
         cadence.arrived(t)
     assert cadence.earliest_next() == pytest.approx(1.0 + 0.197)
-    cadence.arrived(1.001)  # a scan repeated at once is no interval to plan by
-    assert cadence.earliest_next() == pytest.approx(1.001 + 0.197)
+    cadence.arrived(1.001)  # a scan repeated at once: neither an interval nor an anchor
+    assert cadence.earliest_next() == pytest.approx(1.0 + 0.197)
     for t in (1.5, 2.0, 2.5, 3.0, 3.5):  # the rate changes: the window follows it
         cadence.arrived(t)
     assert cadence.earliest_next() == pytest.approx(3.5 + 0.499)  # 1.001 -> 1.5 is shortest
 
 
-def test_drive_node_warms_up_once_before_each_scan_and_answers_each_once(
-    model: Path, session_config: SessionConfig
-) -> None:
-    policy, task = load_policy(model, "waffle_pi")
-    driver = Driver(policy, task, "waffle_pi")
-    driver.set_goal(0.0, 1.5)
+def drive_scans(
+    session_config: SessionConfig, drive: Callable[[Node], DriveNode], scans: int
+) -> tuple[DriveNode, list[int]]:
+    """Run `drive(node)`'s loop while scans 1..`scans` (stamps) come at 10 Hz with odometry;
+    returns the node and the stamps of every command it sent, the final stop included."""
     answered: list[int] = []
-    period, scans = 0.1, 20
 
     def on_cmd(msg: object, _: object) -> None:
         answered.append(robot_msgs.stamp_to_ns(msg.header.stamp))
@@ -227,30 +226,75 @@ def test_drive_node_warms_up_once_before_each_scan_and_answers_each_once(
         open_node(session_config, "drive", "t") as drive_node,
         open_node(session_config, "test", "t") as node,
     ):
-        drive = DriveNode(drive_node, driver, prewarm=0.01, log=lambda _: None)
-        loop = threading.Thread(target=drive.run, args=(stop,), daemon=True)
-        loop.start()
         node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, on_cmd)
         scan_pub = node.publisher(node.keys.scan, Flow.SENSOR)
         odom_pub = node.publisher(node.keys.odom, Flow.SENSOR)
-        time.sleep(0.5)  # let the subscriptions reach the router
+        dn = drive(drive_node)
+        loop = threading.Thread(target=dn.run, args=(stop,), daemon=True)
+        loop.start()
+
+        def odometry_arrived() -> bool:
+            odom_pub.put(odom_msg())
+            return dn.driver.pose is not None
+
+        # Both ways live: the drive has our odometry, we have its stop (no scan yet).
+        wait_for(odometry_arrived, 5, "odometry at the drive")
+        wait_for(lambda: 0 in answered, 5, "the drive's scan_stale stop")
         start = time.monotonic()
         for k in range(1, scans + 1):
             odom_pub.put(odom_msg())
             scan_pub.put(scan_msg(stamp_ns=k))
-            time.sleep(max(0.0, start + k * period - time.monotonic()))
-        wait_for(lambda: answered.count(scans) > 0, 5, "the last scan's command")
+            time.sleep(max(0.0, start + k * 0.1 - time.monotonic()))
+        wait_for(lambda: scans in answered, 5, "the last scan's command")
         time.sleep(0.2)  # anything extra would come now
+        count = len(answered)
         stop.set()
         loop.join(5)
+        wait_for(lambda: len(answered) > count, 5, "the final stop")
     assert not loop.is_alive()
-    driving = [s for s in answered if s > 0]
+    return dn, answered
+
+
+def test_drive_node_warms_up_once_before_each_scan_and_answers_each_once(
+    model: Path, session_config: SessionConfig
+) -> None:
+    policy, task = load_policy(model, "waffle_pi")
+    driver = Driver(policy, task, "waffle_pi")
+    driver.set_goal(0.0, 1.5)
+    scans = 20
+
+    def make(node: Node) -> DriveNode:
+        return DriveNode(node, driver, prewarm=0.01, log=lambda _: None)
+
+    drive, answered = drive_scans(session_config, make, scans)
     # Each scan answered once, nothing else.
-    assert sorted(driving) == list(range(1, scans + 1)), answered
+    assert sorted(s for s in answered if s > 0) == list(range(1, scans + 1)), answered
     # One warm-up per interval once the cadence is known (3 scans), and one more before the
     # scan that never comes; a scan that comes early on a loaded machine skips one.
     assert scans // 2 <= drive.warm_ups <= scans - 2, drive.warm_ups
     assert driver.decisions == scans
+
+
+def test_a_failing_warm_up_is_switched_off_and_the_drive_goes_on(
+    model: Path, session_config: SessionConfig
+) -> None:
+    class BrokenWarmUp(Driver):
+        def warm_up(self) -> Decision | None:
+            raise RuntimeError("no warm-up today")
+
+    policy, task = load_policy(model, "waffle_pi")
+    driver = BrokenWarmUp(policy, task, "waffle_pi")
+    driver.set_goal(0.0, 1.5)
+    lines: list[str] = []
+    drive, answered = drive_scans(
+        session_config, lambda node: DriveNode(node, driver, log=lines.append), 8
+    )
+    assert drive.prewarm == 0.0 and drive.warm_ups == 0
+    assert [line for line in lines if "warm-up failed" in line] == [
+        "warm-up failed, switched off: RuntimeError('no warm-up today')"
+    ]
+    assert sorted(s for s in answered if s > 0) == list(range(1, 9))
+    assert answered[-1] == 0 and drive.status == "stopped"  # the loop's last word
 
 
 def test_drive_process_never_imports_torch_or_mujoco(
