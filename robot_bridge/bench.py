@@ -3,8 +3,9 @@
 - scan -> cmd_vel: a bench session publishes LDS-01 scans (360 beams), and odometry half a
   period before each; an `rnd3qn drive` child process decides on each scan and publishes its
   cmd_vel, which carries the scan's stamp back. Both are clients of one router, so every sample
-  crosses it twice: what the robot's drive does, minus the lidar. Once as the drive runs by
-  default, warming up its decision shortly before each scan is due, and once with `--prewarm 0`.
+  crosses it twice: what the robot's drive does, minus the lidar. As the drive runs by default,
+  warming up its decision shortly before each scan may come, and with `--prewarm 0`: each for
+  half the scans, twice, alternating.
 - the same with an echo process in place of the drive (decode the scan, answer with a zero
   cmd_vel): the floor under scan -> cmd_vel, i.e. the router's and the codec's share;
 - ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
@@ -144,9 +145,10 @@ def decision_latency(
     for _ in range(count + 10):  # the first 10 warm up
         if period:
             time.sleep(period - prewarm)
-        if prewarm:
+        if prewarm:  # the drive starts its warm-up `prewarm` before the scan
+            started = time.perf_counter()
             driver.warm_up()
-            time.sleep(prewarm)
+            time.sleep(max(0.0, prewarm - (time.perf_counter() - started)))
         start = time.perf_counter()
         driver.on_odom(decode(odom, types.ODOMETRY))
         driver.on_scan(decode(scan, types.LASER_SCAN))
@@ -220,9 +222,10 @@ def loop_latency(
     cfg: DriveBenchConfig,
     session: SessionConfig,
     responder: contextlib.AbstractContextManager[None],
-) -> dict[str, float]:
-    """Scan published -> cmd_vel arrived, ms, through the router, while `responder` (a drive or
-    an echo process) answers the scans."""
+    scans: int,
+) -> list[float]:
+    """Scan published -> cmd_vel arrived, ms, for `scans` scans through the router, while
+    `responder` (a drive or an echo process) answers them."""
     sent: dict[int, float] = {}
     latencies: list[float] = []
     done = threading.Event()
@@ -238,7 +241,7 @@ def loop_latency(
         start = sent.pop(robot_msgs.stamp_to_ns(msg.header.stamp), None)
         if start is not None:
             latencies.append((arrived - start) * 1e3)
-            if len(latencies) >= cfg.scans:
+            if len(latencies) >= scans:
                 done.set()
 
     with responder, open_node(session, "bench", "drive") as node:
@@ -248,7 +251,7 @@ def loop_latency(
         ranges = np.full(360, 2.5, dtype=np.float32)
         period = 1.0 / cfg.rate
         time.sleep(0.5)  # let the subscriptions reach the router
-        for k in range(cfg.scans + 20):  # the first 20 warm up the path
+        for k in range(scans + 20):  # the first 20 warm up the path
             # Odometry half a period before each scan: on the robot, 20 Hz odometry lands
             # between the 5 Hz scans, not in the same instant.
             odom_pub.put(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
@@ -261,9 +264,9 @@ def loop_latency(
             scan_pub.put_encoded(scan)
             time.sleep(period / 2)
         done.wait(2.0)
-    if len(latencies) < cfg.scans // 2:
-        raise RuntimeError(f"only {len(latencies)} of {cfg.scans} scans got a cmd_vel back")
-    return percentiles(latencies)
+    if len(latencies) < scans // 2:
+        raise RuntimeError(f"only {len(latencies)} of {scans} scans got a cmd_vel back")
+    return latencies
 
 
 def main(argv: list[str]) -> int:
@@ -287,9 +290,15 @@ def main(argv: list[str]) -> int:
                     model, cfg.robot, cfg.scans, period, DEFAULT_PREWARM
                 ),
             }
-            echo = loop_latency(cfg, session, echo_child(session))
-            loop = loop_latency(cfg, session, drive_child(cfg, model, session, DEFAULT_PREWARM))
-            cold = loop_latency(cfg, session, drive_child(cfg, model, session, 0.0))
+            echo = percentiles(loop_latency(cfg, session, echo_child(session), cfg.scans))
+            # With and without the warm-up, alternating halves: neither gets the quieter minute.
+            warmed: list[float] = []
+            unwarmed: list[float] = []
+            for half in (cfg.scans // 2, cfg.scans - cfg.scans // 2):
+                for prewarm, samples in ((DEFAULT_PREWARM, warmed), (0.0, unwarmed)):
+                    responder = drive_child(cfg, model, session, prewarm)
+                    samples += loop_latency(cfg, session, responder, half)
+            loop, cold = percentiles(warmed), percentiles(unwarmed)
     idle = f"idle {1e3 * period:g} ms before"
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],

@@ -146,8 +146,12 @@ class OpenCRState:
 
     @property
     def imu_yaw(self) -> float:
-        """Yaw of the IMU orientation, rad in [-pi, pi] (NaN if the board reports garbage)."""
-        return quaternion_yaw(*self.imu_orientation)
+        """Yaw of the IMU orientation, rad in [-pi, pi]; NaN unless the table holds a finite
+        unit quaternion (within 0.1 of norm 1: an unset table reads all zeros)."""
+        q = self.imu_orientation
+        if not all(math.isfinite(c) for c in q) or abs(sum(c * c for c in q) - 1.0) > 0.1:
+            return math.nan
+        return quaternion_yaw(*q)
 
     @classmethod
     def from_block(cls, block: bytes) -> OpenCRState:

@@ -39,6 +39,9 @@ if TYPE_CHECKING:
 
 HEARTBEAT_PERIOD = 0.1
 """Seconds between heartbeat writes, as turtlebot3_node (the firmware times out at 0.5 s)."""
+RESTART_CLOCK_MISMATCH = 0.5
+"""Seconds by which the board's clock may disagree with ours across a USB outage before the
+board counts as restarted (a restart sets it back to about 0; polls are 50 ms apart)."""
 
 
 @dataclass
@@ -114,6 +117,7 @@ class SerialBackend:
         self._next_opencr_try = 0.0
         self._next_lidar_try = 0.0
         self._last_millis: int | None = None
+        self._last_poll = 0.0
         self._reconnected = False
         self._last_imu_yaw = math.nan
         self.imu_fallbacks = 0
@@ -158,7 +162,7 @@ class SerialBackend:
                 self._next_heartbeat = now + HEARTBEAT_PERIOD
             self.opencr.set_velocity(v, omega)
             self.last_velocity = (v, omega)
-            self._odometry(self.opencr.poll())
+            self._odometry(self.opencr.poll(), now)
         except OpenCRError as exc:
             self.errors += 1
             if exc.comm_result is None:  # the port itself failed: the device is gone
@@ -167,26 +171,34 @@ class SerialBackend:
                 self.connected = False
                 self._next_opencr_try = now + self.options.reconnect_period
 
-    def _odometry(self, state: OpenCRState) -> None:
+    def _odometry(self, state: OpenCRState, now: float) -> None:
+        """Odometry from one poll made at host monotonic time `now`."""
         self.state = state
         wheels = np.array([[p * TICK_TO_RAD for p in state.present_position]])
         imu_yaw = state.imu_yaw
-        # A board that lost its USB link runs on (on its battery) with its clock and wheel
-        # ticks, so the first poll after a reconnect counts what it moved meanwhile; one whose
-        # clock went back has restarted: new baselines, and the pose goes on (a goal is in the
-        # odometry frame).
-        restarted = (
-            self._reconnected and self._last_millis is not None and state.millis < self._last_millis
-        )
-        self._reconnected = False
-        if self._last_millis is None or restarted:
-            self.odometry.reset(0, self.odometry.pose[0].copy(), wheels[0])
+        if self._last_millis is None:
+            dt = None
         else:
             dt = ((state.millis - self._last_millis) & 0xFFFFFFFF) / 1000.0
+        # A board that lost its USB link runs on (on its battery) with its clock and wheel
+        # ticks, so the first poll after a reconnect counts what it moved meanwhile. One whose
+        # clock did not advance with ours has restarted: new baselines, and the pose goes on (a
+        # goal is in the odometry frame).
+        restarted = (
+            self._reconnected
+            and dt is not None
+            and abs(dt - (now - self._last_poll)) > RESTART_CLOCK_MISMATCH
+        )
+        self._reconnected = False
+        if dt is None or restarted:
+            if restarted:
+                self._log("OpenCR restarted while away: odometry goes on from the last pose")
+            self.odometry.reset(0, self.odometry.pose[0].copy(), wheels[0])
+        else:
             if dt <= 0:  # the board refreshes its table every 20 ms: no news yet
                 return
             self.odometry.update(wheels, dt, heading_change=self._imu_heading_change(imu_yaw))
-        self._last_millis, self._last_imu_yaw = state.millis, imu_yaw
+        self._last_millis, self._last_imu_yaw, self._last_poll = state.millis, imu_yaw, now
         if self._bridge is not None:
             x, y, yaw = self.odometry.pose[0]
             v, omega = self.odometry.twist[0]
@@ -200,6 +212,8 @@ class SerialBackend:
         if not self.options.use_imu:
             return None
         if not (math.isfinite(imu_yaw) and math.isfinite(self._last_imu_yaw)):
+            if self.imu_fallbacks == 0:
+                self._log("IMU orientation unusable: heading from the wheels while it lasts")
             self.imu_fallbacks += 1
             return None
         return wrap_angle(np.array([imu_yaw - self._last_imu_yaw]))

@@ -84,21 +84,26 @@ class PtyDevice:
 
     def reconnect(self) -> None:
         """Plug the cable back in: a fresh pty behind :attr:`port` (idempotent while plugged)."""
-        if self._unplugged:
-            raise RuntimeError(f"{self.name} was unplugged; create a new emulator")
         with self._link:
+            if self._unplugged:
+                raise RuntimeError(f"{self.name} was unplugged; create a new emulator")
             if self._master is not None:
                 return
             master, slave = os.openpty()
-            # Raw mode: no echo, no newline translation, no signal characters on the device
-            # side. The device keeps the slave open too, so the master never reads EIO while
-            # the host has it closed (between its reopen attempts).
-            tty.setraw(slave)
-            flags = fcntl.fcntl(master, fcntl.F_GETFL)
-            fcntl.fcntl(master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
-            self.tty = os.ttyname(slave)
-            os.symlink(self.tty, self.port)
-            self._master, self._slave = master, slave
+            try:
+                # Raw mode: no echo, no newline translation, no signal characters on the device
+                # side. The device keeps the slave open too, so the master never reads EIO
+                # while the host has it closed (between its reopen attempts).
+                tty.setraw(slave)
+                flags = fcntl.fcntl(master, fcntl.F_GETFL)
+                fcntl.fcntl(master, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+                name = os.ttyname(slave)
+                os.symlink(name, self.port)
+            except BaseException:
+                os.close(master)
+                os.close(slave)
+                raise
+            self.tty, self._master, self._slave = name, master, slave
 
     def unplug(self) -> None:
         """Remove the device for good: stop its thread, pull the cable, delete the symlink's

@@ -98,13 +98,20 @@ def test_non_finite_odometry_is_dropped(session_config: SessionConfig) -> None:
 
         listener.subscribe(listener.keys.odom, types.ODOMETRY, on_odom)
         bridge = Bridge(node, SafetyLayer("waffle_pi"), Ros2Backend(node, Ros2Options()))
-        time.sleep(0.3)  # let the subscription reach the router
+
+        def first_arrived() -> bool:  # also shows the subscription is live
+            bridge.publish_odom(robot_msgs.odometry(0.0, 0.0, 0.0, 0.0, 0.0))
+            time.sleep(0.05)
+            return bool(got)
+
+        wait_for(first_arrived, 5, "the first odometry")
+        count = len(got)
         for bad in ((math.nan, 0.0), (0.0, math.inf)):
             bridge.publish_odom(robot_msgs.odometry(1.0, bad[0], 0.0, bad[1], 0.0))
         bridge.publish_odom(robot_msgs.odometry(1.0, 2.0, 0.5, 0.1, 0.0))
-        wait_for(lambda: len(got) == 1, 3, "the good odometry")
-        assert got[0] == pytest.approx((1.0, 2.0, 0.5, 0.1, 0.0))
-        assert node.drops.counts == {"non_finite": 2} and bridge.odoms == 1
+        wait_for(lambda: got[-1][0] == 1.0, 3, "the good odometry")
+        assert len(got) == count + 1 and got[-1] == pytest.approx((1.0, 2.0, 0.5, 0.1, 0.0))
+        assert node.drops.counts == {"non_finite": 2} and bridge.odoms == len(got)
 
 
 def test_options_that_break_the_watchdog_promise_are_refused(

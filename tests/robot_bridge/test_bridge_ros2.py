@@ -367,6 +367,13 @@ def test_rmw_zenoh_input_malformed_dropped_foreign_ignored_other_hash_tolerated(
             RmwRobot(ns, rmw.domain + 1).key("odom", ODOMETRY_DDS, ODOMETRY_HASH),
             RmwRobot(f"{ns}x").key("odom", ODOMETRY_DDS, ODOMETRY_HASH),  # another namespace
         )
+        # A Humble robot's placeholder hash on a Jazzy bridge: still the robot's odometry. Its
+        # arrival also shows the bridge's subscriptions are live for what follows.
+        odom_bytes = odometry_cdr(1.5, 0.25, 0.5)
+        humble_key = rmw.key("odom", ODOMETRY_DDS, HUMBLE_HASH)
+        rmw.put_until(
+            session, humble_key, odom_bytes, lambda: bool(plane_odom.samples), "the humble odom"
+        )
         for i, key in enumerate(foreign):
             session.put(key, odometry_cdr(9.0 + i, 0.0, 0.0), attachment=robot_attachment(1))
         session.put(
@@ -377,16 +384,14 @@ def test_rmw_zenoh_input_malformed_dropped_foreign_ignored_other_hash_tolerated(
         scan_key = rmw.key("scan", LASER_SCAN_DDS, LASER_SCAN_HASH)
         session.put(scan_key, GARBAGE_CDR, attachment=robot_attachment(1))
         wait_for(lambda: bridge.node.drops.total == 2, 3, "the malformed odom's and scan's drops")
-        # A Humble robot's placeholder hash on a Jazzy bridge: still the robot's odometry.
-        odom_bytes = odometry_cdr(1.5, 0.25, 0.5)
-        humble_key = rmw.key("odom", ODOMETRY_DDS, HUMBLE_HASH)
-        rmw.put_until(
-            session, humble_key, odom_bytes, lambda: bool(plane_odom.samples), "the humble odom"
-        )
-        time.sleep(0.2)
-        assert [p for p, _, _ in plane_odom.samples] == [odom_bytes] * len(plane_odom.samples)
+        last_bytes = odometry_cdr(2.5, 0.25, 0.5)  # sent after the foreign ones: if they were
+        count = len(plane_odom.samples)  # forwarded, they would arrive before it
+        session.put(humble_key, last_bytes, attachment=robot_attachment(99))
+        wait_for(lambda: len(plane_odom.samples) > count, 3, "the last odom")
+        forwarded = [p for p, _, _ in plane_odom.samples]
+        assert forwarded[-1] == last_bytes and set(forwarded[:-1]) == {odom_bytes}
         assert plane_scan.samples == [] and bridge.scans == 0
-        assert bridge.node.drops.total == 2 and bridge.odoms == len(plane_odom.samples)
+        assert bridge.node.drops.total == 2 and bridge.odoms == len(forwarded)
 
 
 def test_rmw_zenoh_jazzy_default_cmd_vel_is_twist_stamped(session_config: SessionConfig) -> None:

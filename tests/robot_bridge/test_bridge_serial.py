@@ -21,6 +21,7 @@ import zenoh
 from polling import wait_for
 from zenoh_testing import ROOT, clean_env
 
+from agent.task import wrap_angle
 from robot_bridge.bridge import Bridge
 from robot_bridge.emulators.lds_emulator import Lds01Emulator, Lds02Emulator, LdsFaults
 from robot_bridge.emulators.opencr_emulator import (
@@ -320,6 +321,7 @@ def test_commander_gone_during_the_outage_board_stays_stopped_after_reconnect(
         # The last poll before the pull (the backend polls no more while disconnected).
         assert backend.state is not None
         pose_before, ticks_before = backend.odometry.pose[0].copy(), backend.state.present_position
+        yaw_before = backend.state.imu_yaw
         commander.command = None
         wait_for(lambda: bridge.output.reason == "cmd_timeout", 1, "the bridge's watchdog")
         plug_cable_back(board, backend, pulled)
@@ -329,15 +331,18 @@ def test_commander_gone_during_the_outage_board_stays_stopped_after_reconnect(
             assert board.goal_velocity == (0.0, 0.0) and board.wheel_goal == (0, 0)
         assert board.connected and backend.connected and backend.last_velocity == (0.0, 0.0)
         assert board.stats.packets > packets + 20
-        # Odometry counts what the board drove with its cable out (until its watchdog), from
-        # the ticks it kept: a few cm of a gentle arc, whose chord is its length to 0.1 %.
+        # Odometry counts what the board drove with its cable out (until its watchdog): the
+        # distance from the ticks it kept, the heading change from its IMU yaw, as one update.
         ticks_after = backend.state.present_position
         outage = (
             sum(b - a for a, b in zip(ticks_before, ticks_after, strict=True)) / 2
             * TICK_TO_RAD * backend.robot.wheel_radius
         )  # fmt: skip
         moved = float(np.hypot(*(backend.odometry.pose[0, :2] - pose_before[:2])))
-        assert outage > 0.02 and moved == pytest.approx(outage, rel=0.01)
+        assert outage > 0.02 and moved == pytest.approx(outage, rel=1e-6)
+        turned = float(wrap_angle(backend.odometry.pose[0, 2] - pose_before[2]))
+        assert turned > 0.02  # DRIVE turns left
+        assert turned == pytest.approx(float(wrap_angle(backend.state.imu_yaw - yaw_before)))
         commander.command = DRIVE  # the link is fine: fresh commands drive again
         wait_for(lambda: driving_at(board, DRIVE), 2, "driving on fresh commands")
 
