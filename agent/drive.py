@@ -257,7 +257,7 @@ class Driver:
             return Decision(0.0, 0.0, "arrived", scan.stamp_ns, state=state)
         if ahead is not None:
             return Decision(0.0, 0.0, "obstacle", scan.stamp_ns, state=state)
-        decision = self._drive(scan, state)
+        decision = self._policy_decision(scan, state)
         self.decisions += 1
         return decision
 
@@ -270,7 +270,7 @@ class Driver:
         if scan is None or pose is None:
             return None
         state, _ = self._perceive(scan, pose, goal or (pose[0] + 1.0, pose[1]))
-        return self._drive(scan, state)
+        return self._policy_decision(scan, state)
 
     def _perceive(
         self, scan: _Scan, pose: tuple[float, float, float], goal: tuple[float, float]
@@ -294,7 +294,7 @@ class Driver:
         )
         return build_state(ranges, pose, goal, self.task), ahead
 
-    def _drive(self, scan: _Scan, state: np.ndarray) -> Decision:
+    def _policy_decision(self, scan: _Scan, state: np.ndarray) -> Decision:
         action, _ = self.policy.act(state)
         v, omega = action_to_twist(action, self.task)
         return Decision(v, omega, "driving", scan.stamp_ns, action, state)

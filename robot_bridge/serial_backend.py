@@ -121,7 +121,7 @@ class SerialBackend:
         self._reconnected = False
         self._last_imu_yaw = math.nan
         self.imu_fallbacks = 0
-        """Odometry updates that took the wheels' heading because the IMU yaw was not finite."""
+        """Odometry updates that took the wheels' heading: the IMU orientation was unusable."""
 
     def _log(self, text: str) -> None:
         if self._bridge is not None:
