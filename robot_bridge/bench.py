@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from agent.drive import DEFAULT_PREWARM, Driver, load_policy
+from agent.drive import DEFAULT_PREWARM, Driver, command_payload, load_policy
 from agent.task import TaskConfig
 from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
 from rnd3qn.config import parse
@@ -154,7 +154,7 @@ def decision_latency(
         driver.on_scan(decode(scan, types.LASER_SCAN))
         decision = driver.decide(new_scan=True)
         assert decision is not None
-        encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
+        command_payload(decision)
         times.append((time.perf_counter() - start) * 1e6)
     return percentiles(times[10:])
 

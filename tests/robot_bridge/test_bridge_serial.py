@@ -75,6 +75,24 @@ def opencr(**faults: float) -> OpenCREmulator:
     return OpenCREmulator(OpenCREmulatorConfig(model="waffle", faults=OpenCRFaults(**faults)))
 
 
+def serial_bridge_process(
+    board: OpenCREmulator,
+    lidar: Lds01Emulator,
+    namespace: str,
+    endpoint: str,
+    *,
+    calibration_wait: float,
+) -> subprocess.Popen[str]:
+    """`rnd3qn bridge --backend serial` on the emulators' ports, as its own process."""
+    return subprocess.Popen(
+        [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
+         "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
+         "--serial.calibration-wait", str(calibration_wait), "--namespace", namespace,
+         "--connect", endpoint, "--no-record"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
+    )  # fmt: skip
+
+
 @contextlib.contextmanager
 def bridge_in_process(
     cfg: SessionConfig, options: SerialOptions, safety: SafetyConfig | None = None
@@ -101,13 +119,7 @@ def test_bridge_command_drives_emulated_robot_and_watchdog_stops_it(
     """`rnd3qn bridge --backend serial` as a process: scans and odometry out, cmd_vel in."""
     ns = session_config.namespace
     with opencr() as board, Lds01Emulator(profile(2.0)) as lidar:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
-             "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
-             "--serial.calibration-wait", "0", "--namespace", ns, "--connect", router_endpoint,
-             "--no-record"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
-        )  # fmt: skip
+        proc = serial_bridge_process(board, lidar, ns, router_endpoint, calibration_wait=0)
         scans: list[object] = []
         odoms: list[tuple[float, ...]] = []
         try:
@@ -351,13 +363,9 @@ def test_sigterm_during_the_imu_calibration_stops_the_bridge_at_once(
     session_config: SessionConfig, router_endpoint: str
 ) -> None:
     with opencr() as board, Lds01Emulator(profile(2.0)) as lidar:
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", "bridge", "--backend", "serial",
-             "--serial.opencr-port", board.port, "--serial.lidar-port", lidar.port,
-             "--serial.calibration-wait", "60", "--namespace", session_config.namespace,
-             "--connect", router_endpoint, "--no-record"],
-            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
-        )  # fmt: skip
+        proc = serial_bridge_process(
+            board, lidar, session_config.namespace, router_endpoint, calibration_wait=60
+        )
         try:
             wait_for(lambda: board.stats.calibrations == 1, 30, "the calibration write")
             proc.send_signal(signal.SIGTERM)
