@@ -43,6 +43,19 @@ MAX_PATH_SEGMENTS = 2000
 
 _OVERLAY_Z = 0.01  # just above the floor, so floor-level overlays never z-fight with it
 _EMISSION = 0.6  # overlays glow a little, so their colours survive the lighting
+_CAMERA_DISTANCE = 10.0  # m above the floor: it sets the view's extent from MuJoCo 4.1 on
+_FOVY_IS_ANGLE = tuple(int(part) for part in mujoco.__version__.split(".")[:2]) >= (4, 1)
+
+
+def orthographic_fovy(extent: float, distance: float) -> float:
+    """The `vis.global_.fovy` that gives an orthographic free camera a view `extent` m high.
+
+    MuJoCo 4.0 reads an orthographic fovy as the view height in metres; from 4.1 it is an angle
+    in degrees even there, the view being 2 * distance * tan(fovy / 2) high.
+    """
+    if _FOVY_IS_ANGLE:
+        return math.degrees(2.0 * math.atan(extent / (2.0 * distance)))
+    return extent
 
 
 PoseLike = Pose2D | Sequence[float] | np.ndarray
@@ -86,11 +99,10 @@ class TopdownRenderer:
         xmin, xmax, ymin, ymax = world.bounds
         self.center = ((xmin + xmax) / 2, (ymin + ymax) / 2)
         span_x, span_y = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
-        # Orthographic: the vertical view extent in metres is the model's fovy.
         extent = max(span_y, span_x * height / width)
         self.metres_per_pixel = extent / height
         visual = self.model.vis
-        visual.global_.fovy = extent
+        visual.global_.fovy = orthographic_fovy(extent, _CAMERA_DISTANCE)
         visual.global_.offwidth = max(visual.global_.offwidth, width)
         visual.global_.offheight = max(visual.global_.offheight, height)
         # The sun of the model lights the scene; a headlight on top washes the floor out.
@@ -101,7 +113,7 @@ class TopdownRenderer:
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FREE
         self.camera.orthographic = 1
         self.camera.lookat[:] = (*self.center, 0.0)
-        self.camera.distance = 10.0
+        self.camera.distance = _CAMERA_DISTANCE
         self.camera.azimuth = 90.0  # with elevation -90 this puts +x right and +y up
         self.camera.elevation = -90.0
         self.lidar = Lidar(self.lidar_config, self.model)

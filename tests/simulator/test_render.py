@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import struct
 import zlib
 from collections.abc import Iterator
@@ -124,3 +125,48 @@ def test_forward_beam_follows_the_heading(renderer: TopdownRenderer) -> None:
     lidar_x = -0.064  # Waffle Pi base_scan sits 0.064 m behind base_footprint
     middle = renderer.world_to_pixel((0.0, -0.5 + lidar_x + 0.5))
     assert centroid_near(green(image), middle, 4.0)
+
+
+def wall_brown(img: np.ndarray) -> np.ndarray:
+    r, g, b = (img[..., i].astype(int) for i in range(3))
+    return (r > 120) & (r - b > 35) & (g > 90) & (g < r) & (b < 130)
+
+
+@pytest.mark.parametrize("number", [1, 2, 3, 4])
+def test_whole_arena_in_view_at_its_scale(number: int) -> None:
+    """The four outer walls lie where world_to_pixel puts them, with floor outside them.
+
+    Colour counts alone pass when the camera's extent is misread (MuJoCo 4.1 reads an
+    orthographic fovy as an angle): this samples each wall along its length instead.
+    """
+    world = stage(number)
+    xmin, xmax, ymin, ymax = world.bounds
+    pose = (0.4, -0.3, 0.7)
+    with TopdownRenderer(world, "burger", WIDTH, HEIGHT) as r:
+        image = r.render(pose, rays=False)
+        walls = [
+            box
+            for box in world.boxes
+            if math.isclose(abs(box.center[0]) + box.size[0] / 2, xmax)
+            or math.isclose(abs(box.center[1]) + box.size[1] / 2, ymax)
+        ]
+        assert len(walls) == 4
+        brown = wall_brown(image)
+        for wall in walls:
+            horizontal = wall.size[0] > wall.size[1]
+            along = np.linspace(-0.4, 0.4, 9) * max(wall.size)
+            points = np.column_stack(
+                [wall.center[0] + along, np.full(9, wall.center[1])]
+                if horizontal
+                else [np.full(9, wall.center[0]), wall.center[1] + along]
+            )
+            cols, rows = r.world_to_pixel(points).round().astype(int).T
+            # most of it: where an inner wall meets it the two boxes z-fight
+            assert brown[rows, cols].mean() > 0.75, f"wall at {wall.center} is not in place"
+        # Floor just outside every outer face: the view is not larger than the bounds say.
+        outside = np.array([(xmin - 0.05, 0), (xmax + 0.05, 0), (0, ymin - 0.05), (0, ymax + 0.05)])
+        cols, rows = r.world_to_pixel(outside).round().astype(int).T
+        assert not brown[rows, cols].any()
+        col, row = r.world_to_pixel(pose[:2]).round().astype(int)
+        patch = image[row - 4 : row + 5, col - 4 : col + 5].astype(int)
+        assert (patch.max(axis=-1) < 90).sum() > 30  # the robot's dark body sits on its pose
