@@ -1,21 +1,24 @@
 # The two commands a fresh machine needs: `make run` and `make test`.
+SHELL := /bin/bash
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
+LOCK := requirements/dev.txt
 
-.PHONY: install run test lint clean
+.PHONY: install run test lint check-lock lock clean
 
 install: $(STAMP)
 
-# torch is pinned first so that pip takes the CPU wheel on this machine's disk instead of a
-# multi-GB CUDA build; the project's own `torch>=2.13` is then already satisfied.
-$(STAMP): pyproject.toml scripts/apt-deps.sh
+# Exactly the lock's versions (pip, setuptools and the CPU torch wheel on this machine's disk
+# included), then the project itself without resolving anything more; `pip check` proves the
+# lock is complete.
+$(STAMP): $(LOCK) pyproject.toml scripts/apt-deps.sh
 	bash scripts/apt-deps.sh
 	$(PY) -m venv $(VENV)
-	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e '.[dev]'
+	$(BIN)/pip install --quiet -r $(LOCK)
+	$(BIN)/pip install --quiet --no-deps --no-build-isolation -e .
+	$(BIN)/pip check
 	touch $(STAMP)
 
 run: $(STAMP)
@@ -27,6 +30,15 @@ test: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
+
+# The venv holds the lock's versions and nothing else.
+check-lock: $(STAMP)
+	$(BIN)/pip freeze --all --exclude-editable | grep -v '^#' | diff -u <(grep -v '^#' $(LOCK)) -
+
+# Re-resolve requirements/dev.txt and requirements/robot.txt from pyproject.toml's ranges; then
+# `make clean test` and commit the lock with the change that needed it.
+lock:
+	PY=$(PY) bash scripts/lock.sh
 
 clean:
 	rm -rf $(VENV) runs

@@ -19,25 +19,64 @@ from typing import Any
 class Command:
     module: str
     summary: str
+    extra: str | None = None
+    """The pyproject extra the whole command needs (None: the base install, or it depends)."""
 
 
 COMMANDS: dict[str, Command] = {
-    "demo": Command("simulator.demo", "drive a scripted robot through every stage, write pictures"),
-    "sim": Command("simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep"),
-    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive"),
-    "drive": Command("agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out"),
-    "bridge": Command("robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial"),
+    "demo": Command(
+        "simulator.demo", "drive a scripted robot through every stage, write pictures", "sim"
+    ),
+    "sim": Command(
+        "simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
+    ),
+    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive, record"),
+    "drive": Command(
+        "agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out", "robot"
+    ),
+    "bridge": Command(
+        "robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
+    ),
     "router": Command("wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
     "secure": Command("wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"),
-    "learn": Command("agent.learn", "the learner: replay, gradient steps, weights, checkpoints"),
-    "act": Command("agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner"),
-    "train": Command("agent.train", "a whole training run (router, sims, actors, learner), eval"),
-    "export": Command("agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked"),
-    "eval": Command("agent.evaluate", "greedy evaluation episodes of an ONNX model"),
-    "ablate": Command("agent.ablate", "the paper's ablation on stages 2-4, and past it: results"),
+    "learn": Command(
+        "agent.learn", "the learner: replay, gradient steps, weights, checkpoints", "train"
+    ),
+    "act": Command(
+        "agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner", "train"
+    ),
+    "train": Command(
+        "agent.train", "a whole training run (router, sims, actors, learner), eval", "train"
+    ),
+    "export": Command(
+        "agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked", "train"
+    ),
+    "eval": Command("agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"),
+    "ablate": Command(
+        "agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
+    ),
     "record": Command("recordings.recorder", "write everything under a namespace to MCAP"),
-    "view": Command("recordings.view", "show an MCAP session in Rerun"),
+    "view": Command("recordings.view", "show an MCAP session in Rerun", "train"),
 }
+
+
+_SIM_MODULES = frozenset({"mujoco", "gymnasium"})
+EXTRA_MODULES: dict[str, frozenset[str]] = {
+    "sim": _SIM_MODULES,
+    "robot": frozenset({"onnxruntime", "serial", "dynamixel_sdk"}),
+    "train": _SIM_MODULES
+    | {"torch", "onnx", "onnxscript", "onnxruntime", "matplotlib", "rich", "rerun"},
+}
+"""What each extra of pyproject.toml installs, by import name."""
+
+
+def missing_extra(error: ModuleNotFoundError, wanted: str | None) -> str | None:
+    """The extra to install for the module `error` did not find: the command's own extra when
+    that provides it, else the smallest one that does; None for a module that is not optional."""
+    module = (error.name or "").partition(".")[0]
+    if wanted is not None and module in EXTRA_MODULES[wanted]:
+        return wanted
+    return next((extra for extra, mods in EXTRA_MODULES.items() if module in mods), None)
 
 
 def usage() -> str:
@@ -62,6 +101,21 @@ def main(argv: list[str] | None = None) -> int:
     if command is None:
         print(f"rnd3qn: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
         return 2
+    try:
+        return _run(name, command, rest)
+    except ModuleNotFoundError as error:
+        extra = missing_extra(error, command.extra)
+        if extra is None:
+            raise
+        print(
+            f"rnd3qn {name}: needs the [{extra}] extra ({error.name} is not installed): "
+            f"pip install 'rnd3qn[{extra}]'",
+            file=sys.stderr,
+        )
+        return 2
+
+
+def _run(name: str, command: Command, rest: list[str]) -> int:
     module = importlib.import_module(command.module)
     # SIGTERM unwinds like Ctrl-C, so every `finally` runs and child processes are stopped
     # (commands on a Zenoh node install their own handlers, which set their stop event).
