@@ -27,13 +27,39 @@ class ConfigError(SystemExit):
         super().__init__(2)
 
 
+def command_help(doc: str | None) -> str | None:
+    """A command's --help text from its module docstring: the first paragraph, then the lines
+    that show a command (`rnd3qn ...`, with their indented continuations), one per line.
+
+    The rest of a module docstring is for developers (docs/ has it for users).
+    """
+    if not doc:
+        return doc
+    paragraphs = doc.strip().split("\n\n")
+    examples, in_example = [], False
+    for line in doc.splitlines():
+        in_example = line.startswith("rnd3qn ") or (in_example and line.startswith(" "))
+        if in_example:
+            # tyro keeps a line break only before a line that does not start with a letter
+            examples.append("  " + line)
+    return "\n\n".join(
+        [paragraphs[0], *(["Examples:\n" + "\n".join(examples)] if examples else [])]
+    )
+
+
 def parse(cls: type[T], argv: list[str], prog: str, description: str | None = None) -> T:
-    """Parse `argv` into `cls` with tyro, then run its `validate()` if it has one."""
+    """Parse `argv` into `cls` with tyro, then run its `validate()` if it has one.
+
+    `description` is the command's module docstring (or a line): see `command_help`.
+    """
     config = tyro.cli(
         cls,
         args=argv,
         prog=prog,
-        description=description,
+        description=command_help(description),
+        # Optional fields default to None; typing "None" is never needed, and the help reads
+        # `--steps INT` instead of `--steps {None}|INT`.
+        config=(tyro.conf.DisallowNone,),
     )
     validate = getattr(config, "validate", None)
     if validate is not None:

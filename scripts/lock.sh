@@ -28,9 +28,13 @@ freeze() {  # VENV OUT: the venv's packages but the project itself, with a heade
 "$work/dev/bin/pip" install --quiet --no-build-isolation -e '.[dev]'
 freeze "$work/dev" requirements/dev.txt
 
+# A robot install is a wheel build, which setuptools makes in the source folder: build a copy, so
+# no stale build/ of an earlier run can slip into it.
+mkdir "$work/source"
+tar -c --exclude=./.git --exclude=./.venv --exclude=./runs --exclude=./build . | tar -x -C "$work/source"
 "$python" -m venv "$work/robot"
 "$work/robot/bin/pip" install --quiet --upgrade pip setuptools
-"$work/robot/bin/pip" install --quiet --no-build-isolation '.[robot]'
+"$work/robot/bin/pip" install --quiet --no-build-isolation "$work/source[robot]"
 freeze "$work/robot" requirements/robot.txt
 if grep -Eiq '^(torch|mujoco|rerun-sdk)==' requirements/robot.txt; then
   echo "requirements/robot.txt holds torch, MuJoCo or Rerun: the [robot] extra pulls them" >&2

@@ -72,7 +72,7 @@ _ENDPOINT = re.compile(r"[a-z0-9][a-z0-9-]*/\S+")  # tcp/..., unixsock-stream//p
 
 @dataclasses.dataclass
 class SessionConfig:
-    """How a process joins Zenoh. Embed it in a command's config as `SessionArgs`."""
+    """How this process joins Zenoh: router endpoint, namespace, config file."""
 
     connect: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
     """Zenoh endpoint to connect to (e.g. tcp/192.168.1.10:7447); default tcp/127.0.0.1:7447."""

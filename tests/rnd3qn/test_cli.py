@@ -89,3 +89,19 @@ def test_bench_sim_json_has_every_batch_size() -> None:
     assert report["raw_mj_step_per_s_one_core"] > 0
     assert all(r["batch_world_steps_per_s"] > 0 for r in report["results"])
     assert report["machine"]["cores"] >= 1
+
+
+@pytest.mark.parametrize(
+    "command", [*sorted(set(COMMANDS) - {"bench", "secure"}), "secure init", "bench sim"]
+)
+def test_help_is_for_users(command: str) -> None:
+    result = run(*command.split(), "--help")
+    assert result.returncode == 0, result.stderr
+    assert "{None}" not in result.stdout  # optional flags read `--steps INT`
+    assert "SessionArgs" not in result.stdout and "Embed" not in result.stdout
+
+
+def test_sim_help_keeps_one_example_a_line() -> None:
+    lines = run("sim", "--help").stdout.splitlines()
+    for flag in ("--render", "--realtime", "--lockstep"):
+        assert any(line.lstrip().startswith(f"rnd3qn sim {flag}") for line in lines), flag
