@@ -6,7 +6,9 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements/dev.txt
 
-.PHONY: install run test lint check-lock lock clean
+OLDEST := .venv-mujoco-oldest
+
+.PHONY: install run test test-mujoco-oldest lint check-lock lock clean
 
 install: $(STAMP)
 
@@ -27,6 +29,17 @@ run: $(STAMP)
 test: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/python -m pytest
 
+# The rendering tests on the oldest MuJoCo admitted: a venv of its own holding only that MuJoCo,
+# with .venv's packages behind it.
+test-mujoco-oldest: $(STAMP) requirements/mujoco-oldest.txt
+	rm -rf $(OLDEST)
+	$(PY) -m venv $(OLDEST)
+	$(OLDEST)/bin/pip install --quiet --no-deps -r requirements/mujoco-oldest.txt
+	echo "import site; site.addsitedir('$$($(BIN)/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')')" \
+		> "$$($(OLDEST)/bin/python -c 'import sysconfig; print(sysconfig.get_path("purelib"))')/zz-main-venv.pth"
+	$(OLDEST)/bin/python -c "import mujoco; assert mujoco.__version__ == '4.0.1', mujoco.__version__"
+	MUJOCO_GL=egl $(OLDEST)/bin/python -m pytest -p no:cacheprovider tests/simulator/test_render.py
+
 lint: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
@@ -41,4 +54,4 @@ lock:
 	PY=$(PY) bash scripts/lock.sh
 
 clean:
-	rm -rf $(VENV) runs
+	rm -rf $(VENV) $(OLDEST) runs
