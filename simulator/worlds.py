@@ -24,8 +24,15 @@ WALL_HEIGHT = 0.5
 """Wall and obstacle height of the stages, m (task.md §4)."""
 FIRST_GOAL = (0.6, 0.0)
 """The first goal of every run in stages 1-4."""
-STAGE3_ANGULAR_SPEED = 0.5
-"""Angular speed of stage 3's rotating cylinders about the origin, rad/s (task.md §4)."""
+STAGE3_ANGULAR_SPEED = 2 * math.pi / 40
+"""Angular speed of stage 3's rotating cylinders about the origin, rad/s: one turn per 40 s, as
+ROBOTIS's maintained ROS 2 turtlebot3_gazebo obstacle plugin moves them (**choice**, against
+task.md §4's 0.5 rad/s: see `STAGE3_ROS1_ANGULAR_SPEED`)."""
+STAGE3_ROS1_ANGULAR_SPEED = 0.5
+"""The ROS 1 node's stage-3 speed (task.md §4), world `stage3_ros1`. That node re-set the velocity
+every 0.1 s against Gazebo's friction, so its cylinders really turned slower; at a true 0.5 rad/s
+their rims move at 0.42 m/s, and the ring is a wall for a 0.15 m/s robot: no policy reaches the
+goals beyond it (docs/worlds.md)."""
 STAGE4_MOVER_SPEEDS = (0.1, 0.08)
 """**choice**: speeds of stage 4's cylinders A and B along their loops, m/s (spec: 0.05-0.2)."""
 
@@ -615,8 +622,13 @@ class World:
 # --- the four stages ---
 
 
-def stage(number: int, mover_speeds: tuple[float, float] = STAGE4_MOVER_SPEEDS) -> World:
-    """Training stage 1-4 of task.md §4; `mover_speeds` (m/s, cylinders A and B) is for stage 4."""
+def stage(
+    number: int,
+    mover_speeds: tuple[float, float] = STAGE4_MOVER_SPEEDS,
+    ring_speed: float = STAGE3_ANGULAR_SPEED,
+) -> World:
+    """Training stage 1-4 of task.md §4; `mover_speeds` (m/s, cylinders A and B) is for stage 4,
+    `ring_speed` (rad/s about the origin) for stage 3's cylinders."""
     if isinstance(number, bool) or number not in (1, 2, 3, 4):
         raise ValueError(f"unknown stage {number!r}: stages are 1, 2, 3 and 4")
     if number == 4:
@@ -624,7 +636,7 @@ def stage(number: int, mover_speeds: tuple[float, float] = STAGE4_MOVER_SPEEDS) 
     boxes = arena_walls((4.0, 4.0))
     cylinders = tuple(Cylinder(c, _STAGE_CYLINDER_RADIUS) for c in _STAGE_CYLINDERS)
     movers = tuple(
-        MovingCylinder(_STAGE_CYLINDER_RADIUS, RotationMotion((0.0, 0.0), c, STAGE3_ANGULAR_SPEED))
+        MovingCylinder(_STAGE_CYLINDER_RADIUS, RotationMotion((0.0, 0.0), c, ring_speed))
         for c in _STAGE_CYLINDERS
     )
     static = cylinders if number == 2 else ()
@@ -643,8 +655,9 @@ def stage(number: int, mover_speeds: tuple[float, float] = STAGE4_MOVER_SPEEDS) 
         exclude_size=0.8,
         obstacles=(*boxes, *static),
     )
+    ros1 = number == 3 and ring_speed == STAGE3_ROS1_ANGULAR_SPEED
     return World(
-        name=f"stage{number}",
+        name="stage3_ros1" if ros1 else f"stage{number}",
         boxes=boxes,
         cylinders=static,
         movers=movers if number == 3 else (),
@@ -1092,13 +1105,16 @@ def bundled_worlds() -> tuple[str, ...]:
 
 
 def resolve_world(name_or_path: str) -> World:
-    """A world from "stage1".."stage4", "1".."4", a bundled name, a .yaml path or "random:SEED"."""
+    """A world from "stage1".."stage4", "1".."4", "stage3_ros1", a bundled name, a .yaml path or
+    "random:SEED"."""
     text = str(name_or_path).strip()
     accepted = (
-        "accepted: stage1..stage4 (or 1..4), a bundled world "
+        "accepted: stage1..stage4 (or 1..4), stage3_ros1, a bundled world "
         f"({', '.join(bundled_worlds())}), a path to a .yaml world file, or random:SEED"
     )
     lowered = text.lower()
+    if lowered == "stage3_ros1":
+        return stage(3, ring_speed=STAGE3_ROS1_ANGULAR_SPEED)
     number = lowered.removeprefix("stage")
     if number.isdigit() and (lowered.startswith("stage") or lowered == number):
         if int(number) not in (1, 2, 3, 4):

@@ -88,13 +88,20 @@ def test_stage_obstacles_and_spawns() -> None:
         assert w.goals.first == (0.6, 0.0)
 
 
-def test_stage3_rotates_together_at_half_rad_per_second() -> None:
-    for mover in stage(3).movers:
+@pytest.mark.parametrize(
+    ("world", "name", "turn_in_2s"),
+    [(stage(3), "stage3", 4 * math.pi / 40), (resolve_world("stage3_ros1"), "stage3_ros1", 1.0)],
+)
+def test_stage3_rotates_together(world: World, name: str, turn_in_2s: float) -> None:
+    """One turn per 40 s (ROBOTIS's ROS 2 plugin) by default; the ROS 1 node's 0.5 rad/s kept."""
+    assert world.name == name
+    for mover in world.movers:
         a, b = mover.position(1.0), mover.position(3.0)
         turned = math.atan2(b[1], b[0]) - math.atan2(a[1], a[0])
-        assert (turned + math.pi) % (2 * math.pi) - math.pi == pytest.approx(1.0)
+        assert (turned + math.pi) % (2 * math.pi) - math.pi == pytest.approx(turn_in_2s)
         assert np.linalg.norm(b) == pytest.approx(math.hypot(0.6, 0.6))
         assert mover.radius == 0.15
+    assert world.goals == stage(3).goals and world.boxes == stage(3).boxes
 
 
 def test_stage4_inner_walls() -> None:
