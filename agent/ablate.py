@@ -363,7 +363,7 @@ def _check_runs_folder(runs: Path, cfg: AblateConfig, profile: Profile) -> None:
 
 def run_ablation(cfg: AblateConfig) -> int:
     """Run the unfinished jobs, `jobs` at a time, rewriting the results file as they finish."""
-    from agent.train import Children
+    from rnd3qn.processes import Supervisor
 
     specs, profile, runs, curves = plan(cfg)
     _check_runs_folder(runs, cfg, profile)
@@ -377,7 +377,7 @@ def run_ablation(cfg: AblateConfig) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per job, also for ONNX Runtime
     session = {"started": time.time(), "ended": time.time()}
     sessions = runs / "sessions.jsonl"
-    children = Children(runs)
+    children = Supervisor(runs, "rnd3qn ablate")
     active: dict[str, JobSpec] = {}
     failed: list[str] = []
 
@@ -400,9 +400,9 @@ def run_ablation(cfg: AblateConfig) -> int:
                 children.start(name, ["ablate", "--job", str(folder / "spec.json")])
                 active[name] = spec
             time.sleep(0.5)
-            for name in [n for n in active if children.procs[n].poll() is not None]:
+            for name in [n for n in active if children.proc(n).poll() is not None]:
                 spec = active.pop(name)
-                code = children.procs[name].returncode
+                code = children.proc(name).returncode
                 if code != 0:
                     failed.append(name)
                     log = children.logs / f"{name}.log"

@@ -307,13 +307,16 @@ class LearnConfig:
         self.zenoh.validate()
 
 
-def run_learner(cfg: LearnConfig, node: Any) -> int:
-    """The learner loop on an open node, until `node.stop` is set; checkpoints at exit."""
+def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) -> int:
+    """The learner loop on an open node, until `node.stop` is set; checkpoints at exit.
+
+    `learner` is opened before the node (`open_learner`): the node's liveliness token tells
+    actors a learner is there, so it must not appear while a checkpoint is still loading
+    (their transitions would go to nobody)."""
     from wire import types
     from wire.session import Flow
     from wire.train import weights
 
-    learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
     service = LearnerService(
         learner, checkpoint_path(cfg.run_dir), cfg.weights_every, cfg.checkpoint_every
     )
@@ -445,4 +448,7 @@ def main(argv: list[str]) -> int:
 
     cfg = parse(LearnConfig, argv, "rnd3qn learn", __doc__)
     torch.set_num_threads(1)
-    return run_node(cfg.zenoh, "learner", cfg.learner_id, lambda node: run_learner(cfg, node))
+    learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
+    return run_node(
+        cfg.zenoh, "learner", cfg.learner_id, lambda node: run_learner(cfg, node, learner, resumed)
+    )

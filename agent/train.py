@@ -26,9 +26,7 @@ import dataclasses
 import json
 import math
 import os
-import signal
-import socket
-import subprocess
+import shlex
 import sys
 import threading
 import time
@@ -42,6 +40,7 @@ from agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learn
 from agent.robots import robot_spec
 from recordings.recorder import parse_samples
 from recordings.session import record_command
+from rnd3qn.processes import GaveUp, RestartPolicy, Supervisor, free_endpoint
 from wire.session import SessionArgs, SessionConfig
 
 
@@ -86,6 +85,9 @@ class TrainConfig:
     """Actors: decisions per transition batch."""
     quiet: bool = False
     """No live progress line."""
+    max_restarts: int = 3
+    """Restarts in a row of a dead child (sim, actor, learner, recorder, embedded router),
+    1 s, 2 s, 4 s ... apart, before the run gives up (0: the first death ends the run)."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
 
     def validate(self) -> None:
@@ -105,6 +107,8 @@ class TrainConfig:
             if getattr(self, name) < 1:
                 flag = name.replace("_", "-")
                 raise ValueError(f"--{flag} must be >= 1, got {getattr(self, name)}")
+        if self.max_restarts < 0:
+            raise ValueError(f"--max-restarts must be >= 0, got {self.max_restarts}")
         if self.eval_episodes < 0:
             raise ValueError(f"--eval-episodes must be >= 0, got {self.eval_episodes}")
         if self.resume and self.run_dir is None:
@@ -339,78 +343,6 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
 
 # ------------------------------------------------------------------------------ over Zenoh
 
-_PR_SET_PDEATHSIG = 1
-
-
-def _die_with_parent() -> None:
-    """In the child before exec: get SIGTERM when the parent dies (Linux), so a killed
-    `rnd3qn train` leaves no orphans."""
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
-
-
-def free_endpoint() -> str:
-    """A loopback endpoint on a port nothing listened on a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return f"tcp/127.0.0.1:{sock.getsockname()[1]}"
-
-
-class Children:
-    """The run's child processes (`python -m rnd3qn.cli <command>`), logs in run_dir/logs."""
-
-    def __init__(self, run_dir: Path) -> None:
-        self.logs = run_dir / "logs"
-        self.logs.mkdir(parents=True, exist_ok=True)
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
-
-    def start(self, name: str, args: list[str], stdout: int | None = None) -> subprocess.Popen:
-        """Start `rnd3qn <args>` as child `name` (stderr, and stdout unless piped, to its log)."""
-        log = open(self.logs / f"{name}.log", "ab")  # noqa: SIM115 (the child owns it)
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", *args],
-            stdout=log if stdout is None else stdout,
-            stderr=log,
-            stdin=subprocess.DEVNULL,
-            # Own session: a terminal's Ctrl-C reaches only this process, which stops the
-            # children in order; PDEATHSIG covers this process being killed.
-            start_new_session=True,
-            preexec_fn=_die_with_parent,
-        )
-        log.close()
-        self.procs[name] = proc
-        return proc
-
-    def failed(self) -> list[str]:
-        """Children that exited on their own with an error."""
-        return [n for n, p in self.procs.items() if p.poll() not in (None, 0)]
-
-    def stop(self, names: list[str], grace: float) -> None:
-        """SIGINT to `names`, wait up to `grace` s, then SIGKILL the stragglers; reap all."""
-        procs = [self.procs[n] for n in names if n in self.procs]
-        for proc in procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + grace
-        for proc in procs:
-            try:
-                proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-
-    def stop_all(self, grace: float = 10.0) -> None:
-        """Actors first (their last transitions reach the learner), then the learner (it
-        checkpoints), then recorder and sims, the router last."""
-        order = ["actor", "learner", "record", "sim", "router"]
-        for role in order:
-            self.stop([n for n in self.procs if n.split("-")[0] == role], grace)
-        self.stop(list(self.procs), grace)
-
 
 def _cli_value(value: object) -> str:
     # repr keeps every digit of a float; str is what tyro parses for ints and strings.
@@ -452,20 +384,6 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
     return children
 
 
-def _start_router(children: Children, endpoint: str, timeout: float = 15.0) -> None:
-    proc = children.start("router", ["router", "--listen", endpoint], stdout=subprocess.PIPE)
-    assert proc.stdout is not None
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        line = proc.stdout.readline().decode(errors="replace")
-        if "listening on" in line:
-            return
-        if not line and proc.poll() is not None:
-            break
-    log = (children.logs / "router.log").read_text(errors="replace").strip()
-    raise RuntimeError(f"the router on {endpoint} did not start: {log or 'no output'}")
-
-
 def _episode_record(msg: Any) -> dict[str, Any]:
     return {
         "actor": msg.actor_id,
@@ -505,20 +423,61 @@ def _show(progress: Progress, stop: threading.Event, done: Any, quiet: bool) -> 
         print(progress.line(), file=sys.stderr, flush=True)
 
 
+STOP_ORDER = ("actor", "learner", "record", "sim", "router")
+"""Actors first (their last transitions reach the learner), then the learner (it checkpoints),
+then recorder and sims, the router last."""
+
+
+def restart_args(cfg: TrainConfig, run_dir: Path, endpoint: str, name: str) -> list[str]:
+    """The command line that restarts child `name`: a learner continues from its checkpoint
+    (its replay, counters and exploration state), a recorder writes a new file
+    (`recording-2.mcap`...) beside the one cut by the death; the others start as before."""
+    args = child_args(cfg, run_dir, endpoint)[name]
+    if name == "learner" and "--resume" not in args:
+        args.append("--resume")
+    return args
+
+
+def _supervise(
+    cfg: TrainConfig, run_dir: Path, supervisor: Supervisor, endpoint: str, embedded: bool
+) -> None:
+    """Start the router (if embedded) and every child under the run's restart policy."""
+    policy = RestartPolicy(max_restarts=cfg.max_restarts)
+    if embedded:
+        supervisor.start(
+            "router", ["router", "--listen", endpoint], ready="listening on", restart=policy
+        )
+    for name, args in child_args(cfg, run_dir, endpoint).items():
+        supervisor.start(
+            name,
+            args,
+            restart=policy,
+            restart_args=lambda name=name: restart_args(cfg, run_dir, endpoint, name),
+        )
+
+
+class RunAbandoned(RuntimeError):
+    """The run stopped because a child would not stay up (the message says which and how)."""
+
+
 def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
-    """The multi-process run (router, sims, actors, learner, recorder); returns its summary."""
+    """The multi-process run (router, sims, actors, learner, recorder); returns its summary.
+
+    Dead children are restarted (`--max-restarts`); RunAbandoned when one will not stay up.
+    """
     from rnd3qn.config import save_config
     from wire import types
     from wire.session import open_node, stop_on_signals
 
     save_config(cfg, run_dir / "config.json")
-    children = Children(run_dir)
+    supervisor = Supervisor(run_dir / "logs", "rnd3qn train")
     stop = threading.Event()
     progress = Progress(run_dir)
     endpoint = cfg.zenoh.connect[0] if cfg.zenoh.connect else free_endpoint()
     session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
     start_steps: list[int] = []
     deadline = None if cfg.minutes is None else time.monotonic() + 60.0 * cfg.minutes
+    gave_up: list[GaveUp] = []
 
     def on_stats(msg: Any, _sample: Any) -> None:
         if not start_steps:
@@ -529,19 +488,21 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
             progress.loss = float(msg.loss)
 
     def finished() -> bool:
-        actors = [p for n, p in children.procs.items() if n.startswith("actor")]
+        try:
+            supervisor.check()
+        except GaveUp as exc:
+            gave_up.append(exc)
+            return True
+        actors = [c for n, c in supervisor.children.items() if n.startswith("actor")]
         return (
             (cfg.steps is not None and progress.env_steps >= cfg.steps)
             or (deadline is not None and time.monotonic() >= deadline)
-            or all(p.poll() is not None for p in actors)
-            or bool(children.failed())
+            or all(c.finished for c in actors)
         )
 
-    failed: list[str] = []
     with stop_on_signals(stop):
         try:
-            if not cfg.zenoh.connect:
-                _start_router(children, endpoint)
+            _supervise(cfg, run_dir, supervisor, endpoint, embedded=not cfg.zenoh.connect)
             with open_node(session, "train", f"train{os.getpid()}") as node:
                 declared = [
                     node.subscribe(node.keys.learner_stats, types.LEARNER_STATS, on_stats),
@@ -551,19 +512,15 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                         lambda msg, _s: progress.episode(_episode_record(msg)),
                     ),
                 ]
-                for name, args in child_args(cfg, run_dir, endpoint).items():
-                    children.start(name, args)
                 progress.started = time.monotonic()
                 _show(progress, stop, finished, cfg.quiet)
-                failed = children.failed()
-                children.stop_all()
+                supervisor.stop_all(STOP_ORDER)
                 del declared
         finally:
-            children.stop_all()
+            supervisor.stop_all(STOP_ORDER)
             progress.close()
-    if failed:
-        logs = ", ".join(str(children.logs / f"{n}.log") for n in failed)
-        raise RuntimeError(f"child process(es) {', '.join(failed)} failed: see {logs}")
+    if gave_up:
+        raise RunAbandoned(str(gave_up[0]))
     elapsed = time.monotonic() - progress.started
     summary: dict[str, Any] = {
         "run_dir": str(run_dir),
@@ -575,8 +532,24 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
         "train_success_rate_100": progress.success_rate,
         "epsilon": progress.epsilon,
         "interrupted": stop.is_set(),
+        "restarts": supervisor.restart_counts(),
+        "restart_log": supervisor.restart_log(),
     }
     return finish(cfg, run_dir, summary)
+
+
+def resume_command(argv: list[str], run_dir: Path) -> str:
+    """`rnd3qn train` with this run's arguments, continuing `run_dir` (`--resume --run-dir`)."""
+    kept: list[str] = []
+    skip = False
+    for arg in argv:
+        if skip:
+            skip = False
+        elif arg == "--run-dir":
+            skip = True
+        elif arg != "--resume" and not arg.startswith("--run-dir="):
+            kept.append(arg)
+    return shlex.join(["rnd3qn", "train", *kept, "--resume", "--run-dir", str(run_dir)])
 
 
 def main(argv: list[str]) -> int:
@@ -590,6 +563,14 @@ def main(argv: list[str]) -> int:
             summary = train_in_process(cfg, run_dir)
         else:
             summary = train_over_zenoh(cfg, run_dir)
+    except RunAbandoned as exc:
+        if checkpoint_path(run_dir).exists():
+            how = f"continue the run with: {resume_command(argv, run_dir)}"
+        else:
+            again = shlex.join(["rnd3qn", "train", *argv])
+            how = f"no checkpoint was written, start it again: {again}"
+        print(f"rnd3qn train: error: {exc}\n{how}", file=sys.stderr)
+        return 1
     except (RuntimeError, ValueError) as exc:
         print(f"rnd3qn train: error: {exc}", file=sys.stderr)
         return 1
