@@ -12,14 +12,18 @@ import time
 from pathlib import Path
 
 import pytest
+from polling import wait_for
 from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
 from agent.checkpoint import read_checkpoint
 from agent.learn import AlgoOptions, LearnConfig, checkpoint_path
 from agent.policy import OnnxPolicy
-from agent.train import TrainConfig, child_args
+from agent.train import TrainConfig, child_args, resume_command
+from recordings.reader import open_recording
+from recordings.recover import recover
 from rnd3qn.config import parse
+from wire import types
 
 
 def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
@@ -117,3 +121,136 @@ def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
     args = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")["learner"]
     assert args[0] == "learn"
     assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == algo
+
+
+KILL_STEPS, KILL_WORLDS, SEND_EVERY = 4_000, 8, 4
+VICTIMS = {
+    "router": "router",
+    "sim-0": "sim",
+    "actor-0": "act",
+    "learner": "learn",
+    "record": "record",
+}
+"""Child name -> its `rnd3qn` command."""
+
+
+def _child_pid(parent: int, command: str) -> int:
+    for pid in children(parent):
+        argv = Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")
+        if argv[3:4] == [command.encode()]:  # python -m rnd3qn.cli <command>
+            return pid
+    raise AssertionError(f"no {command} child of {parent}")
+
+
+def _batches(run: Path, tmp_path: Path) -> list[list[tuple[int, int]]]:
+    """(seq, count) of every recorded TransitionBatch, one list per recording file in order;
+    a file cut by a kill is recovered first."""
+    files = []
+    for path in sorted(run.glob("recording*.mcap"), key=lambda p: (len(p.name), p.name)):
+        fixed = tmp_path / f"recovered-{path.name}"
+        recover(path, fixed)
+        recording = open_recording(fixed)
+        files.append(
+            [
+                (int(m.message.seq), int(m.message.count))
+                for m in recording.messages()
+                if m.typename == types.TRANSITION_BATCH
+            ]
+        )
+        assert not recording.decode_errors, recording.decode_errors
+    return files
+
+
+@pytest.mark.parametrize("victim", list(VICTIMS))
+def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
+    tmp_path: Path, victim: str
+) -> None:
+    run = tmp_path / "run"
+    proc = _train(
+        "--stage", "1", "--steps", str(KILL_STEPS), "--worlds", str(KILL_WORLDS),
+        "--send-every", str(SEND_EVERY), "--eval-episodes", "1", "--algo.train-start", "300",
+        "--checkpoint-every", "20", "--run-dir", str(run), "--quiet",
+        "--record-sample",  # no rates: every transition batch is recorded
+    )  # fmt: skip
+    try:
+
+        def training() -> bool:
+            assert proc.poll() is None, proc.communicate()
+            if not checkpoint_path(run).exists():
+                return False
+            rows = (run / "learner.jsonl").read_text().splitlines()
+            return bool(rows) and json.loads(rows[-1])["updates"] > 0
+
+        wait_for(training, timeout=120, what="training", period=0.1)
+        os.kill(_child_pid(proc.pid, VICTIMS[victim]), signal.SIGKILL)
+        _, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert f"{victim} killed by SIGKILL" in err
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["restarts"][victim] == 1 and sum(summary["restarts"].values()) == 1
+    [event] = summary["restart_log"]
+    assert event["child"] == victim and event["cause"] == "killed by SIGKILL"
+    assert summary["eval"]["episodes"] == 1 and (run / "model.onnx").is_file()
+
+    received = summary["env_steps"]  # the learner's count: checkpointed replay + since
+    files = _batches(run, tmp_path)
+    if victim == "actor-0":
+        # Two actor processes, each numbering its batches from 1; the recorder saw all. Not
+        # seen: the killed one's steps since its last batch (< SEND_EVERY decisions).
+        produced = sum(count for batches in files for _, count in batches)
+        produced += (SEND_EVERY - 1) * KILL_WORLDS
+    else:
+        # One actor all along: it stops at --max-steps, so it produced fewer than
+        # KILL_STEPS + KILL_WORLDS transitions (at most one decision past the budget).
+        produced = KILL_STEPS + KILL_WORLDS - 1
+    lost = max(0, produced - received)
+    rates = sorted(
+        json.loads(row)["transitions_per_s"]
+        for row in (run / "learner.jsonl").read_text().splitlines()
+        if json.loads(row)["transitions_per_s"] > 0
+    )
+    one_second = rates[len(rates) // 2]
+    print(f"{victim}: lost at most {lost} transitions; one second of stepping: {one_second:.0f}")
+    assert lost <= one_second
+
+    if victim == "record":
+        # The cut file, recovered, holds the batches up to the kill without a hole; the new
+        # file goes on from there.
+        cut, new = files
+        seqs = [seq for seq, _ in cut]
+        assert seqs == list(range(1, len(seqs) + 1)) and seqs
+        assert new and new[0][0] > seqs[-1]
+    else:
+        assert len(files) == 1
+
+
+def test_a_child_that_will_not_stay_up_ends_the_run_with_the_resume_command(
+    tmp_path: Path,
+) -> None:
+    run = tmp_path / "run"
+    argv = ["--stage", "1", "--steps", "100000", "--worlds", "4", "--eval-episodes", "0",
+            "--max-restarts", "0", "--no-record", "--checkpoint-every", "20",
+            "--algo.train-start", "100", "--run-dir", str(run), "--quiet"]  # fmt: skip
+    proc = _train(*argv)
+    try:
+
+        def training() -> bool:
+            assert proc.poll() is None, proc.communicate()
+            return checkpoint_path(run).exists()
+
+        wait_for(training, timeout=120, what="a checkpoint", period=0.1)
+        os.kill(_child_pid(proc.pid, "sim"), signal.SIGKILL)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1
+    assert "rnd3qn train: error: sim-0 killed by SIGKILL; last lines of " in err
+    assert "| sim 0: lockstep, 4 worlds" in err  # the log's tail
+    assert err.rstrip().endswith(f"continue the run with: {resume_command(argv, run)}")
+    assert resume_command(argv, run).endswith(f"--quiet --resume --run-dir {run}")
