@@ -20,7 +20,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import queue
+import struct
 import sys
 import time
 import zlib
@@ -39,11 +41,93 @@ from wire.train import Transitions
 
 CHECKPOINT_NAME = "learner.ckpt"
 """File name of the learner checkpoint inside a run folder's `checkpoints/`."""
+JOURNAL_NAME = "learner.journal"
+"""File name of the learner's journal (what it took in since the checkpoint) beside it."""
 
 
 def checkpoint_path(run_dir: Path) -> Path:
     """Where a run folder keeps its learner checkpoint."""
     return Path(run_dir) / "checkpoints" / CHECKPOINT_NAME
+
+
+class Journal:
+    """Every transition batch and episode return the learner took in since its checkpoint.
+
+    A checkpoint holds the replay, but it is written every `checkpoint_every` updates (minutes
+    apart): a learner killed in between would lose what arrived since. So each batch it
+    ingests and each episode it applies is appended here too (CDR bytes, written through to
+    the OS at once, so a SIGKILL loses nothing written), and a resumed learner takes them in
+    again after loading the checkpoint. The file starts with the checkpoint's env-step count;
+    each checkpoint starts a new file (atomically), so a journal that does not match the
+    checkpoint's count is stale and ignored. A record cut by the kill is dropped.
+    """
+
+    _MAGIC = b"RNDJRNL1"
+    _HEAD = struct.Struct("<8sQ")  # magic, env steps of the checkpoint it follows
+    _RECORD = struct.Struct("<cI")  # kind (b"t" transitions, b"e" episode), payload length
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._file: Any = None
+        self._end = 0  # bytes of complete records found by `read`
+
+    def read(self, env_steps: int) -> list[Transitions | float]:
+        """The journal's entries if it follows a checkpoint at `env_steps` (else none)."""
+        from wire import types
+        from wire.codec import decode
+
+        try:
+            data = self.path.read_bytes()
+        except FileNotFoundError:
+            return []
+        if len(data) < self._HEAD.size or self._HEAD.unpack_from(data) != (self._MAGIC, env_steps):
+            return []
+        entries: list[Transitions | float] = []
+        at = self._end = self._HEAD.size
+        while at + self._RECORD.size <= len(data):
+            kind, size = self._RECORD.unpack_from(data, at)
+            payload = data[at + self._RECORD.size : at + self._RECORD.size + size]
+            if len(payload) < size:
+                break  # cut by the kill
+            at = self._end = at + self._RECORD.size + size
+            if kind == b"e":
+                entries.append(struct.unpack("<d", payload)[0])
+            else:
+                entries.append(Transitions.from_msg(decode(payload, types.TRANSITION_BATCH)))
+        return entries
+
+    def open(self, env_steps: int, keep: bool) -> None:
+        """Append from here on: to the entries `read` found with `keep` (a record cut by a kill
+        is cut off), else to a new file following a checkpoint at `env_steps`."""
+        self.close()
+        if keep:
+            os.truncate(self.path, self._end)
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            temp = self.path.with_name(self.path.name + ".new")
+            temp.write_bytes(self._HEAD.pack(self._MAGIC, env_steps))
+            os.replace(temp, self.path)
+        self._file = open(self.path, "ab", buffering=0)  # noqa: SIM115 (closed in close)
+
+    def transitions(self, batch: Transitions) -> None:
+        """Journal an ingested batch."""
+        from wire.codec import encode
+
+        self._write(b"t", encode(batch.to_msg()))
+
+    def episode(self, episode_return: float) -> None:
+        """Journal an applied episode return."""
+        self._write(b"e", struct.pack("<d", episode_return))
+
+    def _write(self, kind: bytes, payload: bytes) -> None:
+        if self._file is not None:
+            self._file.write(self._RECORD.pack(kind, len(payload)) + payload)
+
+    def close(self) -> None:
+        """Close the file (its content stays for the next resume)."""
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 @dataclass
@@ -131,6 +215,8 @@ class LearnerService:
         weights_every: publish weights every this many gradient updates.
         checkpoint_every: checkpoint every this many gradient updates.
         chunk: most updates per `train_chunk` call (keeps ingestion responsive).
+        journal: keep a `Journal` of what arrives between checkpoints (None: don't).
+        resume: take in the journal's entries first (when it follows the learner's checkpoint).
     """
 
     def __init__(
@@ -140,6 +226,8 @@ class LearnerService:
         weights_every: int = 100,
         checkpoint_every: int = 5_000,
         chunk: int = 16,
+        journal: Journal | None = None,
+        resume: bool = False,
     ) -> None:
         if weights_every < 1 or checkpoint_every < 1 or chunk < 1:
             raise ValueError(
@@ -163,6 +251,18 @@ class LearnerService:
         self._checkpointed_at = learner.updates
         self._loss: list[float] = []
         self._q: list[float] = []
+        self.journal = journal
+        self.journaled = 0
+        """Transitions taken in again from the journal at start."""
+        if journal is not None:
+            base = learner.env_steps
+            entries = journal.read(base) if resume else []
+            for entry in entries:
+                if isinstance(entry, float):
+                    self.end_episode(entry)
+                elif self.ingest(entry):
+                    self.journaled += entry.count
+            journal.open(base, keep=bool(entries))
 
     def ingest(self, batch: Transitions) -> bool:
         """Add one actor's batch to the replay; False (counted) if it was malformed."""
@@ -186,6 +286,8 @@ class LearnerService:
             print(f"learner: dropped a batch from {batch.actor_id}: {exc}", file=sys.stderr)
             return False
         self.received += batch.count
+        if self.journal is not None:
+            self.journal.transitions(batch)
         return True
 
     def end_episode(self, episode_return: float) -> None:
@@ -193,6 +295,8 @@ class LearnerService:
         if math.isfinite(episode_return):
             self.learner.end_episode(episode_return)
             self.episodes += 1
+            if self.journal is not None:
+                self.journal.episode(episode_return)
 
     def train_chunk(self) -> int:
         """Run up to `chunk` due updates; checkpoint when one is due. Returns updates done."""
@@ -246,7 +350,10 @@ class LearnerService:
         from agent.checkpoint import save_checkpoint
 
         self._checkpointed_at = self.learner.updates
-        return save_checkpoint(self.learner, self.checkpoint)
+        path = save_checkpoint(self.learner, self.checkpoint)
+        if self.journal is not None:
+            self.journal.open(self.learner.env_steps, keep=False)
+        return path
 
 
 def open_learner(
@@ -317,8 +424,14 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
     from wire.session import Flow
     from wire.train import weights
 
+    checkpoint = checkpoint_path(cfg.run_dir)
     service = LearnerService(
-        learner, checkpoint_path(cfg.run_dir), cfg.weights_every, cfg.checkpoint_every
+        learner,
+        checkpoint,
+        cfg.weights_every,
+        cfg.checkpoint_every,
+        journal=Journal(checkpoint.with_name(JOURNAL_NAME)),
+        resume=cfg.resume,
     )
     keys = node.keys
     inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
@@ -354,10 +467,11 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
         node.subscribe(keys.episodes_all, types.EPISODE_STATS, on_episode),
         node.serve(keys.weights, None, lambda _request: latest["weights"]),
     ]
+    journaled = f" ({service.journaled} from the journal)" if service.journaled else ""
     print(
         f"learner {cfg.learner_id}: {'resumed at' if resumed else 'fresh,'} {learner.updates} "
-        f"updates, {learner.env_steps} env steps, replay {learner.replay.transitions}, "
-        f"namespace {keys.ns}",
+        f"updates, {learner.env_steps} env steps{journaled}, replay "
+        f"{learner.replay.transitions}, namespace {keys.ns}",
         file=sys.stderr,
         flush=True,
     )
@@ -431,6 +545,8 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
         finally:
             del declared
             path = service.save()
+            if service.journal is not None:
+                service.journal.close()
             # The final counts, so that `rnd3qn train` reports every step the learner got.
             publish_stats(0.0, 0.0)
             print(

@@ -14,17 +14,19 @@ from typing import Any
 
 import numpy as np
 import pytest
+from sessiondata import transitions
 from zenoh_testing import ROOT, clean_env
 
 from agent.actor import Actor, LocalSim, task_for
 from agent.checkpoint import read_checkpoint
 from agent.dqn import preset
 from agent.evaluate import evaluate, run_episodes, summarize
-from agent.learn import AlgoOptions, checkpoint_path
+from agent.learn import AlgoOptions, Journal, LearnerService, checkpoint_path, open_learner
 from agent.replay import ReplayMemory
 from agent.train import TrainConfig, train_in_process
 from wire import types
 from wire.session import SessionConfig, open_node
+from wire.train import Transitions
 
 
 def test_actor_streams_are_continuous_across_goals() -> None:
@@ -225,3 +227,56 @@ def test_learn_and_act_over_zenoh_survive_a_killed_learner(
     final = read_checkpoint(checkpoint_path(run))
     assert int(final["counters"]["updates"]) >= saved + 200
     assert "checkpoint at" in procs.log("learner2")
+
+
+def _journaled_service(run: Path, resume: bool) -> LearnerService:
+    learner, _ = open_learner(AlgoOptions(train_start=10_000), 1, run, resume)
+    ckpt = checkpoint_path(run)
+    return LearnerService(learner, ckpt, journal=Journal(ckpt.with_name("j")), resume=resume)
+
+
+def test_a_learner_killed_between_checkpoints_loses_nothing_it_took_in(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    service = _journaled_service(run, resume=False)
+    for seq in range(1, 4):
+        assert service.ingest(Transitions.from_msg(transitions("a", seq, count=8)))
+    service.end_episode(100.0)
+    service.save()  # the checkpoint: 24 transitions, 1 episode
+    for seq in range(4, 9):
+        assert service.ingest(Transitions.from_msg(transitions("a", seq, count=8)))
+        service.end_episode(100.0 + seq)
+    lost = Transitions.from_msg(transitions("a", 9, count=8))
+    # Killed while writing the next batch: its record is cut short.
+    record = service.journal._RECORD.pack(b"t", 9_999) + b"partial"
+    with open(service.journal.path, "ab") as f:
+        f.write(record)
+    before = service.learner
+    # (no save: the process is gone)
+
+    again = _journaled_service(run, resume=True)
+    after = again.learner
+    assert again.journaled == 40 and after.env_steps == before.env_steps == 64
+    assert after.replay.transitions == before.replay.transitions
+    assert after.exploration.episodes == before.exploration.episodes == 6
+    assert after.epsilon == before.epsilon
+    # It journals on: a second kill keeps the first one's entries and the new ones.
+    assert again.ingest(lost)
+    third = _journaled_service(run, resume=True)
+    assert third.learner.env_steps == 72 and third.journaled == 48
+
+
+def test_a_journal_not_following_the_checkpoint_is_ignored(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    service = _journaled_service(run, resume=False)
+    assert service.ingest(Transitions.from_msg(transitions("a", 1, count=8)))
+    service.save()
+    journal = service.journal.path.read_bytes()
+    assert service.ingest(Transitions.from_msg(transitions("a", 2, count=8)))
+    service.save()
+    # Killed between the checkpoint and the new journal: the old one, already checkpointed.
+    service.journal.path.write_bytes(journal + service.journal.path.read_bytes()[16:])
+    again = _journaled_service(run, resume=True)
+    assert again.journaled == 0 and again.learner.env_steps == 16
+    # A run started afresh in the same folder does not take in an old journal.
+    fresh = _journaled_service(tmp_path / "run", resume=False)
+    assert fresh.journaled == 0 and fresh.learner.env_steps == 0

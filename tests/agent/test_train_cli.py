@@ -123,7 +123,7 @@ def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
     assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == algo
 
 
-KILL_STEPS, KILL_WORLDS, SEND_EVERY = 4_000, 8, 4
+KILL_STEPS, KILL_WORLDS, SEND_EVERY = 1_500, 8, 4
 VICTIMS = {
     "router": "router",
     "sim-0": "sim",
@@ -148,6 +148,7 @@ def _batches(run: Path, tmp_path: Path) -> list[list[tuple[int, int]]]:
     files = []
     for path in sorted(run.glob("recording*.mcap"), key=lambda p: (len(p.name), p.name)):
         fixed = tmp_path / f"recovered-{path.name}"
+        fixed.unlink(missing_ok=True)
         recover(path, fixed)
         recording = open_recording(fixed)
         files.append(
@@ -168,7 +169,9 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
     run = tmp_path / "run"
     proc = _train(
         "--stage", "1", "--steps", str(KILL_STEPS), "--worlds", str(KILL_WORLDS),
-        "--send-every", str(SEND_EVERY), "--eval-episodes", "1", "--algo.train-start", "300",
+        "--send-every", str(SEND_EVERY), "--algo.train-start", "100",
+        # Export and evaluation once: a killed recorder used to cost them.
+        "--eval-episodes", "1" if victim == "record" else "0",
         "--checkpoint-every", "20", "--run-dir", str(run), "--quiet",
         "--record-sample",  # no rates: every transition batch is recorded
     )  # fmt: skip
@@ -179,7 +182,10 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
             if not checkpoint_path(run).exists():
                 return False
             rows = (run / "learner.jsonl").read_text().splitlines()
-            return bool(rows) and json.loads(rows[-1])["updates"] > 0
+            if not rows or json.loads(rows[-1])["updates"] == 0:
+                return False
+            # The recorder is killed once it has closed a chunk with transitions in it.
+            return victim != "record" or any(_batches(run, tmp_path))
 
         wait_for(training, timeout=120, what="training", period=0.1)
         os.kill(_child_pid(proc.pid, VICTIMS[victim]), signal.SIGKILL)
@@ -194,7 +200,8 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
     assert summary["restarts"][victim] == 1 and sum(summary["restarts"].values()) == 1
     [event] = summary["restart_log"]
     assert event["child"] == victim and event["cause"] == "killed by SIGKILL"
-    assert summary["eval"]["episodes"] == 1 and (run / "model.onnx").is_file()
+    if victim == "record":
+        assert summary["eval"]["episodes"] == 1 and (run / "model.onnx").is_file()
 
     received = summary["env_steps"]  # the learner's count: checkpointed replay + since
     files = _batches(run, tmp_path)
