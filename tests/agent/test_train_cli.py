@@ -226,11 +226,12 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
 
     if victim == "record":
         # The cut file, recovered, holds the batches up to the kill without a hole; the new
-        # file goes on from there.
+        # one, closed cleanly at the end (it opens without recovery), goes on from there.
         cut, new = files
         seqs = [seq for seq, _ in cut]
         assert seqs == list(range(1, len(seqs) + 1)) and seqs
-        assert new and new[0][0] > seqs[-1]
+        open_recording(run / "recording-2.mcap")
+        assert all(seq > seqs[-1] for seq, _ in new)
     else:
         assert len(files) == 1
 
