@@ -498,23 +498,28 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
             )
         )
 
+    def take_in(most: int | None) -> int:
+        """Ingest up to `most` queued messages (None: all); returns how many."""
+        taken = 0
+        while most is None or taken < most:
+            try:
+                kind, msg = inbox.get_nowait()
+            except queue.Empty:
+                break
+            taken += 1
+            if kind == "t":
+                try:
+                    service.ingest(Transitions.from_msg(msg))
+                except DecodeError as exc:
+                    node.drops.drop(exc, f"transitions: {exc}")
+            else:
+                service.end_episode(float(msg.episode_return))
+        return taken
+
     with open(log_path, "a") as log:
         try:
             while not node.stop.is_set():
-                drained = 0
-                while drained < 64:
-                    try:
-                        kind, msg = inbox.get_nowait()
-                    except queue.Empty:
-                        break
-                    drained += 1
-                    if kind == "t":
-                        try:
-                            service.ingest(Transitions.from_msg(msg))
-                        except DecodeError as exc:
-                            node.drops.drop(exc, f"transitions: {exc}")
-                    else:
-                        service.end_episode(float(msg.episode_return))
+                drained = take_in(64)
                 done = service.train_chunk()
                 if service.weights_due():
                     publish_weights()
@@ -544,6 +549,7 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
                     node.stop.wait(0.002)  # idle: nothing owed, nothing arrived
         finally:
             del declared
+            take_in(None)  # what arrived before the stop is kept too
             path = service.save()
             if service.journal is not None:
                 service.journal.close()
