@@ -12,7 +12,6 @@ import json
 import platform
 import select
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -110,9 +109,9 @@ def router_endpoint(connect: str | None) -> Iterator[str]:
     if connect is not None:
         yield connect
         return
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        endpoint = f"tcp/127.0.0.1:{sock.getsockname()[1]}"
+    from rnd3qn.processes import free_endpoint
+
+    endpoint = free_endpoint()
     router = start_child(["router", "--listen", endpoint], "listening on")
     try:
         yield endpoint
