@@ -8,12 +8,18 @@ SIGINT to every child (actors first, so the learner sees their last transitions,
 a grace period, then SIGKILL for stragglers, so no orphans remain. The learner checkpoints at
 exit; the run then exports `model.onnx` from that checkpoint and evaluates it.
 
+A child that dies on the way (any of them, the embedded router too) is restarted with back-off
+(`rnd3qn.processes`, `--max-restarts` in a row), each restart printed and counted in
+summary.json; the learner comes back from its checkpoint and journal (`--resume`), a recorder
+with a new file. When a child will not stay up, the run stops with a message naming it, how it
+died, the end of its log and the `--resume` command that continues the run (docs/training.md).
+
 `--in-process` runs the same `Actor` and `LearnerService` classes in this one process without
 Zenoh (`train_in_process`), deterministic for a seed: for tests and quick experiments.
 
 Run folder (`runs/stage<N>-<UTC time>` unless `--run-dir`): config.json, checkpoints/,
 episodes.jsonl (one line per training episode), learner.jsonl (learner statistics), curves.png,
-model.onnx, eval.json, eval.csv, logs/ (children's stderr).
+model.onnx, eval.json, eval.csv, summary.json, logs/ (children's output).
 
 A training episode "succeeds" here when it reached at least one goal (episodes go on after a
 goal, so this is the training-time success rate the progress line shows).
