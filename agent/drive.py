@@ -61,6 +61,7 @@ from robot_bridge.safety import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from wire import robot as robot_msgs
 from wire import types
 from wire.codec import RejectedInput, encode, validate_point
+from wire.ratelog import RateLimitedLog
 from wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
 
 DECISION_PERIOD = 0.2
@@ -346,6 +347,7 @@ class DriveNode:
     ) -> None:
         self.node, self.driver, self.prewarm = node, driver, prewarm
         self.log = log or (lambda text: print(f"drive: {text}", flush=True))
+        self._events = RateLimitedLog(self.log)  # goals: a flood gives one line per interval
         self.cadence = ScanCadence()
         self.warm_ups = 0
         """Decisions run ahead of a scan and thrown away."""
@@ -387,7 +389,7 @@ class DriveNode:
     def _on_goal(self, msg: Any) -> None:
         x, y = robot_msgs.goal_values(msg)
         self.driver.set_goal(x, y)
-        self.log(f"goal ({x:.2f}, {y:.2f})")
+        self._events("goal", f"goal ({x:.2f}, {y:.2f})")
 
     def publish(self, decision: Decision) -> None:
         """Send one command (TwistStamped, header stamp = the scan's)."""

@@ -40,6 +40,7 @@ from robot_bridge.serial_backend import SerialBackend, SerialOptions
 from wire import robot as robot_msgs
 from wire import types
 from wire.codec import DecodeError, RejectedInput, encode
+from wire.ratelog import RateLimitedLog
 from wire.session import Node, SessionArgs, SessionConfig, run_node
 
 WATCHDOG_LIMIT = 0.5
@@ -86,18 +87,20 @@ class Bridge:
         self.odoms = 0
         """Odometry messages published."""
         self.cmd_sender: str | None = None
-        """Who sent the last cmd_vel (`sender`), logged whenever it changes."""
+        """Who sent the last cmd_vel (`sender`), logged when it changes (rate-limited: two
+        senders taking turns, or an e-stop flood, give one line per interval and a count)."""
+        self._events = RateLimitedLog(self.log)
         # The exact key: commands of other namespaces never match it.
         self._subs = [
-            node.session.declare_subscriber(keys.cmd_vel, self._on_cmd_vel),
+            node.subscribe_raw(keys.cmd_vel, self._on_cmd_vel),
             node.subscribe(keys.estop, types.BOOL, self._on_estop),
         ]
 
     def _on_cmd_vel(self, sample: Any) -> None:
         who = sender(sample)
-        if who != self.cmd_sender:  # once per new sender, not at the command rate
+        if who != self.cmd_sender:  # on a change of sender, not at the command rate
             self.cmd_sender = who
-            self.log(f"cmd_vel from {who}")
+            self._events("cmd_vel_sender", f"cmd_vel from {who}")
         try:
             self.safety.command(*robot_msgs.decode_cmd_vel(sample.payload))
         except (DecodeError, RejectedInput) as exc:
@@ -106,7 +109,7 @@ class Bridge:
     def _on_estop(self, msg: Any, sample: Any) -> None:
         self.safety.set_estop(bool(msg.data), "topic")
         state = "engaged" if msg.data else "released"
-        self.log(f"e-stop {state} by {sender(sample)} on {sample.key_expr}")
+        self._events(f"estop_{state}", f"e-stop {state} by {sender(sample)} on {sample.key_expr}")
 
     def publish_scan(self, msg: Any, payload: bytes | None = None) -> None:
         """Publish a LaserScan on `<ns>/scan` (`payload`: its CDR bytes, if already encoded)

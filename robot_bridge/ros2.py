@@ -226,7 +226,6 @@ class Ros2Backend:
     def start(self, bridge: Bridge) -> None:
         """Subscribe the robot's scan and odom (any type hash under rmw_zenoh)."""
         self._bridge = bridge
-        session = self.node.session
         for topic, typename, publish in (
             ("scan", types.LASER_SCAN, bridge.publish_scan),
             ("odom", types.ODOMETRY, bridge.publish_odom),
@@ -234,7 +233,7 @@ class Ros2Backend:
             key = self.keys[topic]
             if self.rmw:  # tolerate another hash (e.g. a robot on another ROS release)
                 key = key.rsplit("/", 1)[0] + "/*"
-            self._declared.append(session.declare_subscriber(key, self._forward(typename, publish)))
+            self._declared.append(self.node.subscribe_raw(key, self._forward(typename, publish)))
 
     # -- plane -> robot -----------------------------------------------------------------------
 

@@ -150,7 +150,7 @@ class RealtimeSim:
         self.scan_pub = node.publisher(keys.scan, Flow.SENSOR)
         self.odom_pub = node.publisher(keys.odom, Flow.SENSOR)
         self._declared = [
-            node.session.declare_subscriber(keys.cmd_vel, self._on_cmd_vel),
+            node.subscribe_raw(keys.cmd_vel, self._on_cmd_vel),
             node.subscribe(
                 keys.goal_pose, types.POSE_STAMPED, self._on_goal, max_bytes=MAX_COMMAND_BYTES
             ),

@@ -17,6 +17,7 @@ from typing import Any
 
 import zenoh
 
+from wire.ratelog import RateLimitedLog
 from wire.types import TYPESTORE, msg_class
 
 log = logging.getLogger(__name__)
@@ -102,14 +103,16 @@ def decode(data: Any, typename: str, *, max_bytes: int = DEFAULT_MAX_BYTES) -> A
 class DropCounter:
     """Thread-safe counts of dropped messages by reason (Zenoh callbacks run on its threads).
 
-    The first drop of each reason is logged as a warning, later ones only counted, so a flood of
-    garbage cannot flood the log.
+    Every drop is counted; the log gets the first drop of each reason in full, then one line
+    per reason and interval with the count held back (`wire.ratelog`), so a flood of garbage
+    cannot flood the log.
     """
 
     def __init__(self, name: str = "") -> None:
         self.name = name
         self._counts: dict[str, int] = {}
         self._lock = threading.Lock()
+        self._log = RateLimitedLog(log.warning)
 
     def drop(self, reason: str | WireError, detail: str = "") -> None:
         """Count one dropped message; `reason` is a tag or a WireError (its tag and text)."""
@@ -117,10 +120,8 @@ class DropCounter:
             detail = detail or str(reason)
             reason = reason.reason
         with self._lock:
-            first = reason not in self._counts
             self._counts[reason] = self._counts.get(reason, 0) + 1
-        if first:
-            log.warning("%sdropping a message (%s): %s", self._prefix(), reason, detail)
+        self._log(reason, f"{self._prefix()}dropping a message ({reason}): {detail}")
 
     def _prefix(self) -> str:
         return f"{self.name}: " if self.name else ""
@@ -163,15 +164,17 @@ class TwistLimits:
             raise ValueError(f"TwistLimits.reject_factor must be >= 1, got {self.reject_factor}")
 
 
-def validate_twist(v: float, omega: float, limits: TwistLimits) -> tuple[float, float]:
+def validate_twist(
+    v: float, omega: float, limits: TwistLimits, *, what: str = "cmd_vel"
+) -> tuple[float, float]:
     """The command clamped to the limits; RejectedInput for NaN, infinity or absurd values."""
     for name, value, limit in (("v", v, limits.max_linear), ("omega", omega, limits.max_angular)):
         if not math.isfinite(value):
-            raise RejectedInput("non_finite", f"cmd_vel {name} = {value} is not finite")
+            raise RejectedInput("non_finite", f"{what} {name} = {value} is not finite")
         if abs(value) > limits.reject_factor * limit:
             raise RejectedInput(
                 "out_of_range",
-                f"cmd_vel {name} = {value:g} is beyond {limits.reject_factor:g} x "
+                f"{what} {name} = {value:g} is beyond {limits.reject_factor:g} x "
                 f"the limit {limit:g}",
             )
     return (
@@ -180,7 +183,14 @@ def validate_twist(v: float, omega: float, limits: TwistLimits) -> tuple[float, 
     )
 
 
-def validate_point(x: float, y: float, *, max_abs: float = 1000.0, what: str = "goal") -> None:
+MAX_POSITION = 1000.0
+"""Largest |x| or |y| of a goal or an odometry pose accepted from the network, m: a TurtleBot3
+at 0.26 m/s needs over an hour to get that far from where its odometry started."""
+
+
+def validate_point(
+    x: float, y: float, *, max_abs: float = MAX_POSITION, what: str = "goal"
+) -> None:
     """RejectedInput unless (x, y) are finite and within `max_abs` metres of the origin."""
     for name, value in (("x", x), ("y", y)):
         if not math.isfinite(value):

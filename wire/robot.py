@@ -14,7 +14,15 @@ from typing import Any
 import numpy as np
 
 from wire import types
-from wire.codec import DecodeError, RejectedInput, decode, validate_point
+from wire.codec import (
+    MAX_POSITION,
+    DecodeError,
+    RejectedInput,
+    TwistLimits,
+    decode,
+    validate_point,
+    validate_twist,
+)
 
 LDS01_BEAMS = 360
 """Beams of an LDS-01 revolution (1 degree apart)."""
@@ -134,13 +142,22 @@ def odometry(
     )
 
 
+ODOM_TWIST_LIMITS = TwistLimits(max_linear=0.26, max_angular=2.84)
+"""The fastest TurtleBot3 (Waffle Pi's 0.26 m/s, Burger's 2.84 rad/s): odometry claiming more
+than `reject_factor` (10) times that is not a robot's."""
+
+
 def odometry_values(msg: Any) -> tuple[float, float, float, float, float]:
-    """(x, y, yaw, v, omega) of an Odometry; RejectedInput if any of them is not finite."""
+    """(x, y, yaw, v, omega) of an Odometry; RejectedInput if any of them is not finite, the
+    position is beyond `MAX_POSITION` m of the odometry origin (a goal could not be there
+    either) or the speeds beyond 10 x what a TurtleBot3 can do (`ODOM_TWIST_LIMITS`)."""
     p, q = msg.pose.pose.position, msg.pose.pose.orientation
     t = msg.twist.twist
     values = (p.x, p.y, quaternion_yaw(q.w, q.x, q.y, q.z), t.linear.x, t.angular.z)
     if not all(math.isfinite(v) for v in values):
         raise RejectedInput("non_finite", f"odometry has a non-finite value: {values}")
+    validate_point(p.x, p.y, what="odometry position")
+    validate_twist(t.linear.x, t.angular.z, ODOM_TWIST_LIMITS, what="odometry twist")
     return values
 
 
@@ -183,7 +200,7 @@ def pose_stamped(
     )
 
 
-def goal_values(msg: Any, *, max_abs: float = 1000.0) -> tuple[float, float]:
+def goal_values(msg: Any, *, max_abs: float = MAX_POSITION) -> tuple[float, float]:
     """(x, y) of a goal PoseStamped; RejectedInput unless finite and within `max_abs` m."""
     p = msg.pose.position
     validate_point(p.x, p.y, max_abs=max_abs)

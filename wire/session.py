@@ -39,8 +39,9 @@ import json5
 import tyro
 import zenoh
 
-from wire.codec import DEFAULT_MAX_BYTES, DecodeError, DropCounter, decode, encode
+from wire.codec import DEFAULT_MAX_BYTES, DecodeError, DropCounter, WireError, decode, encode
 from wire.keys import DEFAULT_NAMESPACE, Keys, validate_name, validate_namespace
+from wire.ratelog import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
@@ -353,6 +354,21 @@ class ServiceClient:
         raise TimeoutError(f"no reply from {self.key} within {self.timeout:g} s: is it running?")
 
 
+def own_key(declared: str, key: Any) -> bool:
+    """Whether a sample's or query's `key` is a concrete key inside the `declared` expression.
+
+    Zenoh delivers whatever intersects a subscription: a put on `*/cmd_vel` or `**/cmd_vel`
+    reaches the subscriber of `tb3/cmd_vel` (and of every other namespace), a put on `tb3/*`
+    every `tb3/...` subscriber, a put on `tb3/train/transitions/*` the learner's
+    `tb3/train/transitions/*`. None of those is a key of this namespace: real keys never hold
+    a wildcard (`wire.keys.validate_name` refuses `*` and `$` in every chunk).
+    """
+    text = str(key)
+    if "*" in text or "$" in text:
+        return False
+    return zenoh.KeyExpr(declared).includes(zenoh.KeyExpr(text))
+
+
 class Node:
     """An open session of one process: its keys, liveliness token, drop counts and stop flag."""
 
@@ -361,6 +377,8 @@ class Node:
         self.keys = cfg.keys
         self.role, self.node_id = role, node_id
         self.drops = DropCounter(f"{role}/{node_id}")
+        # A traceback for the first failure of a kind, then counts (a flood stays small).
+        self._errors = RateLimitedLog(lambda text: log.error(text, exc_info=True))
         self.stop = threading.Event()
         """Set by SIGINT/SIGTERM under `run_node`; a node's loop runs until it is set."""
         self.token = session.liveliness().declare_token(self.keys.alive(role, node_id))
@@ -379,8 +397,9 @@ class Node:
     ) -> zenoh.Subscriber:
         """Subscribe with decoding: `callback(msg, sample)` runs on a Zenoh thread.
 
-        Undecodable samples are counted in `drops` and skipped; an exception in the callback is
-        logged and counted (reason `callback_error`), never propagated into Zenoh.
+        Samples on another key (`own_key`) and undecodable ones are counted in `drops` and
+        skipped; an exception in the callback is counted (reason `callback_error`) and logged
+        rate-limited, never propagated into Zenoh.
         """
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -389,11 +408,29 @@ class Node:
             except DecodeError as exc:
                 self.drops.drop(exc, f"{sample.key_expr}: {exc}")
                 return
+            callback(msg, sample)
+
+        return self.subscribe_raw(key, on_sample)
+
+    def subscribe_raw(self, key: str, callback: Callable[[zenoh.Sample], None]) -> zenoh.Subscriber:
+        """Subscribe to the undecoded samples of `key` (`callback(sample)` on a Zenoh thread).
+
+        Only samples whose key is the subscriber's own (`own_key`) reach `callback`; the others
+        are counted (`foreign_key`). A `WireError` raised by the callback is counted under its
+        reason; any other exception is counted and logged rate-limited (`callback_error`).
+        """
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            if not own_key(key, sample.key_expr):
+                self.drops.drop("foreign_key", f"a sample on {sample.key_expr} reached {key}")
+                return
             try:
-                callback(msg, sample)
+                callback(sample)
+            except WireError as exc:  # the callback found the message unusable
+                self.drops.drop(exc, f"{sample.key_expr}: {exc}")
             except Exception:
-                log.exception("callback for %s failed", sample.key_expr)
                 self.drops.drop("callback_error", str(sample.key_expr))
+                self._errors("callback_error", f"callback for {sample.key_expr} failed")
 
         return self.session.declare_subscriber(key, on_sample)
 
@@ -402,24 +439,28 @@ class Node:
     ) -> zenoh.Queryable:
         """A queryable: `handler(request)` (None when `request_type` is None) returns the reply.
 
-        A malformed request is counted and answered with an error reply; so is an exception in
-        the handler (then also logged).
+        A query on a wildcard key (`own_key`) is counted and left unanswered: only a query
+        naming this key reaches the handler. A malformed request, or one the handler refuses
+        with a `WireError`, is counted under its reason and answered with an error reply; any
+        other exception in the handler is counted (`handler_error`) and logged rate-limited.
         """
 
         def on_query(query: zenoh.Query) -> None:
+            if not own_key(key, query.key_expr):
+                self.drops.drop("foreign_key", f"a query on {query.key_expr} reached {key}")
+                return
             request = None
             try:
                 if request_type is not None:
                     request = decode(query.payload or b"", request_type)
-            except DecodeError as exc:
+                payload = encode(handler(request))
+            except WireError as exc:
                 self.drops.drop(exc, f"{query.key_expr}: {exc}")
                 query.reply_err(f"bad request: {exc}")
                 return
-            try:
-                payload = encode(handler(request))
             except Exception as exc:
-                log.exception("handler for %s failed", query.key_expr)
                 self.drops.drop("handler_error", str(query.key_expr))
+                self._errors("handler_error", f"handler for {query.key_expr} failed")
                 query.reply_err(f"{type(exc).__name__}: {exc}")
                 return
             query.reply(key, payload, express=True)
@@ -439,6 +480,8 @@ class Node:
         def on_token(sample: zenoh.Sample) -> None:
             try:
                 found_role, found_id = self.keys.parse_alive(str(sample.key_expr))
+                validate_name(found_role, "role")
+                validate_name(found_id, "node id")
             except ValueError:
                 self.drops.drop("bad_liveliness_key", str(sample.key_expr))
                 return
