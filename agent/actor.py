@@ -32,10 +32,14 @@ import numpy as np
 import torch
 
 from agent.dqn import DQNConfig, build_network
-from agent.network import epsilon_greedy, load_weights_bytes
+from agent.network import epsilon_greedy, load_weights_bytes, read_weights
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from wire.codec import WireError
 from wire.session import SessionArgs, SessionConfig
 from wire.train import SensorBatch, Transitions
+
+BACKLOG_PATIENCE = 5.0
+"""Seconds an actor waits on one learner backlog reading before stepping again."""
 
 
 def task_for(stage: int, dqn: DQNConfig) -> TaskConfig:
@@ -358,11 +362,12 @@ class RemoteSim:
         self._info = node.client(keys.sim_info(sim_id), types.WORLD_INFO, timeout)
         self._seq = 0
         self.num_worlds = 0
+        self.num_beams = 0
 
     def connect(self) -> Any:
         """Ask the sim what it simulates (its WorldInfo); sets `num_worlds`."""
         info = self._info.call()
-        self.num_worlds = int(info.num_worlds)
+        self.num_worlds, self.num_beams = int(info.num_worlds), int(info.num_beams)
         return info
 
     def reset(self) -> SensorBatch:
@@ -372,7 +377,7 @@ class RemoteSim:
         result = ResetResult.from_msg(self._reset.call(reset_request(None)))
         if result.error:
             raise RuntimeError(f"sim {self.sim_id} refused the reset: {result.error}")
-        return result.observation.sensors
+        return self._checked(result.observation.sensors)
 
     def step(
         self, v: np.ndarray, omega: np.ndarray, reset: np.ndarray, new_goal: np.ndarray
@@ -385,7 +390,25 @@ class RemoteSim:
         result = StepResult.from_msg(self._step.call(command.to_msg()))
         if result.error:
             raise RuntimeError(f"sim {self.sim_id} refused a step: {result.error}")
-        return result.sensors
+        return self._checked(result.sensors)
+
+    def _checked(self, sensors: SensorBatch) -> SensorBatch:
+        """`sensors` if they are this sim's worlds with finite poses and goals (a forged or
+        stale reply: RejectedInput)."""
+        from wire.codec import RejectedInput
+
+        if sensors.num_worlds != self.num_worlds or sensors.num_beams != self.num_beams:
+            raise RejectedInput(
+                "wrong_size",
+                f"reply for {sensors.num_worlds} worlds x {sensors.num_beams} beams, sim "
+                f"{self.sim_id} has {self.num_worlds} x {self.num_beams}",
+            )
+        for name in ("odom_pose", "goal", "sim_time"):
+            if not np.isfinite(getattr(sensors, name)).all():
+                raise RejectedInput("non_finite", f"reply {name} holds a non-finite value")
+        if np.isnan(sensors.ranges).any():
+            raise RejectedInput("non_finite", "reply ranges hold NaN")
+        return sensors
 
 
 @dataclass
@@ -456,41 +479,77 @@ class Presence:
             return bool(self._alive) if node_id is None else node_id in self._alive
 
 
+@dataclass(frozen=True)
+class PolicyUpdate:
+    """A Weights message that passed the door: tensors that fit the network, sane exploration."""
+
+    tensors: dict[str, torch.Tensor]
+    """The network's state dict."""
+    version: int
+    epsilon: float
+    reward_threshold: float
+    reward_increment: float
+    backlog: int
+    """Gradient updates the learner owed when it sent them."""
+
+    @classmethod
+    def from_msg(cls, msg: Any, expected: dict[str, torch.Tensor]) -> PolicyUpdate:
+        """Check a Weights message against `expected` (the actor's state dict); RejectedInput
+        (reason for the drop counters) if it cannot be installed."""
+        from wire.codec import RejectedInput
+        from wire.train import weights_blob
+
+        epsilon = float(msg.epsilon)
+        if not 0.0 <= epsilon <= 1.0:
+            raise RejectedInput("bad_epsilon", f"weights with epsilon {epsilon:g}")
+        if int(msg.updates_due) < 0 or int(msg.version) < 0:
+            raise RejectedInput("bad_counter", "weights with a negative version or backlog")
+        try:
+            tensors = read_weights(expected, weights_blob(msg))
+        except ValueError as exc:
+            raise RejectedInput("bad_weights", str(exc)) from None
+        return cls(
+            tensors,
+            int(msg.version),
+            epsilon,
+            float(msg.reward_threshold),
+            float(msg.reward_increment),
+            int(msg.updates_due),
+        )
+
+
 class WeightsSlot:
-    """The newest Weights message received (the subscriber writes, the actor loop reads)."""
+    """The newest checked Weights received (the subscriber writes, the actor loop reads)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._latest: Any = None
+        self._latest: PolicyUpdate | None = None
         self.received = 0
         self.backlog = 0
         """The learner's backlog (updates owed) in the newest message."""
+        self.backlog_at = -math.inf
+        """When that backlog arrived (monotonic s)."""
 
-    def put(self, msg: Any) -> None:
-        """Hold `msg`, replacing an older one not taken yet (a resumed learner may restart
+    def put(self, update: PolicyUpdate) -> None:
+        """Hold `update`, replacing an older one not taken yet (a resumed learner may restart
         its version count, so arrival order wins)."""
         with self._lock:
-            self._latest = msg
+            self._latest = update
             self.received += 1
-            self.backlog = int(msg.updates_due)
+            self.backlog, self.backlog_at = update.backlog, time.monotonic()
 
-    def take(self) -> Any:
-        """The held message, once (None if nothing new arrived)."""
+    def take(self) -> PolicyUpdate | None:
+        """The held update, once (None if nothing new arrived)."""
         with self._lock:
-            msg, self._latest = self._latest, None
-            return msg
+            update, self._latest = self._latest, None
+            return update
 
 
-def install_weights(actor: Actor, msg: Any) -> None:
-    """Install a Weights message's network and exploration state into `actor`."""
-    from wire.train import weights_blob
-
+def install_weights(actor: Actor, update: PolicyUpdate) -> None:
+    """Install a checked Weights message's network and exploration state into `actor`."""
+    actor.net.load_state_dict(update.tensors)
     actor.set_policy(
-        weights_blob(msg),
-        int(msg.version),
-        float(msg.epsilon),
-        float(msg.reward_threshold),
-        float(msg.reward_increment),
+        None, update.version, update.epsilon, update.reward_threshold, update.reward_increment
     )
 
 
@@ -521,7 +580,12 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
     learners = Presence(node, "learner")
     sims = Presence(node, "sim")
     slot = WeightsSlot()
-    declared = [node.subscribe(keys.weights, types.WEIGHTS, lambda msg, _s: slot.put(msg))]
+    expected = build_network(dqn, task).state_dict()
+
+    def on_weights(msg: Any, _sample: Any) -> None:
+        slot.put(PolicyUpdate.from_msg(msg, expected))  # RejectedInput: counted by the node
+
+    declared = [node.subscribe(keys.weights, types.WEIGHTS, on_weights)]
     transitions_pub = node.publisher(keys.transitions(cfg.actor_id), Flow.BULK)
     episodes_pub = node.publisher(keys.episodes(cfg.actor_id), Flow.BULK)
     weights_client = node.client(keys.weights, types.WEIGHTS, timeout=2.0)
@@ -537,6 +601,10 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                 if actor is None:
                     actor = Actor(task, dqn, sim.num_worlds, cfg.actor_id, cfg.seed)
                 actor.start(sim.reset())
+            except WireError as exc:
+                node.drops.drop(exc, f"sim {cfg.sim_id}: {exc}")
+                node.stop.wait(0.5)
+                continue
             except (TimeoutError, RuntimeError) as exc:
                 _log(cfg, f"sim {cfg.sim_id} not ready: {exc}")
                 node.stop.wait(0.5)
@@ -548,22 +616,36 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                     if actor.weights_version == 0:
                         # A new learner answers a get with its latest weights at once.
                         try:
-                            install_weights(actor, weights_client.call())
+                            install_weights(
+                                actor, PolicyUpdate.from_msg(weights_client.call(), expected)
+                            )
+                        except WireError as exc:
+                            node.drops.drop(exc, f"weights reply: {exc}")
+                            node.stop.wait(0.2)
+                            continue
                         except (TimeoutError, RuntimeError) as exc:
                             _log(cfg, f"no weights yet ({exc})")
                             node.stop.wait(0.2)
                             continue
                 if cfg.max_backlog is not None and slot.backlog > cfg.max_backlog:
-                    if learners.alive():
-                        node.stop.wait(0.002)  # the learner catches up, then publishes
+                    # A learner catching up publishes again within a second or two; a backlog
+                    # not refreshed for BACKLOG_PATIENCE s (a gone learner, a forged message)
+                    # stops holding the actor.
+                    fresh = time.monotonic() - slot.backlog_at < BACKLOG_PATIENCE
+                    if learners.alive() and fresh:
+                        node.stop.wait(0.002)
                         continue
-                    slot.backlog = 0  # that learner is gone: a new one starts afresh
+                    slot.backlog = 0
                 if steps % cfg.weights_every == 0:
                     msg = slot.take()
                     if msg is not None:
                         install_weights(actor, msg)
                 try:
                     records = actor.run_step(sim)
+                except WireError as exc:  # a reply that is not a step of this sim
+                    node.drops.drop(exc, f"step reply: {exc}")
+                    actor.drain()
+                    break
                 except (TimeoutError, RuntimeError) as exc:
                     _log(cfg, f"lost sim {cfg.sim_id}: {exc}")
                     actor.drain()  # those steps' worlds restart; their streams break cleanly

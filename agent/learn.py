@@ -33,12 +33,24 @@ import torch
 
 from agent.dqn import PRESETS, DQNConfig, Learner, preset
 from agent.exploration import EpsilonConfig
-from wire.codec import DecodeError
+from agent.inbound import (
+    EpisodeLedger,
+    TaskBounds,
+    check_episode,
+    check_replay,
+    check_transitions,
+)
+from wire.codec import DecodeError, RejectedInput
 from wire.session import SessionArgs, SessionConfig
 from wire.train import Transitions
 
 CHECKPOINT_NAME = "learner.ckpt"
 """File name of the learner checkpoint inside a run folder's `checkpoints/`."""
+
+
+INBOX_MESSAGES = 4096
+"""Messages received and not yet handled that the learner holds; more are counted and dropped
+(a flood must not take the learner's memory)."""
 
 
 def checkpoint_path(run_dir: Path) -> Path:
@@ -159,19 +171,30 @@ class LearnerService:
         """Transitions rejected (malformed)."""
         self.episodes = 0
         """Episodes applied to the epsilon schedule by this process."""
+        self.unproven = 0
+        """Episode reports pushed out of the waiting line: no delivered episode matched them."""
+        self.bounds = TaskBounds.for_task(learner.task)
+        self.ledger = EpisodeLedger()
         self._published_at = -1
         self._checkpointed_at = learner.updates
         self._loss: list[float] = []
         self._q: list[float] = []
 
     def ingest(self, batch: Transitions) -> bool:
-        """Add one actor's batch to the replay; False (counted) if it was malformed."""
+        """Add one actor's batch to the replay; False (counted in `dropped`) if it fails the
+        door (`agent.inbound.check_transitions`): nothing of it is stored."""
         try:
-            if batch.obs_dim != self.learner.replay.obs_dim:
-                raise ValueError(
-                    f"obs_dim {batch.obs_dim}, the learner's states have "
-                    f"{self.learner.replay.obs_dim}"
-                )
+            self.admit(batch)
+        except RejectedInput:
+            return False
+        return True
+
+    def admit(self, batch: Transitions) -> list[Any]:
+        """Check a batch from the network and add it to the replay; RejectedInput (the batch
+        counted in `dropped`, nothing stored) if it fails. Returns the episode reports its
+        transitions prove (`EpisodeLedger`), to apply with `apply_episode`."""
+        try:
+            check_transitions(batch, self.bounds)
             self.learner.add_batch(
                 batch.obs,
                 batch.action.astype(np.int64),
@@ -181,18 +204,35 @@ class LearnerService:
                 batch.truncated,
                 stream_id(batch.actor_id, batch.world),
             )
-        except ValueError as exc:
+        except RejectedInput:
             self.dropped += batch.count
-            print(f"learner: dropped a batch from {batch.actor_id}: {exc}", file=sys.stderr)
-            return False
+            raise
+        except ValueError as exc:  # the replay's own checks: the door should have caught it
+            self.dropped += batch.count
+            raise RejectedInput("replay_refused", str(exc)) from None
         self.received += batch.count
-        return True
+        return self.ledger.delivered(batch)
 
     def end_episode(self, episode_return: float) -> None:
         """One actor's episode ended: update the shared epsilon."""
         if math.isfinite(episode_return):
             self.learner.end_episode(episode_return)
             self.episodes += 1
+
+    def report_episode(self, msg: Any) -> list[Any]:
+        """Check an EpisodeStats from the network (RejectedInput if it fails the door or no
+        room is left to hold it); returns the reports now proven by delivered transitions
+        (`EpisodeLedger`), to apply with `apply_episode` (it may be among them, or wait for
+        its transitions)."""
+        check_episode(msg, self.bounds)
+        proven, pushed_out = self.ledger.report(msg)
+        if pushed_out is not None:
+            self.unproven += 1
+        return proven
+
+    def apply_episode(self, msg: Any) -> None:
+        """Apply a proven EpisodeStats to the shared epsilon."""
+        self.end_episode(float(msg.episode_return))
 
     def train_chunk(self) -> int:
         """Run up to `chunk` due updates; checkpoint when one is due. Returns updates done."""
@@ -246,19 +286,35 @@ class LearnerService:
         from agent.checkpoint import save_checkpoint
 
         self._checkpointed_at = self.learner.updates
+        try:  # only validated state is checkpointed (the door lets nothing else in)
+            check_replay(self.learner.replay, self.bounds)
+        except RejectedInput as exc:
+            print(f"learner: checkpoint not written, the replay fails: {exc}", file=sys.stderr)
+            return None
         return save_checkpoint(self.learner, self.checkpoint)
 
 
 def open_learner(
     options: AlgoOptions, task_stage: int, run_dir: Path, resume: bool
 ) -> tuple[Learner, bool]:
-    """A new Learner, or the run folder's checkpointed one with `resume` (True if resumed)."""
+    """A new Learner, or the run folder's checkpointed one with `resume` (True if resumed).
+
+    CheckpointError if the checkpoint is unreadable or its replay holds what the door
+    (`agent.inbound`) would not have let in."""
     from agent.actor import task_for
-    from agent.checkpoint import load_learner
+    from agent.checkpoint import CheckpointError, load_learner
 
     path = checkpoint_path(run_dir)
     if resume and path.exists():
-        return load_learner(path), True
+        learner = load_learner(path)
+        try:
+            check_replay(learner.replay, TaskBounds.for_task(learner.task))
+        except RejectedInput as exc:
+            raise CheckpointError(
+                f"{path} cannot be resumed: its replay fails validation ({exc}); start a new "
+                "run (another --run-dir, no --resume)"
+            ) from None
+        return learner, True
     if resume:
         print(f"learner: no checkpoint at {path} yet, starting fresh", file=sys.stderr)
     dqn = options.dqn_config()
@@ -292,6 +348,7 @@ class LearnConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
+        from rnd3qn.config import check_folder
         from wire.keys import validate_name
 
         if self.stage not in (1, 2, 3, 4):
@@ -305,6 +362,7 @@ class LearnConfig:
             raise ValueError(f"--stats-period must be > 0 s, got {self.stats_period}")
         validate_name(self.learner_id, "--learner-id")
         self.zenoh.validate()
+        check_folder(Path(self.run_dir), "--run-dir")
 
 
 def run_learner(cfg: LearnConfig, node: Any) -> int:
@@ -313,19 +371,29 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
     from wire.session import Flow
     from wire.train import weights
 
-    learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
+    try:
+        learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
+    except ValueError as exc:  # CheckpointError: one line, as for a bad flag
+        print(f"rnd3qn learn: error: {exc}", file=sys.stderr, flush=True)
+        return 2
     service = LearnerService(
         learner, checkpoint_path(cfg.run_dir), cfg.weights_every, cfg.checkpoint_every
     )
     keys = node.keys
-    inbox: queue.SimpleQueue[tuple[str, Any]] = queue.SimpleQueue()
+    inbox: queue.Queue[tuple[str, Any]] = queue.Queue(INBOX_MESSAGES)
     latest: dict[str, Any] = {}
 
+    def queue_for_loop(kind: str, msg: Any) -> None:
+        try:
+            inbox.put_nowait((kind, msg))
+        except queue.Full:
+            node.drops.drop("inbox_full", f"{INBOX_MESSAGES} messages wait already")
+
     def on_transitions(msg: Any, _sample: Any) -> None:
-        inbox.put(("t", msg))
+        queue_for_loop("t", msg)
 
     def on_episode(msg: Any, _sample: Any) -> None:
-        inbox.put(("e", msg))
+        queue_for_loop("e", msg)
 
     weights_pub = node.publisher(keys.weights, Flow.BULK)
     stats_pub = node.publisher(keys.learner_stats, Flow.BULK)
@@ -391,13 +459,18 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
                     except queue.Empty:
                         break
                     drained += 1
-                    if kind == "t":
-                        try:
-                            service.ingest(Transitions.from_msg(msg))
-                        except DecodeError as exc:
-                            node.drops.drop(exc, f"transitions: {exc}")
-                    else:
-                        service.end_episode(float(msg.episode_return))
+                    try:
+                        if kind == "t":
+                            proven = service.admit(Transitions.from_msg(msg))
+                        else:
+                            proven = service.report_episode(msg)
+                    except (DecodeError, RejectedInput) as exc:
+                        node.drops.drop(
+                            exc, f"{'transitions' if kind == 't' else 'episode'}: {exc}"
+                        )
+                        continue
+                    for episode in proven:
+                        service.apply_episode(episode)
                 done = service.train_chunk()
                 if service.weights_due():
                     publish_weights()
@@ -412,6 +485,7 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
                         "replay_size": learner.replay.transitions,
                         "received": service.received,
                         "dropped": service.dropped,
+                        "drops": node.drops.counts,
                         "epsilon": learner.epsilon,
                         "episodes": learner.exploration.episodes,
                         "updates_per_s": (learner.updates - counted[0]) / span,
@@ -431,7 +505,8 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
             # The final counts, so that `rnd3qn train` reports every step the learner got.
             publish_stats(0.0, 0.0)
             print(
-                f"learner {cfg.learner_id}: checkpoint at {learner.updates} updates -> {path}",
+                f"learner {cfg.learner_id}: checkpoint at {learner.updates} updates -> {path}; "
+                f"{node.drops}",
                 file=sys.stderr,
                 flush=True,
             )

@@ -14,6 +14,7 @@ Weights travel between processes as `.npz` bytes of the state dict (numpy arrays
 from __future__ import annotations
 
 import io
+import zipfile
 from collections.abc import Sequence
 from itertools import pairwise
 
@@ -101,28 +102,57 @@ def weights_to_bytes(net: nn.Module) -> bytes:
     return buffer.getvalue()
 
 
-def load_weights_bytes(net: nn.Module, data: bytes) -> None:
-    """Load `.npz` bytes from `weights_to_bytes` into `net`, checking names and shapes.
+MAX_WEIGHT = 1e6
+"""Largest |value| accepted in received weights: trained ones stay within a few tens."""
+_NPY_HEADER = 4096
+"""Room for the header of one `.npy` member of an archive, bytes."""
 
-    Raises ValueError if the bytes are not an npz archive or do not match the network.
-    """
+
+def read_weights(expected: dict[str, torch.Tensor], data: bytes) -> dict[str, torch.Tensor]:
+    """The tensors of `.npz` bytes from `weights_to_bytes`, checked against `expected` (a
+    network's state dict): the same names and shapes, floating point, finite, within
+    +-`MAX_WEIGHT`. Every member's declared size is checked before anything is read, so a small
+    archive cannot unpack into gigabytes. ValueError (nothing loaded) otherwise."""
     try:
+        with zipfile.ZipFile(io.BytesIO(data)) as archive:
+            members = {info.filename.removesuffix(".npy"): info for info in archive.infolist()}
+            if len(members) != len(archive.infolist()) or set(members) != set(expected):
+                missing = sorted(set(expected) - set(members))
+                extra = sorted(set(members) - set(expected))[:5]
+                raise ValueError(
+                    f"weights do not match the network: missing {missing}, unexpected {extra}"
+                )
+            for name, info in members.items():
+                if info.file_size > expected[name].numel() * 8 + _NPY_HEADER:
+                    raise ValueError(f"weights for {name!r} unpack to {info.file_size} bytes")
         with np.load(io.BytesIO(data), allow_pickle=False) as archive:
             arrays = {name: archive[name] for name in archive.files}
-    except (ValueError, OSError, EOFError) as exc:
-        raise ValueError(f"weights are not a valid .npz archive: {exc}") from exc
-    expected = net.state_dict()
-    if set(arrays) != set(expected):
-        missing = sorted(set(expected) - set(arrays))
-        extra = sorted(set(arrays) - set(expected))
-        raise ValueError(f"weights do not match the network: missing {missing}, unexpected {extra}")
+    except ValueError:
+        raise
+    except Exception as exc:  # untrusted bytes: zipfile and numpy raise assorted errors
+        raise ValueError(f"weights are not a valid .npz archive: {exc}") from None
+    tensors = {}
     for name, tensor in expected.items():
-        if tuple(arrays[name].shape) != tuple(tensor.shape):
+        array = arrays[name]
+        if tuple(array.shape) != tuple(tensor.shape):
             raise ValueError(
-                f"weights for {name!r} have shape {arrays[name].shape}, the network needs "
+                f"weights for {name!r} have shape {array.shape}, the network needs "
                 f"{tuple(tensor.shape)}: were they made with other layer widths?"
             )
-    net.load_state_dict({name: torch.from_numpy(a.copy()) for name, a in arrays.items()})
+        if not np.issubdtype(array.dtype, np.floating):
+            raise ValueError(f"weights for {name!r} are {array.dtype}, not floating point")
+        if not np.isfinite(array).all() or np.abs(array).max(initial=0.0) > MAX_WEIGHT:
+            raise ValueError(f"weights for {name!r} hold a non-finite or absurd value")
+        tensors[name] = torch.from_numpy(array.astype(np.float32))
+    return tensors
+
+
+def load_weights_bytes(net: nn.Module, data: bytes) -> None:
+    """Load `.npz` bytes from `weights_to_bytes` into `net` (`read_weights` checks them).
+
+    Raises ValueError, leaving `net` as it was, if the bytes do not fit the network.
+    """
+    net.load_state_dict(read_weights(net.state_dict(), data))
 
 
 def epsilon_greedy(

@@ -109,6 +109,11 @@ class TrainConfig:
             raise ValueError(f"--eval-episodes must be >= 0, got {self.eval_episodes}")
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir (the run to continue)")
+        if self.resume and not checkpoint_path(self.run_dir).is_file():
+            raise ValueError(
+                f"--resume: no checkpoint at {checkpoint_path(self.run_dir)}: give the folder "
+                "of the run to continue, or drop --resume to start a new one"
+            )
         self.zenoh.validate()
         parse_samples(self.record_sample, self.zenoh.keys, "--record-sample")
 

@@ -280,8 +280,13 @@ class Following:
     that takes a recorder held up for minutes; a `drive` whose recorder is stuck that long
     stops for stale scans, the safe side."""
 
-    def __init__(self, node: Node, on_sample: Callable[[zenoh.Sample], None]) -> None:
-        self._on_sample = on_sample
+    def __init__(
+        self,
+        node: Node,
+        on_sample: Callable[[zenoh.Sample], None],
+        on_undeclare: Callable[[], None] = lambda: None,
+    ) -> None:
+        self._on_sample, self._on_undeclare = on_sample, on_undeclare
         self._subscriber = node.session.declare_subscriber(
             node.keys.everything, zenoh.handlers.FifoChannel(_QUEUE_SAMPLES)
         )
@@ -304,6 +309,7 @@ class Following:
 
     def undeclare(self) -> None:
         """End the subscription; returns once what was queued has been handed over."""
+        self._on_undeclare()
         with contextlib.suppress(zenoh.ZError):  # the session may be closed already
             self._subscriber.undeclare()
         self._thread.join(timeout=30.0)
@@ -313,8 +319,9 @@ def follow_namespace(node: Node, on_payload: Callable[[str, bytes, int], None]) 
     """Call `on_payload(key, payload, receive_ns)` for every sample under `<ns>/**`, and for the
     WorldInfo of every sim, asked for when its liveliness token appears (running ones included).
 
-    Calls come from threads of this module (one for samples, one per sim asked); they end with
-    `undeclare()` of the returned subscription, or when the session closes.
+    Calls come from one thread of this module for samples and Zenoh's threads for the infos
+    (`InfoRequests`); they end with `undeclare()` of the returned subscription, or when the
+    session closes.
     """
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -324,31 +331,86 @@ def follow_namespace(node: Node, on_payload: Callable[[str, bytes, int], None]) 
         if sample.kind == zenoh.SampleKind.PUT:  # a delete carries no message
             on_payload(str(sample.key_expr), sample.payload.to_bytes(), now)
 
-    def ask_info(sim_id: str) -> None:
-        # A sim's token appears as soon as its session opens, seconds before its info
-        # queryable (the MuJoCo world is built in between): ask until it answers.
-        for _ in range(_INFO_ATTEMPTS):
-            try:
-                replies = node.session.get(node.keys.sim_info(sim_id), timeout=2.0)
-                answered = False
-                for reply in replies:
-                    if reply.ok is not None:
-                        now = time.time_ns()
-                        on_payload(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), now)
-                        answered = True
-            except zenoh.ZError:  # the session closed
-                return
-            if answered or node.session.is_closed():
-                return
-            time.sleep(_INFO_RETRY_S)
+    asker = InfoRequests(node, on_payload)
 
     def on_sim(role: str, sim_id: str, alive: bool) -> None:
-        if alive:
-            threading.Thread(target=ask_info, args=(sim_id,), daemon=True).start()
+        (asker.want if alive else asker.forget)(sim_id)
 
-    following = Following(node, on_sample)
+    following = Following(node, on_sample, on_undeclare=asker.close)
     node.watch_alive(on_sim, role="sim")
     return following
+
+
+class InfoRequests:
+    """Asks sims for their WorldInfo, from one thread whatever the number of sims.
+
+    A sim's token appears as soon as its session opens, seconds before its info queryable (the
+    MuJoCo world is built in between): each sim is asked every `_INFO_RETRY_S` s until it
+    answers, `_INFO_ATTEMPTS` times at most. Gets do not block (replies come on Zenoh's
+    threads), and at most `MAX_SIMS` sims wait for an answer at a time: a flood of fake sim
+    tokens costs a bounded number of gets, never a thread each (the excess is counted in the
+    node's drops as `too_many_sims`).
+    """
+
+    MAX_SIMS = 64
+
+    def __init__(self, node: Node, on_payload: Callable[[str, bytes, int], None]) -> None:
+        self.node, self._on_payload = node, on_payload
+        self._lock = threading.Lock()
+        self._waiting: dict[str, int] = {}  # sim id -> attempts left
+        self._wake = threading.Event()
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name="sim-info", daemon=True)
+        self._thread.start()
+
+    def want(self, sim_id: str) -> None:
+        """Ask `sim_id` for its info (again, if it was asked before: a restarted sim)."""
+        with self._lock:
+            if sim_id not in self._waiting and len(self._waiting) >= self.MAX_SIMS:
+                self.node.drops.drop("too_many_sims", f"sim token {sim_id} not asked")
+                return
+            self._waiting[sim_id] = _INFO_ATTEMPTS
+        self._wake.set()
+
+    def close(self) -> None:
+        """Stop asking (the thread ends within a retry period)."""
+        self._closed = True
+        self._wake.set()
+
+    def forget(self, sim_id: str) -> None:
+        """`sim_id` is gone: stop asking it."""
+        with self._lock:
+            self._waiting.pop(sim_id, None)
+
+    def _answered(self, sim_id: str, reply: zenoh.Reply) -> None:
+        if reply.ok is None:
+            return
+        with self._lock:
+            if self._waiting.pop(sim_id, None) is None:
+                return  # answered already (two replies in flight)
+        self._on_payload(str(reply.ok.key_expr), reply.ok.payload.to_bytes(), time.time_ns())
+
+    def _run(self) -> None:
+        while not (self._closed or self.node.session.is_closed()):
+            self._wake.wait(_INFO_RETRY_S)
+            self._wake.clear()
+            with self._lock:
+                for sim_id in list(self._waiting):
+                    self._waiting[sim_id] -= 1
+                    if self._waiting[sim_id] < 0:
+                        del self._waiting[sim_id]
+                due = list(self._waiting)
+            for sim_id in due:
+                try:
+                    self.node.session.get(
+                        self.node.keys.sim_info(sim_id),
+                        lambda reply, sim_id=sim_id: self._answered(sim_id, reply),
+                        timeout=2.0,
+                    )
+                except zenoh.ZError:  # the session closed
+                    return
+            if due:
+                time.sleep(_INFO_RETRY_S)  # not sooner, whatever the tokens do
 
 
 def summary_lines(stats: dict[str, KeyStats], paths: list[Path], seconds: float) -> list[str]:

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import os
 import sys
 import threading
 import time
@@ -35,7 +34,7 @@ from recordings.recorder import (
     session_metadata,
     summary_lines,
 )
-from rnd3qn.config import save_config
+from rnd3qn.config import check_folder, save_config
 from wire.session import Node
 
 RECORDING_NAME = "recording.mcap"
@@ -68,17 +67,9 @@ class RecordOptions:
     """Run folder for config.json and the recording (default runs/<command>-<UTC time>)."""
 
     def validate(self) -> None:
-        """ValueError if `--run-dir` cannot be a folder: it, or its nearest existing parent, is
-        not a writable directory."""
-        if self.run_dir is None or not self.record:
-            return
-        existing = self.run_dir
-        while not existing.exists() and existing != existing.parent:
-            existing = existing.parent
-        if not existing.is_dir() or not os.access(existing, os.W_OK | os.X_OK):
-            raise ValueError(
-                f"--run-dir {str(self.run_dir)!r}: {str(existing)!r} is not a writable folder"
-            )
+        """ValueError if `--run-dir` cannot be a folder to write in (made here if missing)."""
+        if self.run_dir is not None and self.record:
+            check_folder(self.run_dir, "--run-dir")
 
     def recording_dir(self, command: str) -> Path | None:
         """The run folder to record into (`--run-dir`, else a new dated one); None with

@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any, TypeVar
@@ -45,6 +46,20 @@ def command_help(doc: str | None) -> str | None:
     return "\n\n".join(
         [paragraphs[0], *(["Examples:\n" + "\n".join(examples)] if examples else [])]
     )
+
+
+def check_folder(path: Path, flag: str) -> Path:
+    """Make `path` a folder (parents too) and check that files can be written in it; ValueError
+    with one line naming `flag` if not (a file in the way, /proc, no permission)."""
+    probe = path / f".rnd3qn-write-check.{os.getpid()}"
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ValueError(f"{flag} {str(path)!r} cannot be a folder to write in: {reason}") from None
+    return path
 
 
 def parse(cls: type[T], argv: list[str], prog: str, description: str | None = None) -> T:

@@ -73,8 +73,10 @@ class SimConfig:
         if not self.cmd_timeout > 0:
             raise ValueError(f"--cmd-timeout must be > 0 s, got {self.cmd_timeout}")
         validate_name(self.sim_id, "--sim-id")
+        self.resolved_world()  # ValueError naming what --world accepts
         self.zenoh.validate()
-        self.rec.validate()
+        if not self.render:  # a picture writes no run folder
+            self.rec.validate()
 
     def resolved_world(self):
         from simulator.worlds import resolve_world, stage

@@ -82,9 +82,16 @@ class LockstepSim:
                 "wrong_size",
                 f"step for {command.num_worlds} worlds, this sim has {self.sim.num_worlds}",
             )
-        for name, values in (("v", command.v), ("omega", command.omega)):
+        robot = self.sim.robot
+        limits = (
+            ("v", command.v, robot.max_linear_speed),
+            ("omega", command.omega, robot.max_angular_speed),
+        )
+        for name, values, limit in limits:
             if not np.isfinite(values).all():
                 raise RejectedInput("non_finite", f"step {name} has a non-finite value")
+            if (np.abs(values) > TwistLimits.reject_factor * limit).any():
+                raise RejectedInput("out_of_range", f"step {name} beyond 10 x the robot's {limit}")
         with self._lock:
             sensors = self.sim.step(
                 command.v.astype(np.float64),

@@ -42,7 +42,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from rnd3qn.config import parse
+from rnd3qn.config import check_folder, parse
 from wire.keys import DEFAULT_NAMESPACE, validate_namespace
 
 PROG = "rnd3qn secure"
@@ -121,6 +121,7 @@ class SecureInitConfig:
             _port(endpoint)
         if not 1 <= self.days <= 3650:
             raise ValueError(f"--days must be 1..3650, got {self.days}")
+        check_folder(self.directory, "DIR")
         existing = [n for n in output_names(self.usrpwd) if (self.directory / n).exists()]
         if existing and not self.force:
             raise ValueError(

@@ -259,3 +259,41 @@ def test_node_closes_its_session_on_exit(session_config: SessionConfig) -> None:
         session = node.session
         raise RuntimeError("body failed")
     assert session.is_closed()
+
+
+@pytest.mark.parametrize("wildcard", ["*/cmd_vel", "**/cmd_vel", "{ns}/*", "{ns}/**"])
+def test_wildcard_puts_reach_no_subscriber_and_are_counted(
+    session_config: SessionConfig, wildcard: str
+) -> None:
+    ns = session_config.namespace
+    with open_node(session_config, "test", "robot") as node:
+        decoded, raw = Inbox(), []
+        node.subscribe(node.keys.cmd_vel, types.TWIST_STAMPED, decoded)
+        node.subscribe_raw(node.keys.cmd_vel, raw.append)
+        with open_node(session_config, "test", "attacker") as attacker:
+            hostile = wildcard.format(ns=ns)
+            attacker.session.put(hostile, encode(robot.twist_stamped(0.2, 1.0)))
+            attacker.session.put(node.keys.cmd_vel, encode(robot.twist_stamped(0.1, 0.0)))
+            # Both subscribers counted the wildcard sample, then took the real one.
+            wait_for(lambda: len(decoded) == 1 and len(raw) == 1)
+            wait_for(lambda: node.drops.counts.get("foreign_key") == 2)
+        assert decoded.items[0][1] == node.keys.cmd_vel
+        assert str(raw[0].key_expr) == node.keys.cmd_vel
+
+
+def test_wildcard_queries_reach_no_service(session_config: SessionConfig) -> None:
+    ns = session_config.namespace
+    with open_node(session_config, "test", "sim") as node:
+        calls: list[object] = []
+        node.serve(
+            node.keys.sim_info("s1"),
+            None,
+            lambda request: calls.append(request) or robot.estop(True),
+        )
+        with open_node(session_config, "test", "attacker") as attacker:
+            for hostile in ("*/sim/s1/info", f"{ns}/sim/*/info", f"{ns}/**"):
+                assert list(attacker.session.get(hostile, timeout=0.5)) == []
+            replies = list(attacker.session.get(node.keys.sim_info("s1"), timeout=5.0))
+        assert len(replies) == 1 and replies[0].ok is not None
+        assert len(calls) == 1
+        assert node.drops.counts == {"foreign_key": 3}
