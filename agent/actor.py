@@ -682,7 +682,7 @@ def main(argv: list[str]) -> int:
     def body(node: Any) -> int:
         _log(cfg, f"driving sim {cfg.sim_id}, stage {cfg.stage}, namespace {node.keys.ns}")
         code = run_actor(cfg, node, dqn)
-        _log(cfg, f"stopped after {time.monotonic() - started:.1f} s")
+        _log(cfg, f"stopped after {time.monotonic() - started:.1f} s; {node.drops}")
         return code
 
     return run_node(cfg.zenoh, "actor", cfg.actor_id, body)

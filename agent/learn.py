@@ -389,10 +389,17 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
         except queue.Full:
             node.drops.drop("inbox_full", f"{INBOX_MESSAGES} messages wait already")
 
-    def on_transitions(msg: Any, _sample: Any) -> None:
+    def sent_by_its_actor(msg: Any, sample: Any) -> None:
+        # `<ns>/train/<kind>/<actor>`: the actor named inside is the one whose key it came on.
+        if str(sample.key_expr).rsplit("/", 1)[-1] != msg.actor_id:
+            raise RejectedInput("wrong_actor", f"actor {msg.actor_id[:40]!r} on {sample.key_expr}")
+
+    def on_transitions(msg: Any, sample: Any) -> None:
+        sent_by_its_actor(msg, sample)
         queue_for_loop("t", msg)
 
-    def on_episode(msg: Any, _sample: Any) -> None:
+    def on_episode(msg: Any, sample: Any) -> None:
+        sent_by_its_actor(msg, sample)
         queue_for_loop("e", msg)
 
     weights_pub = node.publisher(keys.weights, Flow.BULK)
@@ -486,6 +493,7 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
                         "received": service.received,
                         "dropped": service.dropped,
                         "drops": node.drops.counts,
+                        "unproven_episodes": service.unproven,
                         "epsilon": learner.epsilon,
                         "episodes": learner.exploration.episodes,
                         "updates_per_s": (learner.updates - counted[0]) / span,
@@ -506,7 +514,7 @@ def run_learner(cfg: LearnConfig, node: Any) -> int:
             publish_stats(0.0, 0.0)
             print(
                 f"learner {cfg.learner_id}: checkpoint at {learner.updates} updates -> {path}; "
-                f"{node.drops}",
+                f"{node.drops}; {service.unproven} episode reports no transitions proved",
                 file=sys.stderr,
                 flush=True,
             )

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.inbound import TaskBounds
 from agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learner
 from agent.robots import robot_spec
 from recordings.recorder import parse_samples
@@ -471,7 +472,10 @@ def _start_router(children: Children, endpoint: str, timeout: float = 15.0) -> N
     raise RuntimeError(f"the router on {endpoint} did not start: {log or 'no output'}")
 
 
-def _episode_record(msg: Any) -> dict[str, Any]:
+def _episode_record(msg: Any, bounds: TaskBounds) -> dict[str, Any]:
+    from agent.inbound import check_episode
+
+    check_episode(msg, bounds)  # RejectedInput: counted by the node, kept out of the log
     return {
         "actor": msg.actor_id,
         "world": int(msg.world),
@@ -517,6 +521,9 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     from wire.session import open_node, stop_on_signals
 
     save_config(cfg, run_dir / "config.json")
+    from agent.actor import task_for
+
+    bounds = TaskBounds.for_task(task_for(cfg.stage, cfg.algo.dqn_config()))
     children = Children(run_dir)
     stop = threading.Event()
     progress = Progress(run_dir)
@@ -553,7 +560,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                     node.subscribe(
                         node.keys.episodes_all,
                         types.EPISODE_STATS,
-                        lambda msg, _s: progress.episode(_episode_record(msg)),
+                        lambda msg, _s: progress.episode(_episode_record(msg, bounds)),
                     ),
                 ]
                 for name, args in child_args(cfg, run_dir, endpoint).items():

@@ -24,6 +24,7 @@ SUITES: dict[str, str] = {
     "wire": "simulator.wire_bench",
     "drive": "robot_bridge.bench",
     "record": "recordings.bench",
+    "fuzz": "agent.fuzz",
 }
 
 
