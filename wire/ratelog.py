@@ -48,8 +48,8 @@ class RateLimitedLog:
                 return False
             self._last[reason] = now
             held = self._held.pop(reason, 0)
-        if held:
-            text = f"{text} ({held} more '{reason}' in the last {now - (last or now):.0f} s)"
+        if held and last is not None:
+            text = f"{text} ({held} more '{reason}' in the last {now - last:.0f} s)"
         self.emit(text)
         return True
 

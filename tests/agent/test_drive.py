@@ -159,6 +159,12 @@ def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None
     assert driver.decide().status == "driving"
     with pytest.raises(RejectedInput):
         driver.on_odom(odom_msg(math.nan))
+    pose = driver.pose
+    with pytest.raises(RejectedInput, match="odometry position"):  # no robot gets that far
+        driver.on_odom(odom_msg(3.4e38))
+    with pytest.raises(RejectedInput, match="odometry twist"):
+        driver.on_odom(robot_msgs.odometry(0.0, 0.0, 0.0, 30.0, 0.0))
+    assert driver.pose == pose  # refused poses are not taken
     bad = scan_msg()
     bad.angle_increment = 0.0
     with pytest.raises(RejectedInput):

@@ -231,15 +231,7 @@ def test_resume_refuses_a_checkpoint_whose_replay_fails(
 ) -> None:
     batch, _ = experience
     learner = Learner(DQN, TASK)
-    learner.add_batch(
-        batch.obs,
-        batch.action.astype(np.int64),
-        batch.reward.astype(np.float64),
-        batch.next_obs,
-        batch.terminated,
-        batch.truncated,
-        batch.world.astype(np.int64),
-    )
+    assert LearnerService(learner).ingest(batch)
     check_replay(learner.replay, BOUNDS)
     learner.replay._action[3] = 7  # what the old door let through
     with pytest.raises(RejectedInput):
