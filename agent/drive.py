@@ -213,7 +213,8 @@ class Driver:
             self._scan = scan
 
     def on_odom(self, msg: Any) -> None:
-        """Take an Odometry; RejectedInput if it holds a non-finite value."""
+        """Take an Odometry; RejectedInput if it holds a value no robot reports
+        (`wire.robot.odometry_values`)."""
         x, y, yaw, _, _ = robot_msgs.odometry_values(msg)
         with self._lock:
             self.pose, self._odom_at = (x, y, yaw), self.clock()
@@ -357,20 +358,12 @@ class DriveNode:
         self._publishing = threading.Lock()  # scans (Zenoh thread) and stops (loop) both publish
         self.status = ""
         self._subs = [
-            node.subscribe(keys.scan, types.LASER_SCAN, self._guard(self._on_scan)),
-            node.subscribe(keys.odom, types.ODOMETRY, self._guard(self._on_odom)),
-            node.subscribe(keys.goal_pose, types.POSE_STAMPED, self._guard(self._on_goal)),
+            # A RejectedInput raised by a handler is counted by the node under its reason.
+            node.subscribe(keys.scan, types.LASER_SCAN, lambda m, _: self._on_scan(m)),
+            node.subscribe(keys.odom, types.ODOMETRY, lambda m, _: self._on_odom(m)),
+            node.subscribe(keys.goal_pose, types.POSE_STAMPED, lambda m, _: self._on_goal(m)),
             node.subscribe(keys.estop, types.BOOL, lambda m, _: driver.set_estop(m.data)),
         ]
-
-    def _guard(self, handler: Callable[[Any], None]) -> Callable[[Any, Any], None]:
-        def call(msg: Any, sample: Any) -> None:
-            try:
-                handler(msg)
-            except RejectedInput as exc:
-                self.node.drops.drop(exc, f"{sample.key_expr}: {exc}")
-
-        return call
 
     def _on_scan(self, msg: Any) -> None:
         # Decide right here, on the Zenoh thread that delivered the scan: handing it to the loop

@@ -278,24 +278,20 @@ class ThreadWatch:
         self._thread.join()
 
 
-def _wait_for_roles(node: Any, roles: set[str], deadline: float) -> None:
-    seen: set[str] = set()
-    lock = threading.Lock()
+def _wait_for_training(node: Any, deadline: float) -> None:
+    """Until the learner reports transitions received: its subscriptions, the actor's and the
+    sim's services are all declared by then, so no payload is sent before its receiver."""
+    started = threading.Event()
 
-    def on_token(role: str, _id: str, alive: bool) -> None:
-        if alive:
-            with lock:
-                seen.add(role)
+    def on_stats(msg: Any, _sample: Any) -> None:
+        if int(msg.transitions_received) > 0:
+            started.set()
 
-    sub = node.watch_alive(on_token)
-    while time.monotonic() < deadline:
-        with lock:
-            if roles <= seen:
-                break
-        time.sleep(0.1)
+    sub = node.subscribe(node.keys.learner_stats, types.LEARNER_STATS, on_stats)
+    ok = started.wait(max(0.0, deadline - time.monotonic()))
     sub.undeclare()
-    if not roles <= seen:
-        raise RuntimeError(f"the run did not start: no {sorted(roles - seen)} within the time")
+    if not ok:
+        raise RuntimeError("the run did not start training within the time")
 
 
 def flood(node: Any, cfg: FuzzConfig, sent: dict[str, int], replies: dict[str, int]) -> list[Any]:
@@ -350,10 +346,12 @@ def run(cfg: FuzzConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
         started = time.monotonic()
         try:
             with open_node(session, "fuzz", "0") as node:
-                _wait_for_roles(node, {"learner", "actor", "sim", "recorder"}, started + 120.0)
+                _wait_for_training(node, started + 180.0)
                 log(f"{PROG}: run up after {time.monotonic() - started:.0f} s, flooding")
                 tokens = flood(node, cfg, sent, replies)
                 log(f"{PROG}: flood sent after {time.monotonic() - started:.0f} s")
+                if train.poll() is not None:  # late payloads then reached no receiver
+                    raise RuntimeError("the run ended before the flood: give more --steps")
                 for token in tokens:
                     token.undeclare()
                 code = train.wait(timeout=1800)

@@ -37,6 +37,7 @@ from recordings.reader import RecordingError
 from recordings.recover import recover
 from rnd3qn.config import parse, to_jsonable
 from wire.keys import Keys
+from wire.ratelog import RateLimitedLog
 from wire.session import Node, SessionArgs, SessionConfig, run_node
 
 PROG = "rnd3qn record"
@@ -287,6 +288,8 @@ class Following:
         on_undeclare: Callable[[], None] = lambda: None,
     ) -> None:
         self._on_sample, self._on_undeclare = on_sample, on_undeclare
+        # A traceback for the first failure, then one count per interval.
+        self._errors = RateLimitedLog(lambda text: log.error(text, exc_info=True))
         self._subscriber = node.session.declare_subscriber(
             node.keys.everything, zenoh.handlers.FifoChannel(_QUEUE_SAMPLES)
         )
@@ -305,7 +308,7 @@ class Following:
             try:
                 self._on_sample(sample)
             except Exception:  # one bad sample must not end the recording
-                log.exception("handling %s failed", sample.key_expr)
+                self._errors("handling", f"handling {sample.key_expr} failed")
 
     def undeclare(self) -> None:
         """End the subscription; returns once what was queued has been handed over."""

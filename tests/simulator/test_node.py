@@ -345,3 +345,28 @@ def test_realtime_stamps_go_on_through_a_physics_reset(
         assert sim.sensors.physics_reset[0] and sim.sensors.sim_time[0] == 0.0
         stamps.append(sim.stamp_ns())
     assert np.diff(stamps).tolist() == [50_000_000] * 4  # one odometry period each
+
+
+def test_wildcard_cmd_vel_does_not_drive_the_sim(session_config: SessionConfig) -> None:
+    ns, endpoint = session_config.namespace, session_config.connect[0]
+    sim = SimProcess(endpoint, ns, "--realtime", "--stage", "1")
+    try:
+        with open_node(session_config, "test", "attacker") as node:
+            odoms = Stream(node, node.keys.odom, types.ODOMETRY)
+            odoms.wait(2)
+            command = encode(robot_msgs.twist_stamped(0.2, 1.0))
+            block = zenoh.CongestionControl.BLOCK
+            t0 = time.monotonic()
+            for _ in range(10):
+                for hostile in ("*/cmd_vel", "**/cmd_vel", f"{ns}/*", f"{ns}/**"):
+                    node.session.put(hostile, command, congestion_control=block)
+                time.sleep(0.1)
+            assert all(abs(m.twist.twist.linear.x) < 1e-3 for m in odoms.since(t0))
+            t1 = time.monotonic()
+            drive(node, 0.2, 0.0, 1.0)  # the real key still drives it
+            assert any(m.twist.twist.linear.x > 0.1 for m in odoms.since(t1))
+    finally:
+        status, err = sim.stop()
+    assert status == 0
+    # cmd_vel got all 40; goal_pose the 20 on `<ns>/*` and `<ns>/**` (the payload never mattered)
+    assert "dropped 60 (foreign_key=60)" in err, err
