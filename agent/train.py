@@ -42,6 +42,7 @@ from typing import Any
 
 import numpy as np
 
+from agent.inbound import TaskBounds
 from agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learner
 from agent.robots import robot_spec
 from recordings.recorder import parse_samples
@@ -119,6 +120,11 @@ class TrainConfig:
             raise ValueError(f"--eval-episodes must be >= 0, got {self.eval_episodes}")
         if self.resume and self.run_dir is None:
             raise ValueError("--resume needs --run-dir (the run to continue)")
+        if self.resume and not checkpoint_path(self.run_dir).is_file():
+            raise ValueError(
+                f"--resume: no checkpoint at {checkpoint_path(self.run_dir)}: give the folder "
+                "of the run to continue, or drop --resume to start a new one"
+            )
         self.zenoh.validate()
         parse_samples(self.record_sample, self.zenoh.keys, "--record-sample")
 
@@ -390,7 +396,10 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
     return children
 
 
-def _episode_record(msg: Any) -> dict[str, Any]:
+def _episode_record(msg: Any, bounds: TaskBounds) -> dict[str, Any]:
+    from agent.inbound import check_episode
+
+    check_episode(msg, bounds)  # RejectedInput: counted by the node, kept out of the log
     return {
         "actor": msg.actor_id,
         "world": int(msg.world),
@@ -476,6 +485,9 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     from wire.session import open_node, stop_on_signals
 
     save_config(cfg, run_dir / "config.json")
+    from agent.actor import task_for
+
+    bounds = TaskBounds.for_task(task_for(cfg.stage, cfg.algo.dqn_config()))
     supervisor = Supervisor(run_dir / "logs", "rnd3qn train")
     stop = threading.Event()
     progress = Progress(run_dir)
@@ -515,7 +527,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                     node.subscribe(
                         node.keys.episodes_all,
                         types.EPISODE_STATS,
-                        lambda msg, _s: progress.episode(_episode_record(msg)),
+                        lambda msg, _s: progress.episode(_episode_record(msg, bounds)),
                     ),
                 ]
                 progress.started = time.monotonic()
