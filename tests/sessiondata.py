@@ -59,18 +59,22 @@ def learner_stats(n: int) -> Any:
 
 
 def transitions(actor: str, seq: int, count: int = 4, obs_dim: int = 28) -> Any:
-    """A TransitionBatch of `count` transitions of worlds 0..count-1."""
+    """A TransitionBatch of `count` transitions of worlds 0..count-1, inside what a stage's task
+    can produce (so the learner's door lets them in)."""
     rng = np.random.default_rng(seq)
+    obs, next_obs = rng.random((count, obs_dim)), rng.random((count, obs_dim))
+    # the last entry is the nearest beam's index: whole numbers, as the task's states hold
+    obs[:, -1], next_obs[:, -1] = rng.integers(0, obs_dim - 4, (2, count))
     return train.Transitions(
         actor_id=actor,
         seq=seq,
         weights_version=seq,
         world=np.arange(count),
         step=np.full(count, seq),
-        obs=rng.random((count, obs_dim)),
+        obs=obs,
         action=rng.integers(0, 5, count),
         reward=rng.normal(size=count),
-        next_obs=rng.random((count, obs_dim)),
+        next_obs=next_obs,
         terminated=np.zeros(count, bool),
         truncated=np.zeros(count, bool),
     ).to_msg()
