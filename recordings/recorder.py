@@ -33,7 +33,7 @@ import tyro
 import zenoh
 
 from recordings.mcap_writer import RotationPolicy, Schemas, SessionWriter, numbered_path
-from recordings.reader import RecordingError
+from recordings.reader import ReadLimits, RecordingError
 from recordings.recover import recover
 from rnd3qn.config import parse, to_jsonable
 from wire.keys import Keys
@@ -83,8 +83,11 @@ class RecordConfig:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
-        if self.chunk_size <= 0:
-            raise ValueError(f"--chunk-size must be > 0 bytes, got {self.chunk_size}")
+        if not 0 < self.chunk_size <= ReadLimits().max_chunk_bytes:
+            raise ValueError(
+                f"--chunk-size must be > 0 and at most {ReadLimits().max_chunk_bytes} bytes "
+                f"(what the reader accepts), got {self.chunk_size}"
+            )
         if not self.flush_interval > 0:
             raise ValueError(f"--flush-interval must be > 0 s, got {self.flush_interval}")
         if self.model is not None and not self.model.is_file():
@@ -436,7 +439,7 @@ def _recover(source: Path, dest: Path) -> int:
         report = recover(source, dest)
     except RecordingError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
-        return 1
+        return 2
     state = "was complete" if report.complete else f"stopped at byte {report.stopped_at}"
     print(
         f"{PROG}: recovered {report.messages} messages from {report.chunks} chunks of {source} "

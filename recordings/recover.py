@@ -4,6 +4,11 @@ The input is read front to back with the MCAP stream reader, one record at a tim
 kept only when it is complete and its CRC matches. Reading stops at the first record that is cut
 short or unreadable, and everything before it (schemas, channels, messages, metadata,
 attachments) is written again, unchanged, into a new file with a summary and footer.
+
+Reading is bounded as in `recordings.reader` (`ReadLimits`): a record longer than the limit, a
+chunk claiming or expanding to more than the chunk limit, or holding more records than the
+memory limit allows cannot come from a recorder cut short, so the file is refused
+(`RecordingError`) instead of recovered up to it.
 """
 
 from __future__ import annotations
@@ -13,11 +18,17 @@ from pathlib import Path
 
 from mcap.exceptions import EndOfFile
 from mcap.records import Attachment, Channel, Chunk, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from recordings.mcap_writer import DurableFile
-from recordings.reader import DAMAGED_DATA_ERRORS, RecordingError, check_magic
+from recordings.reader import (
+    DAMAGED_DATA_ERRORS,
+    MAGIC,
+    ReadLimits,
+    RecordingError,
+    check_magic,
+    records,
+)
 
 
 @dataclass(frozen=True)
@@ -76,10 +87,13 @@ class _Copier:
             )
 
 
-def recover(source: Path, dest: Path, *, chunk_size: int = 1 << 20) -> RecoveryReport:
+def recover(
+    source: Path, dest: Path, *, chunk_size: int = 1 << 20, limits: ReadLimits | None = None
+) -> RecoveryReport:
     """Rewrite `source` (possibly truncated) into a valid MCAP file at `dest`.
 
-    Raises RecordingError when `source` is missing, empty or not MCAP, or `dest` exists.
+    Raises RecordingError when `source` is missing, empty or not MCAP, past the reader's
+    `limits`, or `dest` exists.
     """
     check_magic(source)
     if dest.exists():
@@ -91,19 +105,14 @@ def recover(source: Path, dest: Path, *, chunk_size: int = 1 << 20) -> RecoveryR
     with open(source, "rb") as raw:
         out = DurableFile(dest)
         try:
-            reader = StreamReader(raw, emit_chunks=True)
-            records = reader.records
+            raw.seek(len(MAGIC))
+            stream = records(raw, limits or ReadLimits(), str(source))
             writer: Writer | None = None
             copier: _Copier | None = None
             while True:
                 offset = raw.tell()
                 try:
-                    record = next(records)
-                    inner = (
-                        breakup_chunk(record, validate_crc=True)
-                        if isinstance(record, Chunk)
-                        else [record]
-                    )
+                    record, inner = next(stream)
                 except StopIteration:
                     break
                 except EndOfFile:

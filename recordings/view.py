@@ -720,7 +720,7 @@ def _view_live(cfg: ViewConfig, node: Node) -> int:
 
 
 def main(argv: list[str]) -> int:
-    """View a file (or --live); 1 with a one-line message for a bad recording."""
+    """View a file (or --live); 2 with a one-line message for a bad recording."""
     cfg = parse(ViewConfig, argv, prog=PROG, description=__doc__.splitlines()[0])
     try:
         if cfg.live:
@@ -733,4 +733,4 @@ def main(argv: list[str]) -> int:
         return _view_file(cfg)
     except RecordingError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
-        return 1
+        return 2

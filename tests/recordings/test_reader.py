@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import re
 import subprocess
+import sys
 from pathlib import Path
 
+import lz4.frame
 import pytest
+from craftedmcap import crafted_file, tiny_messages, zstd_zeros
 from mcap.writer import Writer
 from sessiondata import T0, assert_same, plain, session, write_session
-from zenoh_testing import run_cli
+from zenoh_testing import ROOT, clean_env, run_cli
 
 from recordings.mcap_writer import Schemas, SessionWriter
-from recordings.reader import RecordingError, open_recording
+from recordings.reader import ReadLimits, RecordingError, open_recording
 from wire import codec, robot, types
 
 
@@ -89,7 +92,7 @@ def test_bad_files_raise_recording_error(tmp_path: Path) -> None:
 
 def _assert_one_line_error(proc: subprocess.CompletedProcess[str], prog: str, path: Path) -> None:
     lines = proc.stderr.strip().splitlines()
-    assert proc.returncode == 1, proc.stderr
+    assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and "Traceback" not in proc.stderr, proc.stderr
     assert lines[0].startswith(f"rnd3qn {prog}: error: {path}: ")
 
@@ -113,3 +116,105 @@ def test_recover_cli(tmp_path: Path) -> None:
     _assert_one_line_error(
         run_cli("record", "--recover", str(not_mcap), str(tmp_path / "x.mcap")), "record", not_mcap
     )
+
+
+def _refused_at_open(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Files whose summary or footer lies: refused before any chunk is read."""
+    content = tiny_messages(10)
+    size = len(crafted_file(tmp_path / "probe.mcap", content, messages=10).read_bytes())
+    cases = {
+        "huge_claim": ({"index_claimed_size": 3 << 30}, "claims 3221225472 bytes uncompressed"),
+        "footer_past_eof": ({"summary_start": size + 1000}, "footer puts the summary at byte"),
+        "footer_huge": ({"summary_start": 1 << 63}, "outside the"),
+        "chunk_past_eof": ({"index_offset": size - 10}, "lies outside the data section"),
+        "chunk_twice": ({"index_copies": 2}, "overlaps the chunk before it"),
+        "metadata_past_eof": ({"metadata_offset": size * 2}, "metadata 'session' at byte"),
+    }
+    return {
+        name: (crafted_file(tmp_path / f"{name}.mcap", content, messages=10, **kw), message)
+        for name, (kw, message) in cases.items()
+    }
+
+
+def _refused_while_reading(tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """Files whose chunk lies about what it holds: refused at that chunk, within the limits."""
+    bomb = 256 << 20
+    return {
+        "zstd_bomb": (
+            crafted_file(tmp_path / "zstd.mcap", compressed=zstd_zeros(bomb), claimed_size=1000),
+            "decompresses to more than the 1000 bytes it claims",
+        ),
+        "lz4_bomb": (
+            crafted_file(
+                tmp_path / "lz4.mcap",
+                compressed=lz4.frame.compress(bytes(bomb)),
+                compression="lz4",
+                claimed_size=1000,
+            ),
+            "decompresses to more than the 1000 bytes it claims",
+        ),
+        "tiny_records": (
+            crafted_file(tmp_path / "tiny.mcap", tiny_messages(1_000_000), messages=1_000_000),
+            "more records than the reader's memory limit",
+        ),
+    }
+
+
+def test_crafted_offsets_and_claims_are_refused_at_open(tmp_path: Path) -> None:
+    for name, (path, message) in _refused_at_open(tmp_path).items():
+        with pytest.raises(RecordingError, match=message):
+            open_recording(path)
+            pytest.fail(f"{name} was opened")
+
+
+def test_bombs_and_floods_of_records_are_refused_at_their_chunk(tmp_path: Path) -> None:
+    for path, message in _refused_while_reading(tmp_path).values():
+        recording = open_recording(path)
+        with pytest.raises(RecordingError, match=message):
+            list(recording.messages())
+    # The same chunk of tiny records within a smaller budget, and a chunk inside every limit.
+    tiny = crafted_file(tmp_path / "t.mcap", tiny_messages(100), messages=100)
+    assert len(list(open_recording(tiny).messages(decode=False))) == 100
+    small = ReadLimits(max_memory_bytes=100 * 278 - 1)  # 22 bytes + 256: 99 records fit
+    with pytest.raises(RecordingError, match="memory limit of 27799 bytes"):
+        list(open_recording(tiny, small).messages())
+    with pytest.raises(RecordingError, match="over the reader's limit of 1000 bytes"):
+        open_recording(tiny, ReadLimits(max_chunk_bytes=1000))
+
+
+def _peak_rss_mb(argv: list[str]) -> tuple[subprocess.CompletedProcess[str], float]:
+    """Run `rnd3qn ARGV` in a fresh Python whose only child it is, and its peak RSS in MB."""
+    probe = (
+        "import resource, subprocess, sys; "
+        "p = subprocess.run(sys.argv[1:], capture_output=True, text=True); "
+        "sys.stdout.write(p.stdout); sys.stderr.write(p.stderr); "
+        "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, file=sys.stderr); "
+        "sys.exit(p.returncode)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", probe, sys.executable, "-m", "rnd3qn.cli", *argv],
+        capture_output=True,
+        text=True,
+        env=clean_env(),
+        cwd=ROOT,
+        timeout=300,
+    )
+    *lines, rss_kb = proc.stderr.strip().splitlines()
+    proc.stderr = "\n".join(lines) + "\n"
+    return proc, int(rss_kb) / 1024
+
+
+def test_cli_refuses_crafted_files_in_one_line_within_bounded_memory(tmp_path: Path) -> None:
+    """`view` and `record --recover` on every crafted file: exit 2, one line, and (a generous
+    bound, the measured peak is in docs/benchmarks.md) far less memory than the bombs hold."""
+    cases = {**_refused_at_open(tmp_path), **_refused_while_reading(tmp_path)}
+    for name, (path, message) in cases.items():
+        proc, rss = _peak_rss_mb(["view", str(path), "--save", str(tmp_path / f"{name}.rrd")])
+        _assert_one_line_error(proc, "view", path)
+        assert re.search(message, proc.stderr) and rss < 400, (name, rss, proc.stderr)
+        out = tmp_path / f"{name}-fixed.mcap"
+        if name in ("zstd_bomb", "lz4_bomb", "tiny_records"):
+            proc, rss = _peak_rss_mb(["record", "--recover", str(path), str(out)])
+            _assert_one_line_error(proc, "record", path)
+            assert re.search(message, proc.stderr) and rss < 400, (name, rss, proc.stderr)
+            assert not out.exists()
