@@ -163,6 +163,19 @@ def _decompress(chunk: Chunk, limits: ReadLimits, where: str) -> bytes:
     return data
 
 
+def _record_count(data: bytes, where: str) -> int:
+    head = struct.Struct("<BQ")
+    offset = count = 0
+    while offset < len(data):
+        if offset + _RECORD_HEAD > len(data):
+            raise McapError(f"{where} ends inside a record header")
+        offset += _RECORD_HEAD + head.unpack_from(data, offset)[1]
+        count += 1
+    if offset != len(data):
+        raise McapError(f"{where} holds a record running past its end")
+    return count
+
+
 def chunk_records(
     chunk: Chunk, limits: ReadLimits, where: str, *, validate_crc: bool = False
 ) -> list[McapRecord]:
@@ -173,14 +186,20 @@ def chunk_records(
     data = _decompress(chunk, limits, where)
     if validate_crc and chunk.uncompressed_crc not in (0, zlib.crc32(data)):
         raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
+    # Count the records by their headers first: a chunk of millions of tiny records is refused
+    # before millions of Python objects are made of it.
+    count = _record_count(data, where)
+    cost = len(data) - count * _RECORD_HEAD + count * RECORD_COST
+    if cost > limits.max_memory_bytes:
+        raise RecordingError(
+            f"{where} holds {count} records, more than the reader's memory limit of "
+            f"{limits.max_memory_bytes} bytes allows: refusing the file"
+        )
     stream = ReadDataStream(io.BytesIO(data))
     records: list[McapRecord] = []
-    cost = 0
     while stream.count < len(data):
         opcode, length = stream.read1(), stream.read8()
         start = stream.count
-        if length > len(data) - start:
-            raise McapError(f"{where} holds a record running past its end")
         record: McapRecord | None = None
         if opcode == Opcode.MESSAGE:
             record = Message.read(stream, length)
@@ -193,12 +212,6 @@ def chunk_records(
             raise McapError(f"{where} holds a record longer than its length says")
         if padding:
             stream.read(padding)
-        cost += length + RECORD_COST
-        if cost > limits.max_memory_bytes:
-            raise RecordingError(
-                f"{where} holds more records than the reader's memory limit of "
-                f"{limits.max_memory_bytes} bytes allows: refusing the file"
-            )
         if record is not None:
             records.append(record)
     return records
