@@ -136,7 +136,7 @@ class _OpenFile:
     stream: DurableFile
     writer: Writer
     schema_ids: dict[str, int] = field(default_factory=dict)
-    channel_ids: dict[str, int] = field(default_factory=dict)
+    channel_ids: dict[tuple[str, str | None], int] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)
     first_log_time: int | None = None
 
@@ -144,9 +144,11 @@ class _OpenFile:
 class SessionWriter:
     """Writes a session's messages into one MCAP file, or a numbered series when rotating.
 
-    One channel per key expression (metadata: `key`, `type`, and the `offered_qos_profiles`
-    the ROS 2 profile requires, left empty). A key whose type is unknown (`typename=None`) gets
-    a channel with no schema (MCAP schema id 0): its bytes are kept, but no tool can decode them.
+    One channel per key expression and type (metadata: `key`, `type`, and the
+    `offered_qos_profiles` the ROS 2 profile requires, left empty): a key sent two types
+    (cmd_vel: TwistStamped or Twist) has two channels of the same topic. A key whose type is
+    unknown (`typename=None`) gets a channel with no schema (MCAP schema id 0): its bytes are
+    kept, but no tool can decode them.
     Not thread-safe: the recorder serialises calls.
     """
 
@@ -191,7 +193,7 @@ class SessionWriter:
         return _OpenFile(path=path, stream=stream, writer=writer)
 
     def _channel(self, f: _OpenFile, key: str, typename: str | None) -> int:
-        channel_id = f.channel_ids.get(key)
+        channel_id = f.channel_ids.get((key, typename))
         if channel_id is not None:
             return channel_id
         schema_id = 0
@@ -210,7 +212,7 @@ class SessionWriter:
             schema_id=schema_id,
             metadata={"key": key, "type": typename or "", "offered_qos_profiles": ""},
         )
-        f.channel_ids[key] = channel_id
+        f.channel_ids[key, typename] = channel_id
         return channel_id
 
     def write(self, key: str, typename: str | None, data: bytes, log_time_ns: int) -> None:

@@ -1,9 +1,11 @@
 """`rnd3qn record`: write everything published under a namespace to MCAP, as it arrives.
 
 Subscribes to `<ns>/**` and writes every sample's payload, untouched, on a channel named after
-its key expression, typed by the wire contract (`wire.keys`). A key the contract does not list
-is still recorded, on a channel without a schema (its bytes kept, undecodable by tools). Sims
-are asked for their WorldInfo when they appear (liveliness), so the file also holds the arena.
+its key expression, typed by the wire contract (`wire.keys`); a key that may carry two types
+(cmd_vel: TwistStamped or Twist) gets a channel per type, each sample on the one it was sent
+as. A key the contract does not list is still recorded, on a channel without a schema (its bytes
+kept, undecodable by tools). Sims are asked for their WorldInfo when they appear (liveliness),
+so the file also holds the arena.
 SIGINT/SIGTERM close the file cleanly (summary and footer); a SIGKILL loses at most the chunk in
 progress, which is closed every `--flush-interval` seconds. `--recover IN OUT` rewrites a file
 cut short that way into a valid one.
@@ -36,6 +38,7 @@ from recordings.mcap_writer import RotationPolicy, Schemas, SessionWriter, numbe
 from recordings.reader import ReadLimits, RecordingError
 from recordings.recover import recover
 from rnd3qn.config import parse, to_jsonable
+from wire.codec import sent_type
 from wire.keys import Keys
 from wire.session import Node, SessionArgs, SessionConfig, run_node
 
@@ -194,8 +197,8 @@ class KeyStats:
 class _Route:
     """What the recorder knows about one concrete key."""
 
-    typename: str | None
-    """Message type from the wire contract; None for a key outside it."""
+    typenames: tuple[str, ...]
+    """Message types from the wire contract, its own first; empty for a key outside it."""
     interval_ns: int
     """Minimum time between two kept messages (`--sample`); 0 keeps all."""
     last_kept_ns: int | None = None
@@ -226,7 +229,7 @@ class Recorder:
     def _route(self, key: str) -> _Route:
         expr = zenoh.KeyExpr(key)
         interval = next((ns for pattern, ns in self._samples if pattern.includes(expr)), 0)
-        return _Route(self.keys.message_type(key), interval)
+        return _Route(self.keys.message_types(key), interval)
 
     def record(self, key: str, data: bytes, log_time_ns: int) -> None:
         """Write one payload received on `key` (sampling applied); thread-safe."""
@@ -245,7 +248,9 @@ class Recorder:
                 return
             route.last_kept_ns = log_time_ns
             try:
-                self.writer.write(key, route.typename, data, log_time_ns)
+                # A key of two types (cmd_vel) gets a channel per type it was sent as.
+                typename = sent_type(data, route.typenames)
+                self.writer.write(key, typename, data, log_time_ns)
             except OSError as exc:
                 self._fail(exc)
                 return

@@ -49,7 +49,7 @@ from recordings.reader import RecordedMessage, RecordingError, open_recording
 from recordings.recorder import follow_namespace
 from rnd3qn.config import parse
 from wire import robot, train, types
-from wire.codec import DecodeError, RejectedInput, decode
+from wire.codec import DecodeError, RejectedInput, decode, sent_type
 from wire.session import Node, SessionArgs, SessionConfig, run_node, stop_on_signals
 
 PROG = "rnd3qn view"
@@ -331,6 +331,7 @@ class SessionLogger:
             types.LASER_SCAN: self._scan,
             types.ODOMETRY: self._odom,
             types.TWIST_STAMPED: self._cmd_vel,
+            types.TWIST: self._cmd_vel,
             types.POSE_STAMPED: self._goal,
             types.BOOL: self._estop,
             types.WORLD_INFO: self._world_info,
@@ -693,7 +694,7 @@ def _view_live(cfg: ViewConfig, node: Node) -> int:
     lock = threading.Lock()
 
     def on_payload(key: str, data: bytes, receive_ns: int) -> None:
-        typename = node.keys.message_type(key)
+        typename = sent_type(data, node.keys.message_types(key))
         try:
             message = None if typename is None else decode(data, typename)
         except DecodeError as exc:

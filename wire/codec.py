@@ -99,6 +99,21 @@ def decode(data: Any, typename: str, *, max_bytes: int = DEFAULT_MAX_BYTES) -> A
     return msg
 
 
+def sent_type(data: Any, typenames: tuple[str, ...]) -> str | None:
+    """The type a payload was sent as, for a key that may carry several (cmd_vel: TwistStamped
+    or Twist): the first of `typenames` it decodes as, else the first (bytes that decode as none
+    stay under the key's own type, counted as undecodable by readers). A key of one type is
+    answered without decoding; None for no types (a key outside the contract)."""
+    if len(typenames) > 1:
+        for typename in typenames:
+            try:
+                decode(data, typename)
+            except DecodeError:
+                continue
+            return typename
+    return typenames[0] if typenames else None
+
+
 class DropCounter:
     """Thread-safe counts of dropped messages by reason (Zenoh callbacks run on its threads).
 

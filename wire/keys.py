@@ -86,6 +86,13 @@ class KeySpec:
     """`topic` (pub/sub) or `service` (a queryable)."""
     request: str | None = None
     """For a service: the type of the query payload (None: the query carries no payload)."""
+    alternatives: tuple[str, ...] = ()
+    """Other types a sender may publish there, told apart by decoding (`sent_type`)."""
+
+    @property
+    def typenames(self) -> tuple[str, ...]:
+        """Every type the samples may carry, the contract's own first."""
+        return (self.typename, *self.alternatives)
 
     def matches(self, relative_key: str) -> bool:
         """Whether a concrete key (namespace removed) fits this pattern."""
@@ -99,7 +106,7 @@ class KeySpec:
 KEY_SPECS: tuple[KeySpec, ...] = (
     KeySpec("scan", types.LASER_SCAN),
     KeySpec("odom", types.ODOMETRY),
-    KeySpec("cmd_vel", types.TWIST_STAMPED),
+    KeySpec("cmd_vel", types.TWIST_STAMPED, alternatives=(types.TWIST,)),
     KeySpec("goal_pose", types.POSE_STAMPED),
     KeySpec("estop", types.BOOL),
     KeySpec("imu", types.IMU),
@@ -116,7 +123,8 @@ KEY_SPECS: tuple[KeySpec, ...] = (
 """Every key pattern with its payload type: what the recorder writes as MCAP channels.
 
 `cmd_vel` carries TwistStamped (TurtleBot3 on Jazzy); a Humble robot's bridge takes plain
-`geometry_msgs/msg/Twist` there instead (see `wire.robot.decode_cmd_vel`).
+`geometry_msgs/msg/Twist` there instead (see `wire.robot.decode_cmd_vel`), and so does the sim:
+the recorder files each sample under the type it was sent as (`wire.codec.sent_type`).
 """
 
 
@@ -260,6 +268,12 @@ class Keys:
         """Type name of the samples on a concrete key, or None if the key is not in the contract."""
         spec = self.spec_for(key)
         return None if spec is None else spec.typename
+
+    def message_types(self, key: str) -> tuple[str, ...]:
+        """Every type the samples on a concrete key may carry, the contract's own first; empty
+        if the key is not in the contract."""
+        spec = self.spec_for(key)
+        return () if spec is None else spec.typenames
 
 
 # Keys of the two ROS 2 <-> Zenoh transports a real TurtleBot3 may use.

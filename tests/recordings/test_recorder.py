@@ -25,7 +25,7 @@ from zenoh_testing import ROOT, clean_env
 from recordings.reader import RecordingError, open_recording
 from recordings.recorder import RecordConfig, parse_samples
 from recordings.recorder import main as recorder_main
-from wire import codec, robot
+from wire import codec, robot, types
 from wire.keys import Keys
 from wire.session import SessionConfig, open_session
 
@@ -233,3 +233,60 @@ def test_sample_keys_are_relative_to_the_namespace_unless_absolute() -> None:
         ("tb3/scan", 500_000_000),
         ("tb3/train/transitions/*", 2_000_000_000),
     ]
+
+
+def test_twist_and_twist_stamped_on_cmd_vel_each_get_their_own_channel(
+    session_config: SessionConfig, zsession: zenoh.Session, tmp_path: Path
+) -> None:
+    """A plain Twist (which the sim accepts) and a TwistStamped on the same cmd_vel: each is
+    recorded under the schema it was sent with, mcap_ros2 decodes every one, view draws both."""
+    key = Keys(session_config.namespace).cmd_vel
+    out = tmp_path / "mixed.mcap"
+    recorder = Recorder(session_config, out)
+    sent = []
+    for i in range(20):
+        v, omega = 0.01 * i, -0.02 * i
+        if i % 3:
+            sent.append((types.TWIST, robot.twist(v, omega)))
+        else:
+            sent.append((types.TWIST_STAMPED, robot.twist_stamped(v, omega, stamp_ns=i)))
+    sent.append((types.TWIST_STAMPED, b"\x00\x01\x00\x00junk"))  # neither: the key's own type
+    try:
+        pub = matched_publishers(zsession, {key})[key]
+        for _, msg in sent:
+            pub.put(msg if isinstance(msg, bytes) else codec.encode(msg))
+        _wait_on_disk(out, len(sent))
+        status, _, stderr = recorder.stop(signal.SIGINT)
+    finally:
+        recorder.kill()
+    assert status == 0, stderr
+
+    got = []
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        channels = reader.get_summary().channels.values()
+        assert sorted(c.metadata["type"] for c in channels if c.topic == key) == [
+            types.TWIST,
+            types.TWIST_STAMPED,
+        ]
+        for schema, channel, message in reader.iter_messages():
+            assert channel.metadata["type"] == schema.name
+            got.append(schema.name)
+            if message.data.endswith(b"junk"):
+                continue
+            decoded = DecoderFactory().decoder_for("cdr", schema)(message.data)
+            assert_same(plain(codec.decode(message.data, schema.name)), plain(decoded))
+    assert got == [typename for typename, _ in sent]
+
+    rrd = tmp_path / "mixed.rrd"
+    proc = subprocess.run(
+        [sys.executable, "-m", "rnd3qn.cli", "view", str(out), "--save", str(rrd)],
+        capture_output=True,
+        text=True,
+        env=clean_env(),
+        cwd=ROOT,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert f"{len(sent) - 1} messages read, {len(sent) - 1} drawn" in proc.stdout
+    assert f"undecodable, skipped: {{'{key}': 1}}" in proc.stdout

@@ -17,7 +17,7 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from msgtools import assert_same, plain
 
-from wire import robot, types
+from wire import codec, robot, types
 from wire.codec import (
     CDR_LE,
     DecodeError,
@@ -262,3 +262,13 @@ def test_validate_twist_clamps_and_rejects() -> None:
     validate_point(1.0, -2.0)
     with pytest.raises(RejectedInput, match="beyond"):
         validate_point(1e6, 0.0)
+
+
+def test_sent_type_tells_twist_from_twist_stamped() -> None:
+    both = (types.TWIST_STAMPED, types.TWIST)
+    assert codec.sent_type(codec.encode(robot.twist(0.1, 0.2)), both) == types.TWIST
+    stamped = codec.encode(robot.twist_stamped(0.1, 0.2, stamp_ns=5, frame_id="base_link"))
+    assert codec.sent_type(stamped, both) == types.TWIST_STAMPED
+    assert codec.sent_type(b"\x00\x01\x00\x00junk", both) == types.TWIST_STAMPED
+    assert codec.sent_type(b"anything", (types.LASER_SCAN,)) == types.LASER_SCAN  # not decoded
+    assert codec.sent_type(b"anything", ()) is None
