@@ -19,7 +19,8 @@ It publishes zero velocity instead, at the same 5 Hz, while there is no goal, on
 reached (until a new goal arrives), while `<ns>/estop` holds, while a return lies inside the stop
 distance ahead (`robot_bridge.safety.obstacle_ahead`), and when the scan or the odometry goes
 stale. It refuses a model whose robot, state layout, action table or range handling does not
-match what it runs (`agent.policy.PolicyError`).
+match what it runs, whose bytes do not match the digest written at export, and, with
+`--trust CERT`, one not signed with that certificate's key (`agent.policy.PolicyError`).
 
 Unless `--no-record`, the session (everything under the namespace) is recorded to
 `runs/drive-<UTC time>/recording.mcap` (`--run-dir` to choose), with the model's SHA-256.
@@ -124,12 +125,16 @@ def load_policy(
     linear_speed: float = 0.15,
     angular_step: float = 0.75,
     n_actions: int = 5,
+    trust: Path | None = None,
 ) -> tuple[OnnxPolicy, TaskConfig]:
     """Open a model for `robot` whose actions must be the table of (linear_speed, angular_step,
-    n_actions); returns the policy and its task. PolicyError for any mismatch."""
+    n_actions), signed with the key of the `trust` certificate if given; returns the policy and
+    its task. PolicyError for any mismatch."""
     spec = robot_spec(robot)
     mapped = TaskConfig(linear_speed=linear_speed, angular_step=angular_step, n_actions=n_actions)
-    policy = OnnxPolicy(model, expect_robot=spec.name, expect_actions=mapped.action_table)
+    policy = OnnxPolicy(
+        model, expect_robot=spec.name, expect_actions=mapped.action_table, trust=trust
+    )
     task = task_from_metadata(policy)
     if not np.array_equal(task.action_table, policy.action_table):
         raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
@@ -449,6 +454,9 @@ class DriveConfig:
 
     model: Path
     """The exported policy (.onnx written by `rnd3qn export`)."""
+    trust: Path | None = None
+    """A certificate (e.g. lab-pki/ca.pem): refuse a model not signed with its key
+    (`rnd3qn export --sign KEY`). Without it, only the model's digest is checked."""
     goal: str | None = None
     """Goal X,Y in the odometry frame, m (more goals may come on <ns>/goal_pose)."""
     robot: str = "waffle_pi"
@@ -479,6 +487,8 @@ class DriveConfig:
         """ValueError naming the bad option."""
         if not self.model.is_file():
             raise ValueError(f"--model {str(self.model)!r} does not exist")
+        if self.trust is not None and not self.trust.is_file():
+            raise ValueError(f"--trust {str(self.trust)!r} does not exist")
         robot_spec(self.robot)  # ValueError naming the robots
         if self.goal is not None:
             parse_goal(self.goal)
@@ -505,6 +515,7 @@ def main(argv: list[str]) -> int:
             linear_speed=cfg.linear_speed,
             angular_step=cfg.angular_step,
             n_actions=cfg.n_actions,
+            trust=cfg.trust,
         )
     except PolicyError as exc:
         print(f"rnd3qn drive: error: {exc}", file=sys.stderr)

@@ -295,6 +295,8 @@ class EvalConfig:
     """Print the summary as one JSON object instead of a table."""
     csv: Path | None = None
     """Write one CSV row per episode here."""
+    trust: Path | None = None
+    """A certificate (e.g. lab-pki/ca.pem): refuse a model not signed with its key."""
     realtime: bool = False
     """Rehearsal: run the episodes with `rnd3qn drive` against `rnd3qn sim --realtime` through
     the router (--connect), exactly over the robot's topics, instead of in process."""
@@ -315,6 +317,8 @@ class EvalConfig:
             raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
         if not self.model.is_file():
             raise ValueError(f"model file {str(self.model)!r} does not exist")
+        if self.trust is not None and not self.trust.is_file():
+            raise ValueError(f"--trust {str(self.trust)!r} does not exist")
 
 
 def main(argv: list[str]) -> int:
@@ -324,6 +328,8 @@ def main(argv: list[str]) -> int:
 
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
+        if cfg.trust is not None:  # the signature, before either way of running the model
+            OnnxPolicy(cfg.model, trust=cfg.trust)
         if cfg.realtime:
             from agent.rehearsal import rehearse  # imports this module: no top-level import
 

@@ -8,7 +8,8 @@ where float32 itself resolves only 3e-5 to 6e-5, so only float64 arithmetic and 
 with torch to 1e-5 in absolute terms. The cost at batch 1 is nil (a few microseconds either
 way). Its metadata (keys in `agent.policy.METADATA_KEYS`, plus `parity`) says what the policy
 was trained for: robot, stage, state layout, action table, range handling, training steps, the
-sha256 of the algorithm+task config JSON, the rnd3qn version, and the parity measured at export.
+sha256 of the algorithm+task config JSON, the rnd3qn version, and the parity measured at export;
+last the digest of the whole file and, with `sign`, an ECDSA signature (`agent.model_integrity`).
 
 Before the file replaces anything at the target path, ONNX Runtime (through `OnnxPolicy`, so the
 metadata is checked as the robot will check it) must reproduce torch's Q-values, computed in
@@ -38,17 +39,11 @@ import torch
 from torch import nn
 
 import rnd3qn
+from agent import model_integrity
 from agent.checkpoint import write_atomically
 from agent.dqn import DQNConfig, combined_config_json, config_hash
 from agent.network import QNetwork
-from agent.policy import (
-    FINGERPRINT_KEY,
-    INPUT_NAME,
-    METADATA_FORMAT,
-    OUTPUT_NAME,
-    OnnxPolicy,
-    fingerprint_states,
-)
+from agent.policy import INPUT_NAME, METADATA_FORMAT, OUTPUT_NAME, OnnxPolicy
 from agent.robots import robot_spec
 from agent.task import STATE_LAYOUT, TaskConfig, input_scale, range_handling
 
@@ -185,6 +180,7 @@ def export_onnx(
     random_count: int = 256,
     seed: int = 0,
     tolerance: float = PARITY_TOLERANCE,
+    sign: str | os.PathLike[str] | None = None,
 ) -> ExportReport:
     """Export `net` to one ONNX file at `path` after checking it against torch.
 
@@ -199,9 +195,12 @@ def export_onnx(
         seed: seed of the random states.
         tolerance: largest allowed |Q_onnx - Q_torch_float64| (absolute); ParityError beyond
             it, and nothing is written.
+        sign: a PEM ECDSA private key (e.g. `ca.key` of `rnd3qn secure init`): the model's
+            canonical bytes are signed with it (`agent.model_integrity`), for `drive --trust`.
     """
     if not (math.isfinite(tolerance) and tolerance >= 0.0):
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
+    signing_key = None if sign is None else model_integrity.load_signing_key(sign)
     metadata = model_metadata(config, task, robot, training_steps)
     graph = _Float64Graph(net).eval()
     obs_dim = graph.net.obs_dim
@@ -227,12 +226,13 @@ def export_onnx(
     model = program.model_proto
     model.doc_string = f"rnd3qn {config.preset} Q network, {metadata['robot']}, stage {task.stage}"
 
-    def measure(model_path: Path, verify_fingerprint: bool = True) -> dict[str, float]:
+    def measure(model_path: Path, verify_digest: bool = True) -> dict[str, float]:
         policy = OnnxPolicy(
             model_path,
             expect_robot=metadata["robot"],
             expect_actions=task.action_table,
-            verify_fingerprint=verify_fingerprint,
+            verify_digest=verify_digest,
+            trust=signing_key.public_key() if signing_key and verify_digest else None,
         )
         measured = parity(net, policy, checked)
         if not measured["max_abs_error"] <= tolerance:
@@ -249,9 +249,7 @@ def export_onnx(
     with tempfile.TemporaryDirectory(prefix="rnd3qn-export-") as scratch:
         scratch_path = Path(scratch) / "model.onnx"
         scratch_path.write_bytes(model.SerializeToString())
-        measured = measure(scratch_path, verify_fingerprint=False)
-        probe = OnnxPolicy(scratch_path, verify_fingerprint=False)
-        metadata[FINGERPRINT_KEY] = json.dumps(probe.q_values(fingerprint_states(obs_dim)).tolist())
+        measured = measure(scratch_path, verify_digest=False)
     metadata[PARITY_KEY] = json.dumps(
         {
             "reference": "torch float64 on the same float32 states",
@@ -260,6 +258,16 @@ def export_onnx(
             **measured,
         }
     )
+    # The digest and signature cover the serialized model less their own entries, so they are
+    # computed on the final bytes with the entries present (empty) and then filled in.
+    integrity = {model_integrity.DIGEST_KEY: ""}
+    if signing_key is not None:
+        integrity[model_integrity.SIGNATURE_KEY] = ""
+    onnx.helper.set_model_props(model, {**metadata, **integrity})
+    canonical, _ = model_integrity.split(model.SerializeToString())
+    metadata[model_integrity.DIGEST_KEY] = model_integrity.digest(canonical)
+    if signing_key is not None:
+        metadata[model_integrity.SIGNATURE_KEY] = model_integrity.signature(canonical, signing_key)
     onnx.helper.set_model_props(model, metadata)
     onnx.checker.check_model(model, full_check=True)
     written = write_atomically(path, [model.SerializeToString()], check=measure)

@@ -37,9 +37,15 @@ def run_robot(checkpoint: Path) -> str | None:
 
 
 def export_checkpoint(
-    checkpoint: Path, out: Path, robot: str | None = None, recorded: int = 512, seed: int = 0
+    checkpoint: Path,
+    out: Path,
+    robot: str | None = None,
+    recorded: int = 512,
+    seed: int = 0,
+    sign: Path | None = None,
 ) -> ExportReport:
-    """Export a checkpoint's online network with parity on recorded and random states."""
+    """Export a checkpoint's online network with parity on recorded and random states, signed
+    with the `sign` key if given."""
     from agent.checkpoint import load_learner
     from agent.export import export_onnx
 
@@ -53,6 +59,7 @@ def export_checkpoint(
         training_steps=learner.updates,
         states=recorded_states(learner, recorded, seed),
         seed=seed,
+        sign=sign,
     )
 
 
@@ -70,6 +77,8 @@ class ExportConfig:
     """Replay states in the parity check (plus 256 random ones)."""
     seed: int = 0
     """Seed of the state draws."""
+    sign: Path | None = None
+    """A PEM ECDSA private key (e.g. lab-pki/ca.key): sign the model, for `drive --trust`."""
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
@@ -78,6 +87,10 @@ class ExportConfig:
             raise ValueError(f"checkpoint {str(self.checkpoint)!r} does not exist")
         if self.robot is not None:
             robot_spec(self.robot)  # ValueError naming the robots
+        if self.sign is not None:
+            from agent.model_integrity import load_signing_key
+
+            load_signing_key(self.sign)  # IntegrityError (a ValueError) naming the problem
         if self.recorded < 0:
             raise ValueError(f"--recorded must be >= 0, got {self.recorded}")
 
@@ -90,12 +103,15 @@ def main(argv: list[str]) -> int:
 
     cfg = parse(ExportConfig, argv, "rnd3qn export", __doc__)
     try:
-        report = export_checkpoint(cfg.checkpoint, cfg.out, cfg.robot, cfg.recorded, cfg.seed)
+        report = export_checkpoint(
+            cfg.checkpoint, cfg.out, cfg.robot, cfg.recorded, cfg.seed, cfg.sign
+        )
     except (CheckpointError, ParityError, ValueError) as exc:
         print(f"rnd3qn export: error: {exc}", file=sys.stderr)
         return 2
+    signed = ", signed" if cfg.sign is not None else ""
     print(
-        f"wrote {report.path}: parity max |dQ| {report.max_abs_error:.2e} over "
+        f"wrote {report.path}{signed}: parity max |dQ| {report.max_abs_error:.2e} over "
         f"{report.states_checked} states, {report.metadata['training_steps']} updates, "
         f"robot {report.metadata['robot']}, stage {report.metadata['stage']}"
     )

@@ -3,7 +3,9 @@
 The model file carries its own description as ONNX metadata (written by `agent.export`); the
 policy refuses a model whose robot, state layout or action table is not what the caller runs,
 because feeding a policy states laid out differently, or mapping its actions to other turn
-rates, drives the robot wrong without any error.
+rates, drives the robot wrong without any error. It also refuses a file whose bytes do not match
+the digest written at export and, given `trust`, one not signed with the trusted key
+(`agent.model_integrity`; docs/security.md says what each guards against).
 
 ONNX Runtime runs on one thread, sequentially, without spinning: on the robot's small computer
 the policy must not steal cores from the lidar and bridge processes, and a 28-64-64-5 network
@@ -14,11 +16,14 @@ from __future__ import annotations
 
 import json
 import os
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import onnxruntime as ort
+from cryptography.hazmat.primitives.asymmetric import ec
 
+from agent import model_integrity
 from agent.task import STATE_LAYOUT
 
 METADATA_FORMAT = "1"
@@ -43,18 +48,6 @@ METADATA_KEYS: tuple[str, ...] = (
     "config",
 )
 """Every metadata key an exported model carries (values are strings; lists/dicts as JSON)."""
-FINGERPRINT_KEY = "fingerprint"
-"""Metadata key of the Q-values the exported network gives on `fingerprint_states` (JSON)."""
-
-
-def fingerprint_states(obs_dim: int) -> np.ndarray:
-    """float32 [16, obs_dim] fixed probe states (numpy's PCG64 stream is the same everywhere).
-
-    The exporter stores the model's Q-values on them; loading recomputes and compares, so a
-    file whose weights were edited or damaged after export is refused. It is a checksum of what
-    the network computes, not a signature: whoever can rewrite the file can rewrite it too.
-    """
-    return np.random.default_rng(20230213).uniform(0.0, 3.5, (16, obs_dim)).astype(np.float32)
 
 
 class PolicyError(ValueError):
@@ -71,6 +64,10 @@ class OnnxPolicy:
             (default `agent.task.STATE_LAYOUT`).
         expect_actions: the (v, omega) table the caller maps actions through, [n_actions, 2];
             refuse a model trained with another (None = accept, use `action_table`).
+        verify_digest: refuse a model whose bytes do not match the digest in its metadata
+            (`agent.model_integrity`); off only inside the exporter, before the digest exists.
+        trust: a certificate (or public key) PEM file, or the key itself: refuse a model not
+            signed with that key.
     """
 
     def __init__(
@@ -79,8 +76,14 @@ class OnnxPolicy:
         expect_robot: str | None = None,
         expect_layout: tuple[str, ...] | None = STATE_LAYOUT,
         expect_actions: np.ndarray | None = None,
-        verify_fingerprint: bool = True,
+        verify_digest: bool = True,
+        trust: str | os.PathLike[str] | ec.EllipticCurvePublicKey | None = None,
     ) -> None:
+        try:
+            # Read once: what is checked below is exactly what ONNX Runtime loads.
+            data = Path(path).read_bytes()
+        except OSError as exc:
+            raise PolicyError(f"{path}: cannot read the model ({exc.strerror})") from None
         options = ort.SessionOptions()
         options.intra_op_num_threads = 1
         options.inter_op_num_threads = 1
@@ -89,7 +92,7 @@ class OnnxPolicy:
         options.add_session_config_entry("session.inter_op.allow_spinning", "0")
         try:
             self.session = ort.InferenceSession(
-                os.fspath(path), sess_options=options, providers=["CPUExecutionProvider"]
+                data, sess_options=options, providers=["CPUExecutionProvider"]
             )
         except Exception as exc:  # onnxruntime raises its own exception types
             raise PolicyError(f"{path} is not a loadable ONNX model: {exc}") from exc
@@ -124,20 +127,39 @@ class OnnxPolicy:
                 f"{path} was trained with actions (v, omega) {self.action_table.tolist()}, the "
                 f"caller maps {np.asarray(expect_actions).tolist()}"
             )
-        self._check_signature()
-        if verify_fingerprint:
-            self._check_fingerprint()
+        self._check_io()
+        if verify_digest or trust is not None:
+            self._check_integrity(data, verify_digest, trust)
 
-    def _check_fingerprint(self) -> None:
-        if FINGERPRINT_KEY not in self.metadata:
-            raise PolicyError(f"{self.path} carries no fingerprint: export it again with rnd3qn")
-        expected = np.asarray(self._json(FINGERPRINT_KEY), dtype=np.float64)
-        got = self.q_values(fingerprint_states(self.obs_dim))
-        if expected.shape != got.shape or not np.allclose(got, expected, rtol=1e-9, atol=1e-9):
-            raise PolicyError(
-                f"{self.path}: the network does not compute what was exported (its weights were "
-                "modified or damaged after export): refusing it"
-            )
+    def _check_integrity(
+        self,
+        data: bytes,
+        verify_digest: bool,
+        trust: str | os.PathLike[str] | ec.EllipticCurvePublicKey | None,
+    ) -> None:
+        try:
+            canonical, entries = model_integrity.split(data)
+            if verify_digest:
+                if model_integrity.DIGEST_KEY not in entries:
+                    raise model_integrity.IntegrityError(
+                        "it carries no digest (exported by an older rnd3qn?): export it again"
+                    )
+                if entries[model_integrity.DIGEST_KEY] != model_integrity.digest(canonical):
+                    raise model_integrity.IntegrityError(
+                        "its contents do not match the digest written at export (weights, graph "
+                        "or metadata modified or damaged since)"
+                    )
+            if trust is not None:
+                key = (
+                    trust
+                    if isinstance(trust, ec.EllipticCurvePublicKey)
+                    else model_integrity.load_trusted_key(trust)
+                )
+                model_integrity.verify_signature(
+                    canonical, entries.get(model_integrity.SIGNATURE_KEY), key
+                )
+        except model_integrity.IntegrityError as exc:
+            raise PolicyError(f"{self.path}: refusing the model: {exc}") from None
 
     def _json(self, key: str) -> Any:
         try:
@@ -145,7 +167,7 @@ class OnnxPolicy:
         except json.JSONDecodeError as exc:
             raise PolicyError(f"{self.path}: metadata {key!r} is not valid JSON") from exc
 
-    def _check_signature(self) -> None:
+    def _check_io(self) -> None:
         inputs, outputs = self.session.get_inputs(), self.session.get_outputs()
         if [i.name for i in inputs] != [INPUT_NAME] or [o.name for o in outputs] != [OUTPUT_NAME]:
             raise PolicyError(

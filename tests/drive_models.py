@@ -41,8 +41,11 @@ def blocked_command(argv: list[str]) -> list[str]:
     return [sys.executable, "-c", BLOCKER, *argv]
 
 
-def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, **task: object):
-    """Export the hand-set goal-seeking network (task overrides go into its metadata)."""
+def export_steering_model(
+    path: Path, robot: str = "waffle_pi", stage: int = 1, sign: Path | None = None, **task: object
+):
+    """Export the hand-set goal-seeking network (task overrides go into its metadata), signed
+    with the `sign` key if given."""
     import torch
 
     from agent.task import HEADING
@@ -55,7 +58,7 @@ def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, 
         out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
         out.bias[:] = -(targets**2)
 
-    return _export_hand_set(path, robot, stage, steer, task)
+    return _export_hand_set(path, robot, stage, steer, task, sign)
 
 
 def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", stage: int = 1):
@@ -64,7 +67,7 @@ def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", sta
     def constant(net: Any, _: int) -> None:
         net.advantage[2].bias[action] = 1.0
 
-    return _export_hand_set(path, robot, stage, constant, {})
+    return _export_hand_set(path, robot, stage, constant, {}, None)
 
 
 def _export_hand_set(
@@ -73,6 +76,7 @@ def _export_hand_set(
     stage: int,
     set_weights: Callable[[Any, int], None],
     task: dict[str, Any],
+    sign: Path | None,
 ) -> Any:
     """Export a dueling-free QNetwork whose parameters are zero except what `set_weights(net,
     n_actions)` sets."""
@@ -90,5 +94,5 @@ def _export_hand_set(
             p.zero_()
         set_weights(net, task_config.n_actions)
     return export_onnx(
-        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0
+        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0, sign=sign
     )

@@ -222,7 +222,8 @@ def test_damaged_or_foreign_models_are_refused(
 def test_weights_edited_after_export_are_refused(
     exported: tuple[Learner, ExportReport], tmp_path: Path
 ) -> None:
-    """The metadata still matches, but one weight was nudged: the fingerprint catches it."""
+    """The metadata still matches, but one weight was nudged: the digest catches it (every
+    initializer, graph and metadata edit: tests/agent/test_model_integrity.py)."""
     _, report = exported
     OnnxPolicy(report.path)  # the untouched file loads
     model = onnx.load(str(report.path))
@@ -232,17 +233,8 @@ def test_weights_edited_after_export_are_refused(
     weights.CopyFrom(onnx.numpy_helper.from_array(values, weights.name))
     edited = tmp_path / "edited.onnx"
     onnx.save(model, str(edited))
-    with pytest.raises(PolicyError, match="modified or damaged after export"):
+    with pytest.raises(PolicyError, match="modified or damaged since"):
         OnnxPolicy(edited)
-
-    model = onnx.load(str(report.path))
-    kept = [p for p in model.metadata_props if p.key != "fingerprint"]
-    del model.metadata_props[:]
-    model.metadata_props.extend(kept)
-    unsigned = tmp_path / "unsigned.onnx"
-    onnx.save(model, str(unsigned))
-    with pytest.raises(PolicyError, match="no fingerprint"):
-        OnnxPolicy(unsigned)
 
 
 def test_bad_states_are_refused(exported: tuple[Learner, ExportReport]) -> None:
