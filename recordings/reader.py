@@ -163,10 +163,18 @@ def _decompress(chunk: Chunk, limits: ReadLimits, where: str) -> bytes:
     return data
 
 
-def _record_count(data: bytes, where: str) -> int:
+def _count_records(data: bytes, limits: ReadLimits, where: str) -> int:
+    """The records of decompressed chunk data, counted by their headers; RecordingError as soon
+    as they would cost more than the memory limit (each its bytes plus `RECORD_COST`)."""
     head = struct.Struct("<BQ")
+    most = (limits.max_memory_bytes - len(data)) // (RECORD_COST - _RECORD_HEAD)
     offset = count = 0
     while offset < len(data):
+        if count >= most:
+            raise RecordingError(
+                f"{where} holds more than {count} records, more than the reader's memory "
+                f"limit of {limits.max_memory_bytes} bytes allows: refusing the file"
+            )
         if offset + _RECORD_HEAD > len(data):
             raise McapError(f"{where} ends inside a record header")
         offset += _RECORD_HEAD + head.unpack_from(data, offset)[1]
@@ -188,13 +196,7 @@ def chunk_records(
         raise CRCValidationError(chunk.uncompressed_crc, zlib.crc32(data), chunk)
     # Count the records by their headers first: a chunk of millions of tiny records is refused
     # before millions of Python objects are made of it.
-    count = _record_count(data, where)
-    cost = len(data) - count * _RECORD_HEAD + count * RECORD_COST
-    if cost > limits.max_memory_bytes:
-        raise RecordingError(
-            f"{where} holds {count} records, more than the reader's memory limit of "
-            f"{limits.max_memory_bytes} bytes allows: refusing the file"
-        )
+    _count_records(data, limits, where)
     stream = ReadDataStream(io.BytesIO(data))
     records: list[McapRecord] = []
     while stream.count < len(data):

@@ -155,7 +155,7 @@ def _refused_while_reading(tmp_path: Path) -> dict[str, tuple[Path, str]]:
         ),
         "tiny_records": (
             crafted_file(tmp_path / "tiny.mcap", tiny_messages(1_000_000), messages=1_000_000),
-            "holds 1000000 records, more than the reader's memory limit",
+            "holds more than 417885 records, more than the reader's memory limit",
         ),
     }
 
