@@ -20,7 +20,7 @@ from mcap.records import Message
 from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 from sessiondata import assert_same, episode, fake_sim, matched_publishers, plain, session
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import ROOT, clean_env, run_cli
 
 from recordings.reader import RecordingError, open_recording
 from recordings.recorder import RecordConfig, parse_samples
@@ -279,14 +279,7 @@ def test_twist_and_twist_stamped_on_cmd_vel_each_get_their_own_channel(
     assert got == [typename for typename, _ in sent]
 
     rrd = tmp_path / "mixed.rrd"
-    proc = subprocess.run(
-        [sys.executable, "-m", "rnd3qn.cli", "view", str(out), "--save", str(rrd)],
-        capture_output=True,
-        text=True,
-        env=clean_env(),
-        cwd=ROOT,
-        timeout=120,
-    )
+    proc = run_cli("view", str(out), "--save", str(rrd))
     assert proc.returncode == 0, proc.stderr
     assert f"{len(sent) - 1} messages read, {len(sent) - 1} drawn" in proc.stdout
     assert f"undecodable, skipped: {{'{key}': 1}}" in proc.stdout
