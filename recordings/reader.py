@@ -63,6 +63,7 @@ DAMAGED_DATA_ERRORS: tuple[type[Exception], ...] = (
     KeyError,  # a record referring to a channel or schema that is not there
     zstandard.ZstdError,
     RuntimeError,  # lz4.frame on corrupt data
+    OverflowError,  # a length field too large to read at all
 )
 """What the mcap library and its decompressors raise on damaged bytes."""
 
@@ -128,6 +129,22 @@ def check_complete(path: Path) -> int:
     return size
 
 
+class _Bounded(io.BufferedIOBase):
+    """A file whose reads never ask for more than is left in it: the lengths inside a record
+    are untrusted, and a read of 2**62 bytes fails, or reserves that much, before reading any."""
+
+    def __init__(self, f: BinaryIO) -> None:
+        super().__init__()
+        self._f = f
+        here = f.tell()
+        self._size = f.seek(0, io.SEEK_END)
+        f.seek(here)
+
+    def read(self, size: int | None = -1) -> bytes:
+        left = self._size - self._f.tell()
+        return self._f.read(left if size is None or size < 0 else max(0, min(size, left)))
+
+
 def _decompress(chunk: Chunk, limits: ReadLimits, where: str) -> bytes:
     """The chunk's records, decompressed to at most the size it claims (and the limit)."""
     size = chunk.uncompressed_size
@@ -140,7 +157,11 @@ def _decompress(chunk: Chunk, limits: ReadLimits, where: str) -> bytes:
         data = chunk.data
     elif chunk.compression == "zstd":
         # One byte more than claimed tells a chunk that expands further (a zstd bomb).
-        reader = zstandard.ZstdDecompressor().stream_reader(chunk.data, read_across_frames=True)
+        # A window no larger than the chunk limit: a frame asking for more is refused by zstd.
+        window = 1 << max(20, (limits.max_chunk_bytes - 1).bit_length())
+        reader = zstandard.ZstdDecompressor(max_window_size=window).stream_reader(
+            chunk.data, read_across_frames=True
+        )
         with reader:
             pieces, got = [], 0
             while got <= size:
@@ -197,7 +218,7 @@ def chunk_records(
     # Count the records by their headers first: a chunk of millions of tiny records is refused
     # before millions of Python objects are made of it.
     _count_records(data, limits, where)
-    stream = ReadDataStream(io.BytesIO(data))
+    stream = ReadDataStream(_Bounded(io.BytesIO(data)))
     records: list[McapRecord] = []
     while stream.count < len(data):
         opcode, length = stream.read1(), stream.read8()
@@ -225,7 +246,10 @@ def records(
     """Every record from the current position to the footer, in file order, with what it holds:
     a chunk's records (`chunk_records`, CRC checked), or the record itself."""
     stream = StreamReader(
-        f, skip_magic=True, emit_chunks=True, record_size_limit=limits.max_record_bytes
+        _Bounded(f),
+        skip_magic=True,
+        emit_chunks=True,
+        record_size_limit=limits.max_record_bytes,
     ).records
     while True:
         offset = f.tell()
@@ -350,8 +374,13 @@ class Recording:
         """Messages of the indexed chunks in log-time order: a chunk is read once the next
         message due could be in it, and what is held at once stays within the memory limit."""
         assert self._index is not None
+        # A chunk without message indexes (other writers) may hold any channel: read it.
         chunks = sorted(
-            (c for c in self._index.chunks if channel_ids & set(c.message_index_offsets)),
+            (
+                c
+                for c in self._index.chunks
+                if not c.message_index_offsets or channel_ids & c.message_index_offsets.keys()
+            ),
             key=lambda c: (c.message_start_time, c.chunk_start_offset),
         )
         pending: list[tuple[int, int, int, Message]] = []
@@ -384,7 +413,7 @@ class Recording:
         (length,) = struct.unpack_from("<Q", blob, 1)
         if length != index.chunk_length - _RECORD_HEAD:
             raise McapError(f"{where}: its length disagrees with the chunk index")
-        chunk = Chunk.read(ReadDataStream(io.BytesIO(blob[_RECORD_HEAD:])))
+        chunk = Chunk.read(ReadDataStream(_Bounded(io.BytesIO(blob[_RECORD_HEAD:]))))
         return chunk_records(chunk, self.limits, where)
 
 
@@ -466,12 +495,16 @@ def _read_summary(f: BinaryIO, path: Path, size: int, limits: ReadLimits) -> Rec
             f"the reader's limit of {limits.max_summary_bytes} bytes"
         )
     f.seek(footer.summary_start)
-    section = io.BytesIO(f.read(size - footer.summary_start))
+    section = f.read(size - footer.summary_start)
     index = _Index(data_end=footer.summary_start)
     schemas: dict[int, Schema] = {}
     raw_channels: dict[int, Channel] = {}
     statistics: Statistics | None = None
-    reader = StreamReader(section, skip_magic=True, record_size_limit=len(section.getbuffer()))
+    reader = StreamReader(
+        _Bounded(io.BytesIO(section)),
+        skip_magic=True,
+        record_size_limit=len(section),
+    )
     for record in reader.records:
         if isinstance(record, Schema):
             schemas[record.id] = record
@@ -495,7 +528,7 @@ def _read_summary(f: BinaryIO, path: Path, size: int, limits: ReadLimits) -> Rec
     metadata = {}
     for entry in index.metadata:
         f.seek(entry.offset)
-        blob = io.BytesIO(f.read(entry.length))
+        blob = _Bounded(io.BytesIO(f.read(entry.length)))
         record = next(StreamReader(blob, skip_magic=True, record_size_limit=entry.length).records)
         if not isinstance(record, Metadata):
             raise McapError(f"metadata index {entry.name!r} points at a {type(record).__name__}")

@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import pytest
+from craftedmcap import crafted_file, tiny_messages
 from mcap.reader import make_reader
 from mcap.records import Chunk
 from mcap.stream_reader import StreamReader, breakup_chunk
 from sessiondata import session, write_session
 
-from recordings.reader import RecordingError
+from recordings.reader import RecordingError, open_recording
 from recordings.recover import recover
 
 
@@ -100,3 +102,19 @@ def test_refuses_existing_output(complete: Path, tmp_path: Path) -> None:
     (tmp_path / "exists.mcap").write_bytes(b"x")
     with pytest.raises(RecordingError, match="already exists"):
         recover(complete, tmp_path / "exists.mcap")
+
+
+def test_lengths_past_any_file_inside_a_record_end_the_recovery_there(tmp_path: Path) -> None:
+    """A chunk whose data length says 2**62 or 2**64 - 1 bytes: no read of that size is
+    attempted (it would fail, or reserve the memory, before reading anything)."""
+    path = crafted_file(tmp_path / "ok.mcap", tiny_messages(10), messages=10)
+    chunk_at = open_recording(path)._index.chunks[0].chunk_start_offset
+    data_length_at = chunk_at + 9 + 8 + 8 + 8 + 4 + 4 + len(b"zstd")
+    for i, claim in enumerate((1 << 62, (1 << 64) - 1)):
+        data = bytearray(path.read_bytes())
+        struct.pack_into("<Q", data, data_length_at, claim)
+        cut = tmp_path / f"cut{i}.mcap"
+        cut.write_bytes(bytes(data[:-200]))  # no footer: read front to back
+        report = recover(cut, tmp_path / f"fixed{i}.mcap")
+        assert report.stopped_at == chunk_at and "unreadable record" in report.reason
+        assert report.messages == 0
