@@ -385,21 +385,23 @@ class Recording:
         )
         pending: list[tuple[int, int, int, Message]] = []
         held = 0
+        limit = self.limits.max_memory_bytes
         next_chunk = 0
         while next_chunk < len(chunks) or pending:
             while next_chunk < len(chunks) and (
                 not pending or chunks[next_chunk].message_start_time <= pending[0][0]
             ):
+                # Checked before the chunk is read too, from the size its index claims.
+                if held + chunks[next_chunk].uncompressed_size > limit:
+                    raise RecordingError(
+                        f"{self.path}: chunks overlapping in time hold more than the reader's "
+                        f"memory limit of {limit} bytes: refusing the file"
+                    )
                 for position, record in enumerate(self._read_chunk(f, chunks[next_chunk])):
                     if isinstance(record, Message) and record.channel_id in channel_ids:
                         heapq.heappush(pending, (record.log_time, next_chunk, position, record))
                         held += len(record.data) + RECORD_COST
                 next_chunk += 1
-                if held > self.limits.max_memory_bytes:
-                    raise RecordingError(
-                        f"{self.path}: chunks overlapping in time hold more than the reader's "
-                        f"memory limit of {self.limits.max_memory_bytes} bytes: refusing the file"
-                    )
             message = heapq.heappop(pending)[3]
             held -= len(message.data) + RECORD_COST
             yield message

@@ -141,6 +141,12 @@ def test_export_and_drive_cli_errors_are_one_line(
         assert "imports clean" in proc.stdout  # checked without torch, as on the robot
 
 
+def test_eval_trust_refuses_an_unsigned_model(models: dict[str, Path], pki: Path) -> None:
+    proc = run_cli("eval", "--model", str(models["unsigned"]), "--trust", str(pki / "ca.pem"))
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1 and "it is not signed" in lines[0], proc.stderr
+
+
 def test_trusted_drive_runs_a_signed_model_without_torch(
     models: dict[str, Path], pki: Path, router_endpoint: str, tmp_path: Path
 ) -> None:

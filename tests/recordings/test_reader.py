@@ -218,3 +218,22 @@ def test_cli_refuses_crafted_files_in_one_line_within_bounded_memory(tmp_path: P
             _assert_one_line_error(proc, "record", path)
             assert re.search(message, proc.stderr) and rss < 400, (name, rss, proc.stderr)
             assert not out.exists()
+
+
+def test_chunks_overlapping_in_time_are_held_only_within_the_memory_limit(tmp_path: Path) -> None:
+    """Log-time order holds every chunk whose time range overlaps the next message's: a file of
+    many chunks all at one instant would be held whole, so the limit refuses it."""
+    scans = [codec.encode(robot.twist_stamped(0.1, 0.01 * i)) for i in range(2000)]
+    limits = ReadLimits(max_memory_bytes=64 * 1024)
+    for name, step in (("apart", 1_000_000), ("same_instant", 0)):
+        path = tmp_path / f"{name}.mcap"
+        with SessionWriter(path, Schemas(), chunk_size=4096) as writer:
+            for i, data in enumerate(scans):
+                writer.write("tb3/cmd_vel", types.TWIST_STAMPED, data, T0 + i * step)
+        recording = open_recording(path, limits)
+        assert len(recording._index.chunks) > 40
+        if step:
+            assert [m.data for m in recording.messages(decode=False)] == scans
+        else:
+            with pytest.raises(RecordingError, match="chunks overlapping in time hold more"):
+                list(recording.messages())
