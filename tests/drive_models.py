@@ -7,7 +7,8 @@ heading t_a = (2 - a) * 0.4 rad is nearest: it turns toward the goal and drives 
 facing it. That reaches stage-1 goals without training.
 
 `blocked_command(argv)` is a `python -c` command line running `rnd3qn <argv>` in a process where
-importing torch or mujoco raises; it prints `imports clean` at exit if neither got imported.
+importing torch, mujoco or onnx (the robot has ONNX Runtime only) raises; it prints
+`imports clean` at exit if none got imported.
 """
 
 from __future__ import annotations
@@ -24,20 +25,20 @@ BLOCKER = """
 import importlib.abc, sys
 class _Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split('.')[0] in ('torch', 'mujoco'):
+        if name.split('.')[0] in ('torch', 'mujoco', 'onnx'):
             raise ImportError(f'{name} is blocked in this process')
         return None
 sys.meta_path.insert(0, _Block())
 from rnd3qn.cli import main
 rc = main(sys.argv[1:])
-leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco'))
+leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'onnx'))
 print('imports clean' if not leaked else f'imported {leaked}', flush=True)
 sys.exit(rc)
 """
 
 
 def blocked_command(argv: list[str]) -> list[str]:
-    """`python -c BLOCKER <argv>`: rnd3qn with torch and mujoco imports made to fail."""
+    """`python -c BLOCKER <argv>`: rnd3qn with torch, mujoco and onnx imports made to fail."""
     return [sys.executable, "-c", BLOCKER, *argv]
 
 
