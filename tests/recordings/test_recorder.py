@@ -205,6 +205,7 @@ def test_sigkill_loses_only_the_open_chunk_and_recover_restores_the_rest(
         (["--max-size", "0"], "--max-size must be > 0"),
         (["--flush-interval", "-1"], "--flush-interval"),
         (["--namespace", "a//b"], "empty chunk"),
+        (["--chunk-size", str(64 << 20)], "at most 33554432 bytes (what the reader accepts)"),
     ],
 )
 def test_bad_options_fail_at_start(
