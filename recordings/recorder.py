@@ -1,9 +1,11 @@
 """`rnd3qn record`: write everything published under a namespace to MCAP, as it arrives.
 
 Subscribes to `<ns>/**` and writes every sample's payload, untouched, on a channel named after
-its key expression, typed by the wire contract (`wire.keys`). A key the contract does not list
-is still recorded, on a channel without a schema (its bytes kept, undecodable by tools). Sims
-are asked for their WorldInfo when they appear (liveliness), so the file also holds the arena.
+its key expression, typed by the wire contract (`wire.keys`); a key that may carry two types
+(cmd_vel: TwistStamped or Twist) gets a channel per type, each sample on the one it was sent
+as. A key the contract does not list is still recorded, on a channel without a schema (its bytes
+kept, undecodable by tools). Sims are asked for their WorldInfo when they appear (liveliness),
+so the file also holds the arena.
 SIGINT/SIGTERM close the file cleanly (summary and footer); a SIGKILL loses at most the chunk in
 progress, which is closed every `--flush-interval` seconds. `--recover IN OUT` rewrites a file
 cut short that way into a valid one.
@@ -33,9 +35,10 @@ import tyro
 import zenoh
 
 from recordings.mcap_writer import RotationPolicy, Schemas, SessionWriter, numbered_path
-from recordings.reader import RecordingError
+from recordings.reader import ReadLimits, RecordingError
 from recordings.recover import recover
 from rnd3qn.config import parse, to_jsonable
+from wire.codec import sent_type
 from wire.keys import Keys
 from wire.ratelog import RateLimitedLog
 from wire.session import Node, SessionArgs, SessionConfig, run_node
@@ -84,8 +87,11 @@ class RecordConfig:
             value = getattr(self, name)
             if value is not None and not value > 0:
                 raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {value}")
-        if self.chunk_size <= 0:
-            raise ValueError(f"--chunk-size must be > 0 bytes, got {self.chunk_size}")
+        if not 0 < self.chunk_size <= ReadLimits().max_chunk_bytes:
+            raise ValueError(
+                f"--chunk-size must be > 0 and at most {ReadLimits().max_chunk_bytes} bytes "
+                f"(what the reader accepts), got {self.chunk_size}"
+            )
         if not self.flush_interval > 0:
             raise ValueError(f"--flush-interval must be > 0 s, got {self.flush_interval}")
         if self.model is not None and not self.model.is_file():
@@ -192,8 +198,8 @@ class KeyStats:
 class _Route:
     """What the recorder knows about one concrete key."""
 
-    typename: str | None
-    """Message type from the wire contract; None for a key outside it."""
+    typenames: tuple[str, ...]
+    """Message types from the wire contract, its own first; empty for a key outside it."""
     interval_ns: int
     """Minimum time between two kept messages (`--sample`); 0 keeps all."""
     last_kept_ns: int | None = None
@@ -224,7 +230,7 @@ class Recorder:
     def _route(self, key: str) -> _Route:
         expr = zenoh.KeyExpr(key)
         interval = next((ns for pattern, ns in self._samples if pattern.includes(expr)), 0)
-        return _Route(self.keys.message_type(key), interval)
+        return _Route(self.keys.message_types(key), interval)
 
     def record(self, key: str, data: bytes, log_time_ns: int) -> None:
         """Write one payload received on `key` (sampling applied); thread-safe."""
@@ -243,7 +249,9 @@ class Recorder:
                 return
             route.last_kept_ns = log_time_ns
             try:
-                self.writer.write(key, route.typename, data, log_time_ns)
+                # A key of two types (cmd_vel) gets a channel per type it was sent as.
+                typename = sent_type(data, route.typenames)
+                self.writer.write(key, typename, data, log_time_ns)
             except OSError as exc:
                 self._fail(exc)
                 return
@@ -501,7 +509,7 @@ def _recover(source: Path, dest: Path) -> int:
         report = recover(source, dest)
     except RecordingError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
-        return 1
+        return 2
     state = "was complete" if report.complete else f"stopped at byte {report.stopped_at}"
     print(
         f"{PROG}: recovered {report.messages} messages from {report.chunks} chunks of {source} "

@@ -7,7 +7,8 @@ heading t_a = (2 - a) * 0.4 rad is nearest: it turns toward the goal and drives 
 facing it. That reaches stage-1 goals without training.
 
 `blocked_command(argv)` is a `python -c` command line running `rnd3qn <argv>` in a process where
-importing torch or mujoco raises; it prints `imports clean` at exit if neither got imported.
+importing torch, mujoco or onnx (the robot has ONNX Runtime only) raises; it prints
+`imports clean` at exit if none got imported.
 """
 
 from __future__ import annotations
@@ -24,25 +25,28 @@ BLOCKER = """
 import importlib.abc, sys
 class _Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split('.')[0] in ('torch', 'mujoco'):
+        if name.split('.')[0] in ('torch', 'mujoco', 'onnx'):
             raise ImportError(f'{name} is blocked in this process')
         return None
 sys.meta_path.insert(0, _Block())
 from rnd3qn.cli import main
 rc = main(sys.argv[1:])
-leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco'))
+leaked = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'mujoco', 'onnx'))
 print('imports clean' if not leaked else f'imported {leaked}', flush=True)
 sys.exit(rc)
 """
 
 
 def blocked_command(argv: list[str]) -> list[str]:
-    """`python -c BLOCKER <argv>`: rnd3qn with torch and mujoco imports made to fail."""
+    """`python -c BLOCKER <argv>`: rnd3qn with torch, mujoco and onnx imports made to fail."""
     return [sys.executable, "-c", BLOCKER, *argv]
 
 
-def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, **task: object):
-    """Export the hand-set goal-seeking network (task overrides go into its metadata)."""
+def export_steering_model(
+    path: Path, robot: str = "waffle_pi", stage: int = 1, sign: Path | None = None, **task: object
+):
+    """Export the hand-set goal-seeking network (task overrides go into its metadata), signed
+    with the `sign` key if given."""
     import torch
 
     from agent.task import HEADING
@@ -55,7 +59,7 @@ def export_steering_model(path: Path, robot: str = "waffle_pi", stage: int = 1, 
         out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
         out.bias[:] = -(targets**2)
 
-    return _export_hand_set(path, robot, stage, steer, task)
+    return _export_hand_set(path, robot, stage, steer, task, sign)
 
 
 def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", stage: int = 1):
@@ -64,7 +68,7 @@ def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", sta
     def constant(net: Any, _: int) -> None:
         net.advantage[2].bias[action] = 1.0
 
-    return _export_hand_set(path, robot, stage, constant, {})
+    return _export_hand_set(path, robot, stage, constant, {}, None)
 
 
 def _export_hand_set(
@@ -73,6 +77,7 @@ def _export_hand_set(
     stage: int,
     set_weights: Callable[[Any, int], None],
     task: dict[str, Any],
+    sign: Path | None,
 ) -> Any:
     """Export a dueling-free QNetwork whose parameters are zero except what `set_weights(net,
     n_actions)` sets."""
@@ -90,5 +95,5 @@ def _export_hand_set(
             p.zero_()
         set_weights(net, task_config.n_actions)
     return export_onnx(
-        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0
+        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0, sign=sign
     )
