@@ -14,13 +14,16 @@ already in the odometry frame.
 from __future__ import annotations
 
 import logging
+import math
 import os
+from collections.abc import Sequence
 
 import mujoco
 import mujoco.batch
 import numpy as np
 
 from agent.robots import RobotSpec, robot_spec
+from simulator.episodes import Episode
 from simulator.lidar import Lidar, LidarConfig
 from simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
 from simulator.odometry import WheelOdometry
@@ -179,14 +182,16 @@ class BatchWorld:
         omega: np.ndarray | float,
         reset: np.ndarray | None = None,
         new_goal: np.ndarray | None = None,
+        hold: np.ndarray | None = None,
     ) -> SensorBatch:
         """Advance the unflagged worlds by one decision at (v, omega) each (m/s, rad/s; arrays
-        of N or scalars), reset the ``reset`` worlds, redraw goals of the ``new_goal`` worlds."""
+        of N or scalars), reset the ``reset`` worlds, redraw goals of the ``new_goal`` worlds;
+        ``hold`` worlds stay as they are (a world just `place`d, or one with nothing to do)."""
         v = self._per_world(v, "v")
         omega = self._per_world(omega, "omega")
         reset = self._flags(reset, "reset")
         new_goal = self._flags(new_goal, "new_goal")
-        run = ~(reset | new_goal)
+        run = ~(reset | new_goal | self._flags(hold, "hold"))
         self._contact[:] = False
         self._physics_reset[:] = False
         if run.all():
@@ -206,6 +211,35 @@ class BatchWorld:
             previous = (float(self._goal[i, 0]), float(self._goal[i, 1]))
             self._goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
         return self._goal.copy()
+
+    def place(self, ids: Sequence[int], episodes: Sequence[Episode]) -> None:
+        """Start episode ``episodes[k]`` in world ``ids[k]``: its clock and movers back to t = 0,
+        the robot at rest at the episode's start (odometry too), its goal, and its random
+        streams seeded from the episode's seed. Nothing is stepped or sensed: the next `step`
+        senses it (hold it there to keep it from moving first)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(ids) != len(episodes) or len(set(ids.tolist())) != len(ids):
+            raise ValueError(f"one episode per distinct world, got ids {ids.tolist()}")
+        if len(ids) and not (ids.min() >= 0 and ids.max() < self.num_worlds):
+            raise ValueError(f"world ids {ids.tolist()} out of range [0, {self.num_worlds})")
+        mask = np.zeros(self.num_worlds, dtype=bool)
+        mask[ids] = True
+        self._reset_worlds(mask)
+        a = self._base_adr
+        for i, episode in zip(ids, episodes, strict=True):
+            start = episode.start
+            self._qpos[i, a : a + 2] = (start.x, start.y)
+            self._qpos[i, a + 3 : a + 7] = (
+                math.cos(start.yaw / 2),
+                0.0,
+                0.0,
+                math.sin(start.yaw / 2),
+            )
+            self._odom.reset(i, (start.x, start.y, start.yaw), 0.0)
+            self._goal[i] = episode.goal
+            goal_stream, noise_stream = np.random.SeedSequence(episode.seed).spawn(2)
+            self._goal_rngs[i] = np.random.default_rng(goal_stream)
+            self._lidar_rngs[i] = np.random.default_rng(noise_stream)
 
     def set_goal(self, index: int, goal: tuple[float, float]) -> None:
         """Give world ``index`` a goal of the caller's (odometry frame = world frame)."""
