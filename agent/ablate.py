@@ -265,7 +265,7 @@ class JobSpec:
 
 def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
     """Train, evaluate and probe one job; write and return its result.json."""
-    from agent.evaluate import evaluate
+    from agent.evaluate import EVAL_SEED, evaluate
     from agent.learn import AlgoOptions
     from agent.train import TrainConfig, read_jsonl, train_in_process
 
@@ -292,7 +292,7 @@ def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
             run_dir / "model.onnx",
             spec.stage,
             spec.robust_episodes,
-            seed=spec.seed + 1_000,
+            seed=EVAL_SEED,
             **probe(condition),
         )
         robust[condition] = json.loads(result.to_json())

@@ -4,19 +4,24 @@ Torch-free: the policy runs in ONNX Runtime (`agent.policy.OnnxPolicy`), as on t
 worlds are a `BatchWorld` in this process, N of them stepped together for speed, scored by the
 shared task module.
 
-An evaluation episode is one goal: it ends when the goal is reached (success), at a collision
-or at the timeout (the task's decisions per episode, counted from the goal's start). After a
-success the robot drives on from where it stands to the next goal the stage draws; after a
-collision or timeout it goes back to the spawn and gets a new goal too (**choice**: training
-keeps the goal after a failure, but evaluation would then oversample the goals it fails on).
-Per episode: outcome, decisions, path length (ground truth), return. Summary: success,
-collision and timeout rates, and mean decisions and path length over the reached goals.
+An evaluation is a fixed episode set (`simulator.episodes`): `--episodes` one-goal episodes of
+the world, each with its start pose, goal and random streams drawn from (world, `--seed`,
+count) before any policy runs. An episode ends when the goal is reached (success), at a
+collision or at the timeout (the task's decisions per episode, counted from the goal's start).
+Each parallel world runs its share of the set, every episode to its end, so `--worlds` changes
+the speed only, never the numbers. The world's fixed first goal (ROBOTIS (0.6, 0)) is not in the
+set unless `--first-goal`. Per episode: outcome, decisions, path length (ground truth), return,
+start and goal. Summary: success, collision and timeout rates, and mean decisions and path
+length over the reached goals. `rnd3qn train` evaluates with the same default seed, `EVAL_SEED`.
 
-Sim-to-real probes (keyword arguments of `run_episodes` / `evaluate`, off by default): another
-world than the stage's (any name `simulator.worlds.resolve_world` knows; the stage still sets
-the reward profile), the lidar's range noise σ, lidar dropout (each beam of each scan reported as
-a no-return with that probability) and action latency (the action chosen at decision t is
-applied at decision t + k; a world that restarts applies its first choice at once).
+`--world` picks any world `simulator.worlds.resolve_world` knows (stage1-4, corridor, warehouse,
+random:SEED, a world file, e.g. one `rnd3qn world import` wrote); the reward profile (and so the
+return) is `--stage`'s, else the world's stage, else the model's training stage.
+
+Sim-to-real probes (keyword arguments of `run_episode_set` / `evaluate`, off by default): the
+lidar's range noise σ, lidar dropout (each beam of each scan reported as a no-return with that
+probability) and action latency (the action chosen at decision t is applied at decision t + k;
+an episode applies its first choice at once).
 """
 
 from __future__ import annotations
@@ -34,8 +39,14 @@ import numpy as np
 
 from agent.policy import OnnxPolicy
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from simulator.episodes import EpisodeSet
 from simulator.lidar import LidarConfig
+from simulator.worlds import World
 from wire.session import SessionArgs, SessionConfig
+
+EVAL_SEED = 1_000
+"""The default seed of an evaluation set, for `rnd3qn eval` and `rnd3qn train`'s final eval alike
+(one set for every model, so their numbers compare)."""
 
 
 @dataclass(frozen=True)
@@ -43,12 +54,12 @@ class EvalEpisode:
     """One evaluation episode (one goal)."""
 
     index: int
-    """Episode number, in the order episodes ended."""
+    """Episode number in the set."""
     world: int
-    """World that ran it."""
+    """Parallel world that ran it."""
     outcome: str
-    """'success', 'collision' or 'timeout' (an episode cut by the simulator for unstable physics
-    is not counted: its world starts another)."""
+    """'success', 'collision', 'timeout', or 'physics_reset' (cut by the simulator for unstable
+    physics: says nothing about the policy, and counts in none of the rates)."""
     steps: int
     """Decisions taken."""
     path_length: float
@@ -57,6 +68,16 @@ class EvalEpisode:
     """Sum of the task's rewards."""
     start_distance: float
     """Goal distance when the episode began, m."""
+    start_x: float = math.nan
+    """Start pose x, m (world frame)."""
+    start_y: float = math.nan
+    """Start pose y, m."""
+    start_yaw: float = math.nan
+    """Start heading, rad."""
+    goal_x: float = math.nan
+    """Goal x, m."""
+    goal_y: float = math.nan
+    """Goal y, m."""
 
 
 @dataclass(frozen=True)
@@ -64,7 +85,7 @@ class EvalSummary:
     """Rates and means over the evaluation episodes."""
 
     episodes: int
-    """Number of episodes."""
+    """Number of episodes scored (those cut for unstable physics left out)."""
     success_rate: float
     """Share of episodes that reached the goal."""
     collision_rate: float
@@ -81,6 +102,12 @@ class EvalSummary:
     """Stage evaluated."""
     model: str
     """The model file."""
+    world: str = ""
+    """The world's name."""
+    seed: int | None = None
+    """Seed of the episode set."""
+    physics_resets: int = 0
+    """Episodes of the set cut for unstable physics (not scored)."""
 
     def to_json(self) -> str:
         """One JSON object (NaN written as null)."""
@@ -91,8 +118,16 @@ class EvalSummary:
         return json.dumps(data, sort_keys=True)
 
 
-def summarize(episodes: list[EvalEpisode], stage: int, model: str) -> EvalSummary:
-    """The summary of a list of episodes."""
+def summarize(
+    episodes: list[EvalEpisode],
+    stage: int,
+    model: str,
+    world: str = "",
+    seed: int | None = None,
+) -> EvalSummary:
+    """The summary of a list of episodes (those cut for unstable physics are counted apart)."""
+    cut = sum(e.outcome == "physics_reset" for e in episodes)
+    episodes = [e for e in episodes if e.outcome != "physics_reset"]
     count = len(episodes)
     if count == 0:
         raise ValueError("no evaluation episodes to summarise")
@@ -111,6 +146,9 @@ def summarize(episodes: list[EvalEpisode], stage: int, model: str) -> EvalSummar
         mean_return=float(np.mean([e.episode_return for e in episodes])),
         stage=stage,
         model=model,
+        world=world,
+        seed=seed,
+        physics_resets=cut,
     )
 
 
@@ -121,77 +159,130 @@ def run_episodes(
     robot: str,
     episodes: int,
     worlds: int = 16,
-    seed: int = 0,
+    seed: int = EVAL_SEED,
     *,
-    world: str | None = None,
+    world: str | World | None = None,
+    first_goal: bool = False,
+    **probes: Any,
+) -> list[EvalEpisode]:
+    """Draw the fixed set of `episodes` episodes of `world` (default: `stage`'s) with `seed`
+    (`simulator.episodes.draw_episodes`; `first_goal` keeps the world's fixed first goal as
+    episode 0) and run it with `run_episode_set` on `worlds` parallel worlds."""
+    from simulator.episodes import draw_episodes
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    chosen = draw_episodes(arena_of(stage, world), episodes, seed, first_goal=first_goal)
+    return run_episode_set(act, task, chosen, robot, worlds, **probes)
+
+
+def arena_of(stage: int | None, world: str | World | None) -> World:
+    """`world` (a World, or a name or file `resolve_world` knows), else stage `stage`'s."""
+    from simulator.worlds import resolve_world
+    from simulator.worlds import stage as stage_world
+
+    if world is None:
+        if stage is None:
+            raise ValueError("give a stage or a world to evaluate on")
+        return stage_world(stage)
+    return world if isinstance(world, World) else resolve_world(world)
+
+
+def run_episode_set(
+    act: Any,
+    task: TaskConfig,
+    episodes: EpisodeSet,
+    robot: str,
+    worlds: int = 16,
+    *,
     lidar_noise: float | None = None,
     dropout: float = 0.0,
     latency: int = 0,
 ) -> list[EvalEpisode]:
-    """Run `episodes` one-goal episodes on `worlds` parallel worlds of `stage`.
+    """Run every episode of `episodes` to its end on `worlds` parallel worlds; one result per
+    episode, in the set's order.
 
-    `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0). The first
-    `episodes` episodes to end are kept, in the order they ended (ties by world index), so the
-    result depends on the seed and the policy only. `world`, `lidar_noise` (σ, m), `dropout`
-    (probability per beam and scan) and `latency` (decisions) are the sim-to-real probes.
+    `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0), asked for
+    every world at once (rows of worlds that are not driving are ignored). World w runs the
+    episodes `episodes.shares(worlds)[w]`, one after the other, each from its own start at
+    t = 0 with its own random streams, so the results are the same for any number of worlds.
+    `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency` (decisions)
+    are the sim-to-real probes.
     """
     from simulator.batch import BatchWorld
-    from simulator.worlds import resolve_world
-    from simulator.worlds import stage as stage_world
 
-    if episodes < 1 or worlds < 1:
-        raise ValueError(f"episodes and worlds must be >= 1, got {episodes}, {worlds}")
+    if worlds < 1:
+        raise ValueError(f"worlds must be >= 1, got {worlds}")
     if lidar_noise is not None and not lidar_noise >= 0:
         raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {lidar_noise}")
     if not 0.0 <= dropout < 1.0:
         raise ValueError(f"dropout must be a probability in [0, 1), got {dropout}")
     if latency < 0:
         raise ValueError(f"latency must be >= 0 decisions, got {latency}")
-    worlds = min(worlds, episodes)
+    shares = episodes.shares(worlds)
+    worlds = len(shares)
     lidar = LidarConfig.training()
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
-    arena = stage_world(stage) if world is None else resolve_world(world)
-    sim = BatchWorld(arena, robot, worlds, seed=seed, lidar=lidar, threads=1)
-    # Its own stream, so a dropout run sees the same goals and noise as a clean one.
-    drop_rng = np.random.default_rng([seed, 0xD50])
+    sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
+    sim.reset()
+    # Dropout draws from each episode's own stream, so a dropout run sees the same goals and
+    # noise as a clean one, whichever world runs it.
+    drop_rngs = [np.random.default_rng(0)] * worlds
 
     def sense(ranges: np.ndarray) -> np.ndarray:
         if dropout == 0.0:
             return ranges
-        lost = drop_rng.random(ranges.shape) < dropout
+        lost = np.stack([rng.random(ranges.shape[1]) for rng in drop_rngs]) < dropout
         return np.where(lost, np.float32(lidar.no_return_value), ranges)
+
+    running = np.full(worlds, -1)  # the episode each world runs, -1 once its share is done
+    next_of = [0] * worlds  # position in each world's share
+
+    def place(mask: np.ndarray) -> np.ndarray:
+        """Start the next episode of each world in `mask`; returns the worlds that got one."""
+        ids = [w for w in np.flatnonzero(mask) if next_of[w] < len(shares[w])]
+        running[mask] = -1
+        for w in ids:
+            running[w] = shares[w][next_of[w]]
+            next_of[w] += 1
+            drop_rngs[w] = np.random.default_rng([episodes.episodes[running[w]].seed, 0xD50])
+        sim.place(ids, [episodes.episodes[running[w]] for w in ids])
+        placed = np.zeros(worlds, dtype=bool)
+        placed[ids] = True
+        return placed
 
     tracker = TaskTracker(task, worlds)
     b = task.beams
-    sensors = sim.reset()
-    states = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
-    tracker.reset(states)
-    start = states[:, b + 1].astype(np.float64)
+    states = np.zeros((worlds, task.state_size), dtype=np.float32)
+    start = np.zeros(worlds)
     path = np.zeros(worlds)
-    last_xy = sensors.true_pose[:, :2].copy()
-    flags = np.zeros(worlds, dtype=bool)
-    reset_flags = np.zeros(worlds, dtype=bool)
+    last_xy = np.zeros((worlds, 2))
+    # A world placed at the end of one decision is held and sensed during the next, and takes
+    # its first decision (`fresh`) in the one after.
+    placed = place(np.ones(worlds, dtype=bool))
+    fresh = np.zeros(worlds, dtype=bool)
     # Chosen actions not applied yet, oldest first; a world starting an episode has none.
     pending = np.zeros((latency, worlds), dtype=np.int64)
-    fresh = np.ones(worlds, dtype=bool)
-    done: list[EvalEpisode] = []
+    done: dict[int, EvalEpisode] = {}
     # A hard cap in case a policy or world never ends an episode (cannot happen with a timeout).
-    for _ in range(episodes * (task.timeout + 2) + 10):
-        actions = np.asarray(act(states), dtype=np.int64)
+    longest = max(len(share) for share in shares)
+    for _ in range(longest * (task.timeout + 2) + 10):
+        stepped = (running >= 0) & ~placed
+        actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
+        if stepped.any():
+            actions = np.asarray(act(states), dtype=np.int64)
         if latency:
             pending[:, fresh] = actions[fresh]
             queue = np.concatenate([pending, actions[None]])
             actions, pending = queue[0], queue[1:]
         v, omega = action_to_twist(actions, task)
-        stepped = ~(flags | reset_flags)
-        sensors = sim.step(v, omega, reset=reset_flags, new_goal=flags)
+        sensors = sim.step(v, omega, hold=~stepped)
         new = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
-        restarted = fresh = ~stepped
-        if restarted.any():
-            tracker.reset(new, restarted)
-            start[restarted] = new[restarted, b + 1]
-            path[restarted] = 0.0
+        if placed.any():
+            tracker.reset(new, placed)
+            start[placed] = new[placed, b + 1]
+            path[placed] = 0.0
         xy = sensors.true_pose[:, :2]
         path[stepped] += np.hypot(*(xy[stepped] - last_xy[stepped]).T)
         last_xy = xy.copy()
@@ -203,26 +294,38 @@ def run_episodes(
             mask=stepped,
             physics_reset=sensors.physics_reset,
         )
-        # An episode the simulator cut for unstable physics says nothing about the policy: it
-        # is not counted, and the world starts another.
-        for i in np.flatnonzero((terminated | truncated | goal) & ~sensors.physics_reset):
-            outcome = "collision" if terminated[i] else "success" if goal[i] else "timeout"
-            done.append(
-                EvalEpisode(
-                    index=len(done),
-                    world=int(i),
-                    outcome=outcome,
-                    steps=int(info["episode_length"][i]),
-                    path_length=float(path[i]),
-                    episode_return=float(info["episode_return"][i]),
-                    start_distance=float(start[i]),
-                )
+        ended = terminated | truncated | goal
+        for w in np.flatnonzero(ended):
+            index = int(running[w])
+            episode = episodes.episodes[index]
+            outcome = (
+                "physics_reset"
+                if sensors.physics_reset[w]
+                else "collision"
+                if terminated[w]
+                else "success"
+                if goal[w]
+                else "timeout"
             )
-        if len(done) >= episodes:
-            return done[:episodes]
-        flags = goal | terminated | truncated
-        reset_flags = terminated | (truncated & ~goal)
+            done[index] = EvalEpisode(
+                index=index,
+                world=int(w),
+                outcome=outcome,
+                steps=int(info["episode_length"][w]),
+                path_length=float(path[w]),
+                episode_return=float(info["episode_return"][w]),
+                start_distance=float(start[w]),
+                start_x=episode.start.x,
+                start_y=episode.start.y,
+                start_yaw=episode.start.yaw,
+                goal_x=episode.goal[0],
+                goal_y=episode.goal[1],
+            )
+        if len(done) == len(episodes):
+            return [done[i] for i in range(len(episodes))]
         states = new
+        fresh = placed
+        placed = place(ended)
     raise RuntimeError("evaluation did not finish its episodes (no timeout in the task?)")
 
 
@@ -249,30 +352,53 @@ def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
     return TaskConfig(stage=stage, **fields)
 
 
+def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
+    """The stage whose reward profile scores an evaluation: `stage` if given, else the world's
+    own stage number, else the stage the model was trained on."""
+    if stage is not None:
+        return stage
+    if world is not None:
+        digits = world.name.removeprefix("stage")
+        if world.name.startswith("stage") and digits in ("1", "2", "3", "4"):
+            return int(digits)
+    return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
+
+
 def evaluate(
     model: Path,
-    stage: int,
+    stage: int | None,
     episodes: int = 100,
     worlds: int = 16,
-    seed: int = 0,
+    seed: int = EVAL_SEED,
     robot: str | None = None,
     csv_path: Path | None = None,
+    *,
+    world: str | World | None = None,
+    first_goal: bool = False,
     **probes: Any,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
-    """Evaluate an exported model greedily; optionally write the per-episode CSV. `probes`:
-    the sim-to-real keyword arguments of `run_episodes` (world, lidar_noise, dropout, latency)."""
+    """Evaluate an exported model greedily on the fixed set of `episodes` episodes of `world`
+    (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with `seed`;
+    optionally write the per-episode CSV. `stage` picks the reward profile (see
+    `profile_stage`); `probes` are the sim-to-real keyword arguments of `run_episode_set`."""
     policy = OnnxPolicy(model)
-    task = policy_task(policy, stage)
+    arena = arena_of(stage, world)
+    profile = profile_stage(policy, arena, stage)
+    task = policy_task(policy, profile)
     if not np.array_equal(policy.action_table, task.action_table):
         raise ValueError(f"{model}: its action table does not match its own task config")
 
     def act(states: np.ndarray) -> np.ndarray:
         return np.argmax(policy.q_values(states), axis=1)
 
-    done = run_episodes(act, task, stage, robot or policy.robot, episodes, worlds, seed, **probes)
+    robot = robot or policy.robot
+    done = run_episodes(
+        act, task, profile, robot, episodes, worlds, seed, world=arena, first_goal=first_goal,
+        **probes,
+    )  # fmt: skip
     if csv_path is not None:
         write_csv(done, csv_path)
-    return summarize(done, stage, str(model)), done
+    return summarize(done, profile, str(model), arena.name, seed), done
 
 
 @dataclass
@@ -281,14 +407,20 @@ class EvalConfig:
 
     model: Path
     """The `.onnx` file written by `rnd3qn export` or `rnd3qn train`."""
-    stage: int = 1
-    """Stage 1-4 to evaluate on."""
+    stage: int | None = None
+    """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
+    world's stage, else the model's)."""
+    world: str | None = None
+    """A world instead of a stage: stage1..stage4, corridor, warehouse, random:SEED, or a world
+    file (.yaml, e.g. one `rnd3qn world import` wrote)."""
     episodes: int = 100
-    """Number of evaluation episodes."""
+    """Number of evaluation episodes (the fixed set drawn from world, seed and this count)."""
     worlds: int = 16
-    """Worlds run in parallel."""
-    seed: int = 0
-    """Seed of goals and lidar noise."""
+    """Worlds run in parallel (speed only: the results are the same for any number)."""
+    seed: int = EVAL_SEED
+    """Seed of the episode set: starts, goals and lidar noise (`rnd3qn train` uses the same)."""
+    first_goal: bool = False
+    """Make the world's fixed first goal (ROBOTIS (0.6, 0), from the spawn) episode 0."""
     robot: str | None = None
     """Robot to simulate (default: the one in the model's metadata)."""
     json: bool = False
@@ -304,11 +436,17 @@ class EvalConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
+        from simulator.worlds import resolve_world
+
         if not self.pace > 0:
             raise ValueError(f"--pace must be > 0, got {self.pace}")
         self.zenoh.validate()
-        if self.stage not in (1, 2, 3, 4):
+        if self.stage is not None and self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
+        if self.world is not None:
+            if self.realtime:
+                raise ValueError("--realtime rehearses a stage: drop --world or --realtime")
+            resolve_world(self.world)  # a bad name or file fails here, listing the choices
         if self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         if self.worlds < 1:
@@ -329,7 +467,7 @@ def main(argv: list[str]) -> int:
 
             summary, episodes = rehearse(
                 cfg.model,
-                cfg.stage,
+                1 if cfg.stage is None else cfg.stage,
                 cfg.episodes,
                 cfg.zenoh,
                 robot=cfg.robot,
@@ -339,8 +477,17 @@ def main(argv: list[str]) -> int:
             if cfg.csv is not None:
                 write_csv(episodes, cfg.csv)
         else:
+            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
             summary, _ = evaluate(
-                cfg.model, cfg.stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv
+                cfg.model,
+                stage,
+                cfg.episodes,
+                cfg.worlds,
+                cfg.seed,
+                cfg.robot,
+                cfg.csv,
+                world=cfg.world,
+                first_goal=cfg.first_goal,
             )
     except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
@@ -349,7 +496,8 @@ def main(argv: list[str]) -> int:
         print(summary.to_json())
     else:
         print(
-            f"{summary.episodes} episodes on stage {summary.stage}: success "
+            f"{summary.episodes} episodes on {summary.world or f'stage {summary.stage}'} (seed "
+            f"{summary.seed}): success "
             f"{summary.success_rate:.1%}, collision {summary.collision_rate:.1%}, timeout "
             f"{summary.timeout_rate:.1%}; per reached goal {summary.mean_steps:.1f} steps, "
             f"{summary.mean_path_length:.2f} m"

@@ -220,7 +220,7 @@ def finish(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any]) -> dict[str
     ckpt = checkpoint_path(run_dir)
     if cfg.eval_episodes == 0 or not ckpt.exists():
         return summary
-    from agent.evaluate import evaluate
+    from agent.evaluate import EVAL_SEED, evaluate
     from agent.export_cli import export_checkpoint
 
     report = export_checkpoint(ckpt, run_dir / "model.onnx", robot=cfg.robot)
@@ -230,7 +230,7 @@ def finish(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any]) -> dict[str
         report.path,
         cfg.stage,
         cfg.eval_episodes,
-        seed=cfg.algo.seed + 1_000,
+        seed=EVAL_SEED,  # the same episode set as `rnd3qn eval`'s, for every training seed
         csv_path=run_dir / "eval.csv",
     )
     (run_dir / "eval.json").write_text(result.to_json() + "\n")

@@ -124,8 +124,8 @@ def test_probe_arguments() -> None:
 
 
 def test_dropout_blanks_that_share_of_beams() -> None:
-    # Stage 1 is an empty 4 m arena: every beam hits a wall within range, so the cleaned
-    # no-returns in the states are the dropped beams.
+    # Stage 1 is an empty 4 m arena: nearly every beam hits a wall within range (a few from
+    # starts near a corner do not), so the extra cleaned no-returns are the dropped beams.
     task = TaskConfig.for_stage(1, timeout=20)
     seen: list[np.ndarray] = []
 
@@ -133,12 +133,17 @@ def test_dropout_blanks_that_share_of_beams() -> None:
         seen.append(states[:, : task.beams].copy())
         return np.zeros(len(states), int)
 
-    run_episodes(act, task, 1, "waffle_pi", 4, worlds=4, dropout=0.3)
-    lost = np.mean(np.concatenate(seen) >= task.range_max - 1e-6)
-    assert 0.25 < lost < 0.35
-    seen.clear()
+    def share_at_range_max() -> float:
+        share = float(np.mean(np.concatenate(seen) >= task.range_max - 1e-6))
+        seen.clear()
+        return share
+
     run_episodes(act, task, 1, "waffle_pi", 4, worlds=4)
-    assert np.mean(np.concatenate(seen) >= task.range_max - 1e-6) < 0.02
+    clean = share_at_range_max()
+    run_episodes(act, task, 1, "waffle_pi", 4, worlds=4, dropout=0.3)
+    lost = share_at_range_max()
+    assert clean < 0.05
+    assert 0.25 < (lost - clean) / (1 - clean) < 0.35
 
 
 def test_latency_applies_each_action_one_decision_late() -> None:

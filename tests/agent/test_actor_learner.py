@@ -19,7 +19,7 @@ from zenoh_testing import ROOT, clean_env
 from agent.actor import Actor, LocalSim, task_for
 from agent.checkpoint import read_checkpoint
 from agent.dqn import preset
-from agent.evaluate import evaluate, run_episodes, summarize
+from agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
 from agent.learn import AlgoOptions, checkpoint_path
 from agent.replay import ReplayMemory
 from agent.train import TrainConfig, train_in_process
@@ -89,16 +89,16 @@ def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
     task = task_for(1, preset("rnd3qn"))
     rng = np.random.default_rng(0)
     random_policy = run_episodes(
-        lambda s: rng.integers(0, 5, len(s)), task, 1, "waffle_pi", 40, worlds=16, seed=1_001
+        lambda s: rng.integers(0, 5, len(s)), task, 1, "waffle_pi", 40, worlds=16, seed=EVAL_SEED
     )
     baseline = summarize(random_policy, 1, "random").success_rate
     trained = summary["eval"]["success_rate"]
-    # A random walk often stumbles on stage 1's first goal, 0.6 m ahead: about 40 %.
+    # A random walk now and then stumbles on a stage-1 goal.
     assert trained >= 0.75 and trained > baseline + 0.25, (trained, baseline)
     for name in ("config.json", "episodes.jsonl", "curves.png", "model.onnx", "eval.json"):
         assert (tmp_path / "run" / name).is_file(), name
     # The exported model is the one evaluated.
-    again, _ = evaluate(tmp_path / "run" / "model.onnx", 1, 40, seed=1_001)
+    again, _ = evaluate(tmp_path / "run" / "model.onnx", 1, 40)
     assert again.success_rate == trained
 
 

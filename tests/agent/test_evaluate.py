@@ -3,41 +3,86 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
+from drive_models import export_steering_model
+from worlds_testing import make_world
 from zenoh_testing import run_cli
 
 from agent.actor import task_for
 from agent.checkpoint import save_checkpoint
 from agent.dqn import Learner, preset
-from agent.evaluate import run_episodes, summarize
+from agent.evaluate import EvalEpisode, EvalSummary, evaluate, run_episodes, summarize
 from agent.export import export_onnx
 from agent.policy import OnnxPolicy
 from agent.task import TaskConfig
+from simulator.episodes import draw_episodes
+from simulator.worlds import FIRST_GOAL, Cylinder, save_world
 
 
-def test_straight_policy_reaches_the_first_goal() -> None:
+def test_straight_policy_reaches_the_first_goal_when_asked() -> None:
     # Stage 1's first goal is 0.6 m straight ahead: driving straight reaches it (0.20 m radius)
-    # after about 0.4 m, i.e. 0.4 / (0.15 m/s * 0.2 s) ~ 14 decisions.
+    # after about 0.4 m, i.e. 0.4 / (0.15 m/s * 0.2 s) ~ 14 decisions. Only --first-goal puts it
+    # in the set, and only once.
     task = TaskConfig.for_stage(1)
-    episodes = run_episodes(lambda s: np.full(len(s), 2), task, 1, "waffle_pi", 4, worlds=4)
-    first = [e for e in episodes if e.index < 4]
-    assert all(e.outcome == "success" for e in first)
-    assert all(12 <= e.steps <= 16 for e in first)
-    assert all(0.35 <= e.path_length <= 0.5 for e in first)
+    straight = lambda s: np.full(len(s), 2)  # noqa: E731
+    episodes = run_episodes(straight, task, 1, "waffle_pi", 4, worlds=4, first_goal=True)
+    assert episodes[0].outcome == "success" and 12 <= episodes[0].steps <= 16
+    assert 0.35 <= episodes[0].path_length <= 0.5
+    assert (episodes[0].goal_x, episodes[0].goal_y) == FIRST_GOAL
+    assert all((e.goal_x, e.goal_y) != FIRST_GOAL for e in episodes[1:])
+    drawn = run_episodes(straight, task, 1, "waffle_pi", 4, worlds=4)
+    assert (drawn[0].goal_x, drawn[0].goal_y) != FIRST_GOAL
     summary = summarize(episodes, 1, "straight")
-    assert summary.success_rate == 1.0 and summary.mean_steps == np.mean([e.steps for e in first])
+    reached = [e.steps for e in episodes if e.outcome == "success"]
+    assert summary.mean_steps == np.mean(reached)
 
 
-def test_spinning_policy_times_out() -> None:
+def test_spinning_policy_times_out_per_episode() -> None:
     task = TaskConfig.for_stage(1, timeout=30)
-    episodes = run_episodes(lambda s: np.zeros(len(s), int), task, 1, "waffle_pi", 3, worlds=3)
-    assert [e.outcome for e in episodes] == ["timeout"] * 3
+    episodes = run_episodes(lambda s: np.zeros(len(s), int), task, 1, "waffle_pi", 5, worlds=2)
+    assert [e.outcome for e in episodes] == ["timeout"] * 5
     assert all(e.steps == 30 for e in episodes)
+    assert [e.index for e in episodes] == list(range(5))
+    assert [e.world for e in episodes] == [0, 1, 0, 1, 0]
     assert np.isnan(summarize(episodes, 1, "spin").mean_steps)
+
+
+@pytest.mark.parametrize("stage", [2, 4])
+def test_results_do_not_depend_on_the_number_of_worlds(stage: int, tmp_path: Path) -> None:
+    """The same 64 episodes of a real ONNX model on 1, 16 and 64 parallel worlds: identical
+    outcomes, steps, paths and returns (stage 4 has movers)."""
+    model = export_steering_model(tmp_path / "steer.onnx", stage=stage).path
+    runs: dict[int, tuple[EvalSummary, list[EvalEpisode]]] = {}
+    for worlds in (1, 16, 64):
+        summary, episodes = evaluate(model, stage, 64, worlds)
+        runs[worlds] = (
+            summary,
+            [dataclasses.replace(e, world=0) for e in episodes],  # who ran it is all that differs
+        )
+    assert runs[1] == runs[16] == runs[64]
+    outcomes = {e.outcome for e in runs[1][1]}
+    assert {"success", "collision"} <= outcomes, outcomes  # a set that tells policies apart
+
+
+def test_an_episode_set_runs_the_same_with_probes_on_any_number_of_worlds() -> None:
+    task = TaskConfig.for_stage(3, timeout=40)
+
+    def steer(states: np.ndarray) -> np.ndarray:  # turn toward the goal
+        return 2 - np.clip(np.rint(states[:, 24] / 0.4), -2, 2).astype(int)
+
+    one, many = (
+        run_episodes(steer, task, 3, "burger", 12, worlds=w, dropout=0.2, latency=1,
+                     lidar_noise=0.03)
+        for w in (1, 5)
+    )  # fmt: skip
+    assert [dataclasses.replace(e, world=0) for e in one] == [
+        dataclasses.replace(e, world=0) for e in many
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -125,3 +170,46 @@ def test_eval_cli_rejects_bad_values(tmp_path: Path, args: list[str], message: s
 def test_eval_cli_rejects_a_missing_model(tmp_path: Path) -> None:
     result = run_cli("eval", "--model", str(tmp_path / "none.onnx"))
     assert result.returncode == 2 and "does not exist" in result.stderr
+
+
+@pytest.fixture(scope="module")
+def steering_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The hand-set goal-seeking policy (tests/drive_models.py), exported with a stage-2 task."""
+    return export_steering_model(tmp_path_factory.mktemp("steer") / "steer.onnx", stage=2).path
+
+
+@pytest.mark.parametrize("world", ["corridor", "random:3", "stage4"])
+def test_eval_cli_runs_a_named_world(steering_model: Path, world: str) -> None:
+    args = ["eval", "--model", str(steering_model), "--world", world, "--episodes", "4"]
+    result = run_cli(*args, "--worlds", "2", "--json")
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["world"] == world and summary["episodes"] == 4 and summary["seed"] == 1000
+    # The reward profile: the world's stage, else the model's (stage 2).
+    assert summary["stage"] == (4 if world == "stage4" else 2)
+
+
+def test_eval_cli_runs_a_world_file(steering_model: Path, tmp_path: Path) -> None:
+    world = make_world(
+        size=3.0, cylinders=[Cylinder((0.6, 0.6), 0.1)], goals=((0.8, 0.0), (-0.8, 0.0))
+    )
+    path = tmp_path / "my.yaml"
+    save_world(world, path)
+    table = tmp_path / "episodes.csv"
+    args = ["eval", "--model", str(steering_model), "--world", str(path), "--episodes", "3"]
+    result = run_cli(*args, "--seed", "5", "--robot", "burger", "--csv", str(table))
+    assert result.returncode == 0, result.stderr
+    assert "3 episodes on test (seed 5)" in result.stdout
+    with open(table) as handle:
+        rows = list(csv.DictReader(handle))
+    assert [(float(r["goal_x"]), float(r["goal_y"])) for r in rows] == [
+        (e.goal[0], e.goal[1]) for e in draw_episodes(world, 3, 5).episodes
+    ]
+
+
+def test_eval_cli_names_the_worlds_it_knows(steering_model: Path) -> None:
+    result = run_cli("eval", "--model", str(steering_model), "--world", "stage9")
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and "corridor" in lines[0] and "random:SEED" in lines[0], lines
+    assert "Traceback" not in result.stderr
