@@ -13,7 +13,12 @@ batched vector env.
 Episodes follow task.md section 6: a collision terminates; a timeout (500 decisions) truncates;
 a reached goal gives the goal value and a new goal at once (the returned observation already
 points at it), and the episode goes on. A new episode puts the robot back at the spawn and keeps
-the goal; only `reset(seed=...)` restarts the world from its first goal.
+the goal (ROBOTIS: a failed goal is retried); `reset(options={"new_goal": True})`, or
+`new_goal_on_reset=True` for every reset (what an evaluator such as Stable-Baselines3's
+`evaluate_policy` wants), draws a fresh goal instead; only `reset(seed=...)` restarts the world
+from its first goal. The timeout counts decisions since the current goal was set, as
+`rnd3qn eval` does (**choice**; ROBOTIS and the training actors count from the episode start:
+pass `task={"timeout_resets_on_goal": False}` for that).
 """
 
 from __future__ import annotations
@@ -67,13 +72,15 @@ def _resolve(
 def _task_config(
     task: TaskConfig | Mapping[str, Any] | None, profile: int, reward_stage: int | None
 ) -> TaskConfig:
+    """A TaskConfig as given, or the profile's with the given field overrides (the timeout per
+    goal unless they say otherwise)."""
     if isinstance(task, TaskConfig):
         if reward_stage is not None:
             raise ValueError("give reward_stage or a TaskConfig (which has its stage), not both")
         return task
     if task is not None and not isinstance(task, Mapping):
         raise ValueError(f"task must be a TaskConfig or a dict of its fields, got {task!r}")
-    return TaskConfig.for_stage(profile, **dict(task or {}))
+    return TaskConfig.for_stage(profile, **{"timeout_resets_on_goal": True, **dict(task or {})})
 
 
 def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
@@ -91,17 +98,32 @@ def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
     return lidar
 
 
-def observation_space(config: TaskConfig) -> gym.spaces.Box:
-    """Box of one policy input: ranges [0, range_max], heading [-pi, pi], distance >= 0,
-    smallest range [0, range_max], index [0, beams - 1] (scaled when inputs are normalised)."""
+def observation_space(config: TaskConfig, world: World) -> gym.spaces.Box:
+    """Box of one policy input: ranges [0, range_max], heading [-pi, pi], distance [0, twice the
+    arena's diagonal], smallest range [0, range_max], index [0, beams - 1] (scaled when inputs
+    are normalised). Robot and goal are both inside the arena, so the true distance is within
+    its diagonal; the distance is measured from odometry, and twice leaves room for its drift."""
     b = config.beams
     low = np.zeros(config.state_size, dtype=np.float32)
     high = np.full(config.state_size, config.range_max, dtype=np.float32)
     low[b], high[b] = -math.pi, math.pi
-    high[b + 1] = np.inf
+    xmin, xmax, ymin, ymax = world.bounds
+    high[b + 1] = 2.0 * math.hypot(xmax - xmin, ymax - ymin)
     high[b + 3] = b - 1
     # Scaled with the very float32 arithmetic `normalize_state` applies to observations.
     return gym.spaces.Box(normalize_state(low, config), normalize_state(high, config))
+
+
+def _new_goal(options: dict[str, Any] | None, default: bool) -> bool:
+    """The reset option "new_goal" (a bool), else `default`; other keys are refused."""
+    options = options or {}
+    unknown = sorted(set(options) - {"new_goal"})
+    if unknown:
+        raise ValueError(f"unknown reset option(s) {unknown}: the only one is 'new_goal'")
+    value = options.get("new_goal", default)
+    if not isinstance(value, bool):
+        raise ValueError(f"reset option new_goal must be True or False, got {value!r}")
+    return value
 
 
 @dataclasses.dataclass
@@ -160,16 +182,19 @@ class NavWorlds:
     def _observe(self, sensors: SensorBatch) -> np.ndarray:
         return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.config)
 
-    def reset(self, rng: np.random.Generator | None) -> np.ndarray:
-        """Start episodes in every world: from the first goal with fresh random streams drawn
-        from `rng`, or (rng None) back at the spawn with the goals kept. Returns raw states."""
+    def reset(self, rng: np.random.Generator | None, new_goal: bool = False) -> np.ndarray:
+        """Start episodes in every world at the spawn: with fresh random streams drawn from
+        `rng` and the world's first goal, or (rng None) with the goals kept; `new_goal` draws
+        fresh goals instead of either. Returns raw states."""
+        everyone = np.ones(self.num_worlds, dtype=bool)
         if rng is not None or self.sensors is None:
             if rng is None:
                 raise ValueError("the first reset needs a random generator")
             sensors = self.batch.reset(int(rng.integers(0, 2**63)))
+            if new_goal:
+                sensors = self.batch.step(0.0, 0.0, new_goal=everyone)
         else:
-            everyone = np.ones(self.num_worlds, dtype=bool)
-            sensors = self.batch.step(0.0, 0.0, reset=everyone)
+            sensors = self.batch.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
         self.states, self.sensors = self._observe(sensors), sensors
         self.tracker.reset(self.states)
         return self.states
@@ -235,9 +260,11 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         lidar_noise: float | None = None,
         render_mode: str | None = None,
         physics_dt: float | None = None,
+        new_goal_on_reset: bool = False,
     ) -> None:
         """`stage` (default 2) or `world`; `reward_stage` picks the reward profile (default: the
-        stage, or 2 for a custom world); `task` a TaskConfig or overrides of its fields."""
+        stage, or 2 for a custom world); `task` a TaskConfig or overrides of its fields;
+        `new_goal_on_reset` draws a fresh goal at every reset (default: only when asked)."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}: choose None or 'rgb_array'")
         self._core = NavWorlds(
@@ -250,9 +277,11 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         """The world the robot drives in."""
         self.robot = self._core.batch.robot
         """The robot's description."""
-        self.observation_space = observation_space(self.config)
+        self.observation_space = observation_space(self.config, self.world)
         self.action_space = gym.spaces.Discrete(self.config.n_actions)
         self.render_mode = render_mode
+        self.new_goal_on_reset = new_goal_on_reset
+        """Draw a fresh goal at every reset instead of keeping the last one."""
         self._needs_reset = True
         self._path: list[np.ndarray] = []
         self._renderer: Any = None
@@ -270,11 +299,14 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
-        """A new episode: at the spawn with the goal kept; `seed` also restarts the world from
-        its first goal with new random streams."""
+        """A new episode at the spawn: with the goal kept, or a fresh one with `options`
+        {"new_goal": True} (default: `new_goal_on_reset`); `seed` also restarts the random
+        streams and the world's first goal (a fresh goal with new_goal)."""
         super().reset(seed=seed)
         fresh = seed is not None or self._core.sensors is None
-        states = self._core.reset(self.np_random if fresh else None)
+        states = self._core.reset(
+            self.np_random if fresh else None, _new_goal(options, self.new_goal_on_reset)
+        )
         self._needs_reset = False
         self._path = [self._core.sensors.true_pose[0, :2].copy()]
         return normalize_state(states[0], self.config), self._info()
@@ -345,8 +377,10 @@ class TurtleBot3NavVectorEnv(VectorEnv):
         lidar_noise: float | None = None,
         physics_dt: float | None = None,
         threads: int | None = None,
+        new_goal_on_reset: bool = False,
     ) -> None:
-        """Same world options as `TurtleBot3NavEnv`; `threads` for the physics (default: cores)."""
+        """Same world options as `TurtleBot3NavEnv`; `threads` for the physics (default: cores).
+        `new_goal_on_reset` applies to `reset()`; autoresets keep the goal, as in training."""
         self._core = NavWorlds(
             num_envs, stage=stage, world=world, robot=robot, reward_stage=reward_stage,
             task=task, lidar_noise=lidar_noise, physics_dt=physics_dt, threads=threads,
@@ -356,11 +390,12 @@ class TurtleBot3NavVectorEnv(VectorEnv):
         """The task configuration in force."""
         self.world = self._core.world
         """The world every robot drives in."""
-        self.single_observation_space = observation_space(self.config)
+        self.single_observation_space = observation_space(self.config, self.world)
         self.single_action_space = gym.spaces.Discrete(self.config.n_actions)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = None
+        self.new_goal_on_reset = new_goal_on_reset
         self._autoreset = np.zeros(num_envs, dtype=bool)
 
     def _info(self) -> dict[str, Any]:
@@ -379,7 +414,9 @@ class TurtleBot3NavVectorEnv(VectorEnv):
         """New episodes everywhere (see `TurtleBot3NavEnv.reset`)."""
         super().reset(seed=seed)
         fresh = seed is not None or self._core.sensors is None
-        states = self._core.reset(self.np_random if fresh else None)
+        states = self._core.reset(
+            self.np_random if fresh else None, _new_goal(options, self.new_goal_on_reset)
+        )
         self._autoreset[:] = False
         return normalize_state(states, self.config), self._info()
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 import subprocess
 import sys
@@ -20,10 +21,9 @@ STRAIGHT = 2
 
 
 def strict_check(env: gym.Env, skip_render_check: bool = True) -> None:
-    """check_env with every warning an error, except the unbounded goal distance (it is)."""
+    """check_env with every warning an error (the goal distance has a finite bound too)."""
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        warnings.filterwarnings("ignore", message=".*maximum value is infinity")
         check_env(env, skip_render_check=skip_render_check)
 
 
@@ -132,6 +132,48 @@ def test_collision_terminates_and_reset_keeps_goal() -> None:
     assert obs[25] == pytest.approx(round(math.hypot(*goal), 2), abs=1e-6)
     obs, info = env.reset(seed=2)
     assert info["goal"].tolist() == [0.6, 0.0]
+
+
+def test_reset_draws_a_fresh_goal_when_asked() -> None:
+    env = TurtleBot3NavEnv(stage=2)
+    _, info = env.reset(seed=3)
+    first = info["goal"].tolist()
+    assert env.reset()[1]["goal"].tolist() == first  # kept: ROBOTIS retries a failed goal
+    fresh = env.reset(options={"new_goal": True})[1]["goal"].tolist()
+    assert fresh != first and env.reset()[1]["goal"].tolist() == fresh
+    evaluator = TurtleBot3NavEnv(stage=2, new_goal_on_reset=True)
+    goals = [evaluator.reset(seed=3)[1]["goal"].tolist()]
+    goals += [evaluator.reset()[1]["goal"].tolist() for _ in range(4)]
+    assert goals[0] != [0.6, 0.0] and all(a != b for a, b in itertools.pairwise(goals))
+    assert evaluator.reset(options={"new_goal": False})[1]["goal"].tolist() == goals[-1]
+    with pytest.raises(ValueError, match="unknown reset option"):
+        env.reset(options={"new_gaol": True})
+    with pytest.raises(ValueError, match="True or False"):
+        env.reset(options={"new_goal": 1})
+    vector = TurtleBot3NavVectorEnv(3, stage=2)
+    _, info = vector.reset(seed=1)
+    assert not np.array_equal(vector.reset(options={"new_goal": True})[1]["goal"], info["goal"])
+
+
+def test_the_timeout_counts_from_the_goal_as_in_eval() -> None:
+    # Stage 1 driving straight: the first goal (0.6, 0) after about 14 decisions, then the
+    # timeout of 20 counts from there, not from the episode start.
+    env = TurtleBot3NavEnv(stage=1, task={"timeout": 20})
+    env.reset(seed=0)
+    ends = []
+    for step in range(1, 60):
+        _, _, terminated, truncated, info = env.step(STRAIGHT)
+        if info["goal_reached"]:
+            reached = step
+        if terminated or truncated:
+            ends.append((step, terminated, truncated))
+            break
+    assert 12 <= reached <= 16
+    assert ends and ((ends[0][2] and ends[0][0] == reached + 20) or ends[0][1]), ends
+    robotis = TurtleBot3NavEnv(stage=1, task={"timeout": 20, "timeout_resets_on_goal": False})
+    robotis.reset(seed=0)
+    flags = [robotis.step(STRAIGHT)[3] for _ in range(20)]
+    assert flags == [False] * 19 + [True]
 
 
 def test_timeout_truncates() -> None:
