@@ -157,7 +157,7 @@ def test_reset_draws_a_fresh_goal_when_asked() -> None:
 
 def test_the_timeout_counts_from_the_goal_as_in_eval() -> None:
     # Stage 1 driving straight: the first goal (0.6, 0) after about 14 decisions, then the
-    # timeout of 20 counts from there, not from the episode start.
+    # timeout of 20 counts from there, not from the episode start (the next goal is elsewhere).
     env = TurtleBot3NavEnv(stage=1, task={"timeout": 20})
     env.reset(seed=0)
     ends = []
@@ -169,7 +169,7 @@ def test_the_timeout_counts_from_the_goal_as_in_eval() -> None:
             ends.append((step, terminated, truncated))
             break
     assert 12 <= reached <= 16
-    assert ends and ((ends[0][2] and ends[0][0] == reached + 20) or ends[0][1]), ends
+    assert ends == [(reached + 20, False, True)]  # the wall is 40 decisions past the goal
     robotis = TurtleBot3NavEnv(stage=1, task={"timeout": 20, "timeout_resets_on_goal": False})
     robotis.reset(seed=0)
     flags = [robotis.step(STRAIGHT)[3] for _ in range(20)]
