@@ -4,7 +4,9 @@
   that costs per decision (substeps x worlds);
 - batched world: decisions per second over all worlds (world-steps/s) for each N, 24 beams;
 - vector env: the same through the Gymnasium vector env (state, reward, autoreset included);
-- ratio: batch cost per world-decision over the raw physics cost of its substeps.
+- ratio: batch cost per world-decision over the raw physics cost of its substeps;
+- one env: `TurtleBot3NavEnv` steps per second (what SB3 and CleanRL users run: random actions,
+  `reset()` at every episode end), and that rate over the raw physics' decisions per second.
 """
 
 from __future__ import annotations
@@ -111,12 +113,37 @@ def vector_env_rate(stage_number: int, robot: str, n: int, seconds: float, repea
         env.close()
 
 
+def one_env_rate(stage_number: int, robot: str, seconds: float, repeats: int) -> float:
+    """Env steps per second of one `TurtleBot3NavEnv` (a reset after every episode end)."""
+    from agent.env import TurtleBot3NavEnv
+
+    env = TurtleBot3NavEnv(stage=stage_number, robot=robot)
+    env.reset(seed=0)
+    actions = np.random.default_rng(0).integers(0, 5, 1_000).tolist()
+
+    def run(budget: float) -> int:
+        steps, end = 0, time.perf_counter() + budget
+        while time.perf_counter() < end:
+            for action in actions:
+                _, _, terminated, truncated, _ = env.step(action)
+                if terminated or truncated:
+                    env.reset()
+            steps += len(actions)
+        return steps
+
+    try:
+        return _median_rate(run, seconds, repeats)
+    finally:
+        env.close()
+
+
 def main(argv: list[str]) -> int:
     cfg = parse(SimBenchConfig, argv, "rnd3qn bench sim", SimBenchConfig.__doc__)
     world = stage(cfg.stage)
     probe = BatchWorld(world, cfg.robot, 1, seed=0)
     raw = raw_step_rate(probe.model, cfg.seconds, cfg.repeats)
     substeps = probe.substeps
+    one_env = one_env_rate(cfg.stage, cfg.robot, cfg.seconds, cfg.repeats)
     rows, results = [], []
     for n in cfg.worlds:
         sim = BatchWorld(world, cfg.robot, n, seed=0)
@@ -145,12 +172,18 @@ def main(argv: list[str]) -> int:
         "physics_dt": probe.physics_dt,
         "substeps_per_decision": substeps,
         "raw_mj_step_per_s_one_core": raw,
+        "one_env_steps_per_s": one_env,
+        "one_env_over_raw_physics": one_env / (raw / substeps),
         "results": results,
         "machine": machine(),
     }
     print(
         f"raw mj_step: {raw:,.0f} steps/s on one core "
         f"({substeps} substeps of {probe.physics_dt} s per 0.2 s decision)"
+    )
+    print(
+        f"one env (TurtleBot3NavEnv): {one_env:,.0f} steps/s = {one_env / (raw / substeps):.2f} "
+        f"of the raw physics' {raw / substeps:,.0f} decisions/s"
     )
     print_table(
         f"stage {cfg.stage}, {cfg.robot}, {probe.lidar.beams} beams (median of {cfg.repeats} x "

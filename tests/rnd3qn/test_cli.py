@@ -88,4 +88,7 @@ def test_bench_sim_json_has_every_batch_size() -> None:
     assert [r["worlds"] for r in report["results"]] == [1, 4]
     assert report["raw_mj_step_per_s_one_core"] > 0
     assert all(r["batch_world_steps_per_s"] > 0 for r in report["results"])
+    raw_decisions = report["raw_mj_step_per_s_one_core"] / report["substeps_per_decision"]
+    assert report["one_env_over_raw_physics"] == report["one_env_steps_per_s"] / raw_decisions
+    assert "one env (TurtleBot3NavEnv)" in result.stdout
     assert report["machine"]["cores"] >= 1
