@@ -64,6 +64,8 @@ class SimConfig:
         if self.world is None and self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         robot_spec(self.robot)  # ValueError naming the robots
+        if self.world is not None:
+            self.resolved_world()  # a bad name or file fails here, listing the choices
         if self.worlds < 1:
             raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
         if self.realtime and self.worlds != 1:

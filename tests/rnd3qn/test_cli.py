@@ -44,6 +44,7 @@ def test_unknown_command_fails_with_usage(capsys: pytest.CaptureFixture[str]) ->
         (["sim", "--stage", "9", "--render", "x.png"], "unknown stage 9"),
         (["sim", "--realtime", "--lockstep"], "choose exactly one of"),
         (["sim", "--robot", "roomba", "--render", "x.png"], "unknown robot 'roomba'"),
+        (["sim", "--world", "nowhere", "--render", "x.png"], "unknown world 'nowhere'"),
         (["demo", "--steps", "0"], "--steps must be >= 1"),
         (["bench", "teleport"], "unknown suite 'teleport'"),
     ],
