@@ -479,16 +479,9 @@ def main(argv: list[str]) -> int:
         else:
             stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
             summary, _ = evaluate(
-                cfg.model,
-                stage,
-                cfg.episodes,
-                cfg.worlds,
-                cfg.seed,
-                cfg.robot,
-                cfg.csv,
-                world=cfg.world,
-                first_goal=cfg.first_goal,
-            )
+                cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
+                world=cfg.world, first_goal=cfg.first_goal,
+            )  # fmt: skip
     except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
         return 2
