@@ -367,7 +367,7 @@ def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) ->
 def evaluate(
     model: Path,
     stage: int | None,
-    episodes: int = 100,
+    episodes: int | EpisodeSet = 100,
     worlds: int = 16,
     seed: int = EVAL_SEED,
     robot: str | None = None,
@@ -377,13 +377,24 @@ def evaluate(
     first_goal: bool = False,
     **probes: Any,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
-    """Evaluate an exported model greedily on the fixed set of `episodes` episodes of `world`
-    (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with `seed`;
-    optionally write the per-episode CSV. `stage` picks the reward profile (see
-    `profile_stage`); `probes` are the sim-to-real keyword arguments of `run_episode_set`."""
+    """Evaluate an exported model greedily on a fixed episode set: `episodes` episodes of
+    `world` (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with
+    `seed`, or the EpisodeSet given (world, seed and first_goal then come from it); optionally
+    write the per-episode CSV. `stage` picks the reward profile (see `profile_stage`); `probes`
+    are the sim-to-real keyword arguments of `run_episode_set`."""
+    from simulator.episodes import draw_episodes
+
     policy = OnnxPolicy(model)
-    arena = arena_of(stage, world)
-    profile = profile_stage(policy, arena, stage)
+    if isinstance(episodes, EpisodeSet):
+        if world is not None or first_goal:
+            raise ValueError("an EpisodeSet brings its world and goals: drop world and first_goal")
+        chosen = episodes
+    else:
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        arena = arena_of(stage, world)
+        chosen = draw_episodes(arena, episodes, seed, first_goal=first_goal)
+    profile = profile_stage(policy, chosen.world, stage)
     task = policy_task(policy, profile)
     if not np.array_equal(policy.action_table, task.action_table):
         raise ValueError(f"{model}: its action table does not match its own task config")
@@ -391,14 +402,10 @@ def evaluate(
     def act(states: np.ndarray) -> np.ndarray:
         return np.argmax(policy.q_values(states), axis=1)
 
-    robot = robot or policy.robot
-    done = run_episodes(
-        act, task, profile, robot, episodes, worlds, seed, world=arena, first_goal=first_goal,
-        **probes,
-    )  # fmt: skip
+    done = run_episode_set(act, task, chosen, robot or policy.robot, worlds, **probes)
     if csv_path is not None:
         write_csv(done, csv_path)
-    return summarize(done, profile, str(model), arena.name, seed), done
+    return summarize(done, profile, str(model), chosen.world.name, chosen.seed), done
 
 
 @dataclass

@@ -3,10 +3,13 @@
 The very processes of a robot run, with the sim in the robot's place: a real-time sim child
 process and a drive child process meet on a router, the drive sees only scans and odometry on
 the robot plane and answers with cmd_vel; this process only resets the sim, sets goals and
-scores. Episodes follow `agent.evaluate` (one goal each; after a success the robot drives on
-from where it stands to the next goal the world's goal rule draws, after a collision or timeout
-it is reset to the spawn; the timeout counts decisions from the goal's start), and the summary
-is `agent.evaluate.summarize`'s, so the two can be compared directly.
+scores. Episodes are one goal each, as in `agent.evaluate`, but not its fixed episode set: the
+real-time sim cannot put the robot at a start pose, so the first goal is the world's fixed one,
+after a success the robot drives on from where it stands to the next goal the world's goal rule
+draws (from `seed`), and after a collision or timeout it is reset to the spawn; the timeout
+counts decisions from the goal's start. The summary is `agent.evaluate.summarize`'s, so the two
+compare statistically (and episode by episode against an in-process `explicit_episodes` set of
+the same starts and goals).
 
 Scoring runs the task module on what the drive saw: every scan is one decision; its state (the
 same resampling and cleaning as the drive) decides goal, collision and timeout, and the

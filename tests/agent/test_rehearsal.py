@@ -8,11 +8,15 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 from drive_models import export_constant_model, export_steering_model
 from zenoh_testing import ROOT, clean_env
 
+from agent.evaluate import evaluate
 from agent.rehearsal import run_rehearsal
+from simulator.episodes import explicit_episodes
+from simulator.worlds import FIRST_GOAL, Pose2D, stage
 from wire.session import SessionConfig
 
 
@@ -79,11 +83,17 @@ def test_eval_realtime_scores_collisions_as_in_process_eval(
     tmp_path: Path, session_config: SessionConfig
 ) -> None:
     """A policy that only drives straight ahead reaches stage 1's first goal (straight ahead),
-    then drives on into the wall (the next goal, drawn from seed 5, is off that line in both):
-    both evaluations score the same collision after the same decisions and distance."""
+    then drives on into the wall (the next goal, drawn from seed 5, is off that line): the
+    rehearsal and the in-process eval of the same two episodes (the second from where the
+    first ended) score the same collision after the same decisions and distance."""
     model = tmp_path / "straight.onnx"
     export_constant_model(model, action=2)
-    run_eval(model, "--episodes", "2", "--worlds", "1", "--csv", str(tmp_path / "ip.csv"))
+    world = stage(1)
+    _, (first,) = evaluate(model, 1, explicit_episodes(world, [(world.spawn, FIRST_GOAL)]), 1)
+    # The rehearsal's next goal: its own draw after the first goal, from --seed 5.
+    second = world.goals.sample(np.random.default_rng(5), FIRST_GOAL)
+    pairs = [(world.spawn, FIRST_GOAL), (Pose2D(first.path_length, 0.0, 0.0), second)]
+    evaluate(model, 1, explicit_episodes(world, pairs, seed=5), 1, csv_path=tmp_path / "ip.csv")
     run_eval(model, *realtime_args(session_config, 2), "--csv", str(tmp_path / "rt.csv"))
     episodes = {}
     for name in ("ip", "rt"):
