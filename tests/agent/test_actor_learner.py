@@ -93,8 +93,10 @@ def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
     )
     baseline = summarize(random_policy, 1, "random").success_rate
     trained = summary["eval"]["success_rate"]
-    # A random walk now and then stumbles on a stage-1 goal.
-    assert trained >= 0.75 and trained > baseline + 0.25, (trained, baseline)
+    # A random walk now and then stumbles on a stage-1 goal (7.5 % of this set); 24,000 steps
+    # reach 72.5 % on it (the old evaluation, with the fixed first goal 0.6 m straight ahead in
+    # 16 of its 40 episodes, scored both higher).
+    assert trained >= 0.6 and trained > baseline + 0.4, (trained, baseline)
     for name in ("config.json", "episodes.jsonl", "curves.png", "model.onnx", "eval.json"):
         assert (tmp_path / "run" / name).is_file(), name
     # The exported model is the one evaluated.
