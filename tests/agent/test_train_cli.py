@@ -124,6 +124,9 @@ def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
 
 
 KILL_STEPS, KILL_WORLDS, SEND_EVERY = 1_500, 8, 4
+RECORDER_KILL_STEPS = 12_000
+"""A killed recorder's run must outlast its restart (1 s back-off, then start-up) to show the new
+file going on: 1,500 steps end about a second after the kill on a quiet machine."""
 VICTIMS = {
     "router": "router",
     "sim-0": "sim",
@@ -167,8 +170,9 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
     tmp_path: Path, victim: str
 ) -> None:
     run = tmp_path / "run"
+    steps = RECORDER_KILL_STEPS if victim == "record" else KILL_STEPS
     proc = _train(
-        "--stage", "1", "--steps", str(KILL_STEPS), "--worlds", str(KILL_WORLDS),
+        "--stage", "1", "--steps", str(steps), "--worlds", str(KILL_WORLDS),
         "--send-every", str(SEND_EVERY), "--algo.train-start", "100",
         # Export and evaluation once: a killed recorder used to cost them.
         "--eval-episodes", "1" if victim == "record" else "0",
@@ -212,8 +216,8 @@ def test_a_child_killed_mid_run_is_restarted_and_the_run_finishes(
         produced += (SEND_EVERY - 1) * KILL_WORLDS
     else:
         # One actor all along: it stops at --max-steps, so it produced fewer than
-        # KILL_STEPS + KILL_WORLDS transitions (at most one decision past the budget).
-        produced = KILL_STEPS + KILL_WORLDS - 1
+        # steps + KILL_WORLDS transitions (at most one decision past the budget).
+        produced = steps + KILL_WORLDS - 1
     lost = max(0, produced - received)
     rates = sorted(
         json.loads(row)["transitions_per_s"]
