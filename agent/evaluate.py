@@ -17,6 +17,9 @@ world than the stage's (any name `simulator.worlds.resolve_world` knows; the sta
 the reward profile), the lidar's range noise σ, lidar dropout (each beam of each scan reported as
 a no-return with that probability) and action latency (the action chosen at decision t is
 applied at decision t + k; a world that restarts applies its first choice at once).
+
+`rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
+(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options).
 """
 
 from __future__ import annotations
@@ -322,6 +325,10 @@ def main(argv: list[str]) -> int:
     from agent.policy import PolicyError
     from rnd3qn.config import parse
 
+    if any(arg == "--benchmark" or arg.startswith("--benchmark=") for arg in argv):
+        from agent.barn import main as benchmark_main
+
+        return benchmark_main(argv)
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
         if cfg.realtime:

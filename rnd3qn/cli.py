@@ -24,6 +24,7 @@ class Command:
 COMMANDS: dict[str, Command] = {
     "demo": Command("simulator.demo", "drive a scripted robot through every stage, write pictures"),
     "sim": Command("simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep"),
+    "world": Command("simulator.world_cli", "world import FILE.world|model.sdf -o FILE.yaml"),
     "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive"),
     "drive": Command("agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out"),
     "bridge": Command("robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial"),

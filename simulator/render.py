@@ -86,11 +86,9 @@ class TopdownRenderer:
         xmin, xmax, ymin, ymax = world.bounds
         self.center = ((xmin + xmax) / 2, (ymin + ymax) / 2)
         span_x, span_y = xmax - xmin + 2 * margin, ymax - ymin + 2 * margin
-        # Orthographic: the vertical view extent in metres is the model's fovy.
         extent = max(span_y, span_x * height / width)
         self.metres_per_pixel = extent / height
         visual = self.model.vis
-        visual.global_.fovy = extent
         visual.global_.offwidth = max(visual.global_.offwidth, width)
         visual.global_.offheight = max(visual.global_.offheight, height)
         # The sun of the model lights the scene; a headlight on top washes the floor out.
@@ -104,6 +102,7 @@ class TopdownRenderer:
         self.camera.distance = 10.0
         self.camera.azimuth = 90.0  # with elevation -90 this puts +x right and +y up
         self.camera.elevation = -90.0
+        self._fit_view(extent)
         self.lidar = Lidar(self.lidar_config, self.model)
         base = self.model.joint("base")
         self._base_qpos = int(base.qposadr[0])
@@ -111,6 +110,20 @@ class TopdownRenderer:
             int(self.model.body(f"mover{i}").mocapid[0]) for i in range(len(world.movers))
         ]
         self._renderer = mujoco.Renderer(self.model, height, width)
+
+    def _fit_view(self, extent: float) -> None:
+        """Make the orthographic view `extent` metres tall. MuJoCo before 4.1 takes the free
+        camera's fovy as that extent; 4.1 as an angle, the extent being 2 distance tan(fovy / 2).
+        The scene's frustum says which one this MuJoCo does."""
+        visual = self.model.vis.global_
+        visual.fovy = extent
+        scene = mujoco.MjvScene(self.model, maxgeom=16)
+        mujoco.mjv_updateScene(
+            self.model, self.data, mujoco.MjvOption(), None, self.camera,
+            mujoco.mjtCatBit.mjCAT_ALL.value, scene,
+        )  # fmt: skip
+        if not math.isclose(2.0 * scene.camera[0].frustum_top, extent, rel_tol=1e-3):
+            visual.fovy = math.degrees(2.0 * math.atan(extent / (2.0 * self.camera.distance)))
 
     def world_to_pixel(self, xy: Sequence[float] | np.ndarray) -> np.ndarray:
         """(column, row) pixel coordinates, float, of world xy points (..., 2)."""
