@@ -295,9 +295,9 @@ def run_case(
     robot: str,
     task: TaskConfig,
     seed: int,
-    trail: list[tuple[float, float]] | None = None,
+    trail: list[np.ndarray] | None = None,
 ) -> BarnResult:
-    """One BARN episode of `control` in `case`'s world (`trail` collects the true xy path)."""
+    """One BARN episode of `control` in `case`'s world (`trail` collects the true poses)."""
     from simulator.batch import BatchWorld
 
     sim = BatchWorld(
@@ -317,10 +317,12 @@ def run_case(
     tracker.reset(states)
     xy = sensors.true_pose[0, :2].copy()
     if trail is not None:
-        trail.append((float(xy[0]), float(xy[1])))
+        trail.append(sensors.true_pose[0].copy())
     driven = 0.0
     outcome = "timeout"
-    for step in range(1, limit + 1):
+    steps = 0
+    while steps < limit:
+        steps += 1
         v, omega, action = control(states[0], sensors.true_pose[0])
         sensors = sim.step(v, omega)
         new = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, rules)
@@ -335,7 +337,7 @@ def run_case(
         driven += float(np.hypot(*(position - xy)))
         xy = position.copy()
         if trail is not None:
-            trail.append((float(xy[0]), float(xy[1])))
+            trail.append(sensors.true_pose[0].copy())
         states = new
         if sensors.physics_reset[0]:
             outcome = "physics_reset"
@@ -346,7 +348,7 @@ def run_case(
         elif not truncated[0]:
             continue
         break
-    time = step * sim.decision_dt
+    time = steps * sim.decision_dt
     return BarnResult(
         world=case.number,
         outcome=outcome,
@@ -391,7 +393,7 @@ def run_worlds(run: BarnRun, numbers: Sequence[int]) -> list[BarnResult]:
     results = []
     for number in numbers:
         case = load_case(run.folder, number, run.v_max)
-        trail: list[tuple[float, float]] = []
+        trail: list[np.ndarray] = []
         results.append(run_case(case, make(case), run.robot, task, run.seed, trail))
         if run.pictures is not None:
             _picture(run, case, np.array(trail))
@@ -403,7 +405,7 @@ def _picture(run: BarnRun, case: BarnCase, trail: np.ndarray) -> None:
 
     run.pictures.mkdir(parents=True, exist_ok=True)
     image = render_topdown(
-        case.world, run.robot, pose=(*trail[-1], 0.0), goal=GOAL, path=trail, width=320, height=640
+        case.world, run.robot, pose=trail[-1], goal=GOAL, path=trail[:, :2], width=320, height=640
     )
     save_png(run.pictures / f"barn_{case.number}.png", image)
 

@@ -1,4 +1,4 @@
-"""Gazebo SDF worlds and models to project worlds: static boxes and cylinders, everything else named.
+"""Gazebo SDF worlds and models to project worlds: static boxes and cylinders; the rest is named.
 
 `read_sdf` walks a `.world` or `model.sdf` file: every static `<model>` (nested models and
 `<include>`s of the world inherit nothing but the parent pose and staticness), its links and
@@ -132,13 +132,11 @@ def _vertical_axis(rotation: np.ndarray) -> int | None:
     return None
 
 
-def _shape(
-    geometry: ET.Element, transform: np.ndarray, label: str
-) -> Box | Cylinder | None:
+def _shape(geometry: ET.Element, transform: np.ndarray) -> Box | Cylinder | None:
     """The Box or Cylinder of one collision geometry placed by `transform`; None for a plane."""
     kinds = [child.tag for child in geometry]
     if not kinds:
-        raise _Skip(f"{label}: empty <geometry>")
+        raise _Skip("empty <geometry>")
     kind, shape = kinds[0], geometry[0]
     if kind == "plane":
         return None
@@ -146,34 +144,34 @@ def _shape(
     if kind == "cylinder":
         radius_el, length_el = shape.find("radius"), shape.find("length")
         if radius_el is None or length_el is None:
-            raise _Skip(f"{label}: a cylinder needs <radius> and <length>")
+            raise _Skip("a cylinder needs <radius> and <length>")
         radius = _numbers(radius_el, "radius", 1)[0]
         length = _numbers(length_el, "length", 1)[0]
         if radius <= 0 or length <= 0:
-            raise _Skip(f"{label}: cylinder radius and length must be > 0")
+            raise _Skip("cylinder radius and length must be > 0")
         if _vertical_axis(rotation) != 2:
-            raise _Skip(f"{label}: a tilted cylinder (only upright ones)")
+            raise _Skip("a tilted cylinder (only upright ones)")
         top = z + length / 2
         if top <= 0:
-            raise _Skip(f"{label}: cylinder under the floor (top at z = {top:g})")
+            raise _Skip(f"cylinder under the floor (top at z = {top:g})")
         return Cylinder(center=(x, y), radius=radius, height=top)
     if kind == "box":
         size_el = shape.find("size")
         if size_el is None:
-            raise _Skip(f"{label}: a box needs <size>")
+            raise _Skip("a box needs <size>")
         size = _numbers(size_el, "size", 3)
         if min(size) <= 0:
-            raise _Skip(f"{label}: box sizes must be > 0")
+            raise _Skip("box sizes must be > 0")
         up = _vertical_axis(rotation)
         if up is None:
-            raise _Skip(f"{label}: a tilted box (one of its axes must be vertical)")
+            raise _Skip("a tilted box (one of its axes must be vertical)")
         first, second = (axis for axis in range(3) if axis != up)
         top = z + size[up] / 2
         if top <= 0:
-            raise _Skip(f"{label}: box under the floor (top at z = {top:g})")
+            raise _Skip(f"box under the floor (top at z = {top:g})")
         yaw = math.atan2(rotation[1, first], rotation[0, first])
         return Box(center=(x, y), size=(size[first], size[second]), yaw=yaw, height=top)
-    raise _Skip(f"{label}: {kind} geometry (only boxes and cylinders)")
+    raise _Skip(f"{kind} geometry (only boxes and cylinders)")
 
 
 def _model(
@@ -222,11 +220,10 @@ def _link(
         try:
             geometry = collision.find("geometry")
             if geometry is None:
-                raise _Skip(f"{name}: no <geometry>")
-            shape = _shape(geometry, transform @ _local_pose(collision), name)
+                raise _Skip("no <geometry>")
+            shape = _shape(geometry, transform @ _local_pose(collision))
         except _Skip as skip:
-            message = str(skip)
-            warnings.append(f"skipped {message if message.startswith(name) else f'{name}: {message}'}")
+            warnings.append(f"skipped {name}: {skip}")
             continue
         if shape is not None:
             shapes.append(shape)
