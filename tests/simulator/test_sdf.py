@@ -138,7 +138,8 @@ def test_imported_world_has_a_free_spawn_and_goals(hand_world: Path) -> None:
     assert isinstance(world.goals, GridGoals) and world.goals.clearance == 0.3
     # Bounds: the shapes' extent plus 0.5 m, on the 0.1 m grid.
     xmin, xmax, ymin, ymax = world.bounds
-    assert xmin <= -1.2 - 0.5 and ymin <= -2.0 - 0.18 - 0.5 and xmax >= 2.05 + 0.5
+    assert xmin <= -1.2 - 0.5 and ymin <= -2.0 - 0.18 - 0.5
+    assert xmax >= 2.05 + 0.5 and ymax >= 2.5 + 0.5
     assert world.distance(np.array([[world.spawn.x, world.spawn.y]]))[0] > 0.5
     given = shapes_world(shapes, "hand", spawn=(-1.5, 1.0, 0.5), goal=(4.0, 4.0))
     assert isinstance(given.goals, GoalList) and given.goals.points == ((4.0, 4.0),)
