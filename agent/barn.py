@@ -57,8 +57,6 @@ TIME_LIMIT_FACTOR = 20.0
 """Time limit in optimal times (the Jackal's 100 s is 20 x its typical optimal time)."""
 CELL = 0.15
 """BARN's grid cell (twice the cylinder radius), m."""
-V_MAX = 0.15
-"""Top forward speed of the paper's action set, m/s: BARN time is scaled to it."""
 
 
 def path_length(cells: np.ndarray) -> float:
@@ -72,7 +70,9 @@ def path_length(cells: np.ndarray) -> float:
     return float(np.hypot(*np.diff(points, axis=0).T).sum())
 
 
-def score(success: np.ndarray | bool, time: np.ndarray | float, optimal: np.ndarray | float):
+def score(
+    success: np.ndarray | bool, time: np.ndarray | float, optimal: np.ndarray | float
+) -> np.ndarray:
     """BARN's score per world: success * optimal / clip(time, 2 optimal, 8 optimal)."""
     optimal = np.asarray(optimal, dtype=np.float64)
     clipped = np.clip(np.asarray(time, dtype=np.float64), 2 * optimal, 8 * optimal)
@@ -147,7 +147,7 @@ class BarnCase:
     """TIME_LIMIT_FACTOR x optimal_time, s."""
 
 
-def load_case(folder: Path, number: int, v_max: float = V_MAX) -> BarnCase:
+def load_case(folder: Path, number: int, v_max: float) -> BarnCase:
     """World N of a BARN folder, imported, with its optimal time at `v_max`."""
     from simulator.sdf import read_sdf, shapes_world
 
@@ -366,33 +366,48 @@ class BarnRun:
     """What a worker needs: picklable, so `--jobs` processes can each run a share."""
 
     folder: Path
+    """The BARN folder (world_N.world, path_files/)."""
     model: Path | None
+    """The ONNX model, or None for the planner."""
     robot: str
+    """Robot to simulate."""
     seed: int
-    v_max: float
+    """Seed of the lidar noise streams."""
     pictures: Path | None = None
+    """Folder for a top view of each world with the driven path."""
 
+    @property
+    def task(self) -> TaskConfig:
+        """The model's task (its action set and collision rule), the default one for the
+        planner."""
+        if self.model is None:
+            return TaskConfig.for_stage(4)
+        from agent.evaluate import policy_task
+        from agent.policy import OnnxPolicy
 
-def _task(run: BarnRun) -> TaskConfig:
-    if run.model is None:
-        return TaskConfig.for_stage(4)
-    from agent.evaluate import policy_task
-    from agent.policy import OnnxPolicy
+        return policy_task(OnnxPolicy(self.model), 4)
 
-    return policy_task(OnnxPolicy(run.model), 4)
+    @property
+    def v_max(self) -> float:
+        """Top forward speed of the action set on this robot (after its firmware's clamp),
+        m/s: BARN's time is scaled to it (0.15 for the paper's action set)."""
+        from agent.robots import robot_spec
+
+        top = float(self.task.action_table[:, 0].max())
+        return float(robot_spec(self.robot).clamp_twist(top, 0.0)[0])
 
 
 def run_worlds(run: BarnRun, numbers: Sequence[int]) -> list[BarnResult]:
     """Run the BARN worlds `numbers` in order (in this process); pictures if asked."""
-    task = _task(run)
+    task, v_max = run.task, run.v_max
     paths: dict[int, np.ndarray] = {}
     if run.model is None:
-        make = planner_control(run.robot, task, run.v_max, paths)
+        make = planner_control(run.robot, task, v_max, paths)
     else:
         make = policy_control(run.model, task)
     results = []
     for number in numbers:
-        case = load_case(run.folder, number, run.v_max)
+        case = load_case(run.folder, number, v_max)
         trail: list[np.ndarray] = []
         results.append(run_case(case, make(case), run.robot, task, run.seed, trail))
         if run.pictures is not None:
@@ -445,8 +460,8 @@ class BarnConfig:
     """The `.onnx` model to evaluate (or --planner)."""
     planner: bool = False
     """Run the privileged A*-then-pure-pursuit baseline instead of a model."""
-    robot: str = "waffle_pi"
-    """Robot to simulate."""
+    robot: str | None = None
+    """Robot to simulate (default: the model's, waffle_pi for the planner)."""
     seed: int = 1000
     """Seed of the lidar noise (each world its own stream)."""
     only: tuple[int, ...] = ()
@@ -472,9 +487,10 @@ class BarnConfig:
             raise ValueError(f"BARN folder {str(self.directory)!r} does not exist")
         if self.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {self.jobs}")
-        from agent.robots import robot_spec
+        if self.robot is not None:
+            from agent.robots import robot_spec
 
-        robot_spec(self.robot)
+            robot_spec(self.robot)
 
 
 def main(argv: list[str]) -> int:
@@ -492,13 +508,19 @@ def main(argv: list[str]) -> int:
         numbers = list(cfg.only) or available
         if not numbers:
             raise ValueError(f"{folder}: no BARN worlds")
-        run = BarnRun(folder, cfg.model, cfg.robot, cfg.seed, V_MAX, cfg.pictures)
+        robot = cfg.robot
+        if robot is None:
+            from agent.policy import OnnxPolicy
+
+            robot = "waffle_pi" if cfg.model is None else OnnxPolicy(cfg.model).robot
+        run = BarnRun(folder, cfg.model, robot, cfg.seed, cfg.pictures)
+        v_max = run.v_max
         results = evaluate_barn(run, numbers, cfg.jobs)
     except (PolicyError, ValueError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
         return 2
     controller = "planner" if cfg.planner else str(cfg.model)
-    summary = summarize(results, controller, cfg.robot, V_MAX, cfg.seed)
+    summary = summarize(results, controller, robot, v_max, cfg.seed)
     if cfg.csv is not None:
         write_csv(results, cfg.csv)
     if cfg.json:
@@ -515,7 +537,7 @@ def main(argv: list[str]) -> int:
             f"s, limit {r.time_limit:6.1f} s)  score {r.score:.3f}"
         )
     print(
-        f"BARN, {summary.worlds} worlds, {controller} on {cfg.robot} (v_max {V_MAX} m/s): "
+        f"BARN, {summary.worlds} worlds, {controller} on {robot} (v_max {v_max:g} m/s): "
         f"success {summary.success_rate:.1%}, collision {summary.collision_rate:.1%}, timeout "
         f"{summary.timeout_rate:.1%}; mean time {summary.mean_time:.1f} s "
         f"({summary.mean_time_ratio:.2f} x optimal) over successes; score {summary.score:.3f}"

@@ -22,6 +22,7 @@ from agent.barn import (
     load_case,
     path_length,
     planner_control,
+    policy_control,
     run_case,
     score,
     world_numbers,
@@ -72,7 +73,7 @@ def test_archive_is_extracted_once_into_the_cache(barn: Path, tmp_path: Path) ->
 
 
 def test_case_places_start_and_goal_and_scales_time(barn: Path) -> None:
-    case = load_case(barn, 0)
+    case = load_case(barn, 0, 0.15)
     world = case.world
     assert (world.spawn.x, world.spawn.y, world.spawn.yaw) == START
     assert world.goals.first == GOAL
@@ -85,7 +86,7 @@ def test_case_places_start_and_goal_and_scales_time(barn: Path) -> None:
 
 
 def test_a_stopped_robot_times_out_at_the_limit(barn: Path) -> None:
-    case = dataclasses.replace(load_case(barn, 0), time_limit=3.0)
+    case = dataclasses.replace(load_case(barn, 0, 0.15), time_limit=3.0)
     result = run_case(case, lambda state, pose: (0.0, 0.0, 2), "waffle_pi", TaskConfig(), 0)
     assert (result.outcome, result.time, result.score) == ("timeout", pytest.approx(3.0), 0.0)
     assert result.driven < 0.01
@@ -93,17 +94,41 @@ def test_a_stopped_robot_times_out_at_the_limit(barn: Path) -> None:
 
 def test_driving_straight_into_the_wall_is_a_collision(barn: Path) -> None:
     # Turned to face the side wall at x = -0.15: full speed ahead hits it within ~15 s.
-    case = load_case(barn, 0)
+    case = load_case(barn, 0, 0.15)
     world = dataclasses.replace(case.world, spawn=dataclasses.replace(case.world.spawn, yaw=0.0))
     case = dataclasses.replace(case, world=world)
     result = run_case(case, lambda state, pose: (0.15, 0.0, 2), "waffle_pi", TaskConfig(), 0)
     assert result.outcome == "collision" and result.time < 15.0 and result.score == 0.0
 
 
+def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path) -> None:
+    from agent.actor import task_for
+    from agent.dqn import Learner, preset
+    from agent.export import export_onnx
+
+    dqn = preset("rnd3qn", train_start=64, replay_capacity=1_000)
+    learner = Learner(dqn, task_for(4, dqn))
+    model = tmp_path / "model.onnx"
+    export_onnx(
+        learner.online, model, config=learner.config, task=learner.task, robot="waffle_pi",
+        training_steps=0,
+    )  # fmt: skip
+    run = BarnRun(barn, model, "waffle_pi", 0)
+    assert run.v_max == pytest.approx(0.15) and run.task.n_actions == 5
+    case = dataclasses.replace(load_case(barn, 0, run.v_max), time_limit=4.0)
+    trail: list[np.ndarray] = []
+    control = policy_control(model, run.task)(case)
+    result = run_case(case, control, "waffle_pi", run.task, 0, trail)
+    # An untrained network drives somewhere for at most 4 s (20 decisions), at 0.15 m/s or less.
+    assert result.outcome in ("collision", "timeout") and result.time <= 4.0
+    assert len(trail) == round(result.time / 0.2) + 1
+    assert 0.0 < result.driven <= 0.15 * result.time + 0.01
+
+
 def test_planner_path_keeps_clear_of_the_cylinders(barn: Path) -> None:
     paths: dict[int, np.ndarray] = {}
     make = planner_control("waffle_pi", TaskConfig(), 0.15, paths)
-    case = load_case(barn, 3)
+    case = load_case(barn, 3, 0.15)
     make(case)
     route = paths[3]
     assert np.allclose(route[0], START[:2], atol=0.05) and np.allclose(route[-1], GOAL, atol=0.05)
@@ -131,7 +156,7 @@ def test_cli_end_to_end_on_two_worlds(barn: Path, tmp_path: Path) -> None:
         rows = list(csv.DictReader(handle))
     assert [int(r["world"]) for r in rows] == [0, 3]
     # One process gives the same episodes as two.
-    alone = evaluate_barn(BarnRun(barn, None, "waffle_pi", 1000, 0.15), [0, 3], jobs=1)
+    alone = evaluate_barn(BarnRun(barn, None, "waffle_pi", 1000), [0, 3], jobs=1)
     assert [dataclasses.asdict(r) for r in alone] == worlds
 
 
