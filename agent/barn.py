@@ -24,7 +24,6 @@ cannot share one batch); `--jobs` processes split the worlds, with identical res
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -215,19 +214,13 @@ def summarize(
     results: Sequence[BarnResult], controller: str, robot: str, v_max: float, seed: int
 ) -> BarnSummary:
     """Rates, mean success time and the BARN score over `results`."""
-    if not results:
-        raise ValueError("no BARN results to summarise")
-    count = len(results)
+    from agent.evaluate import outcome_rates
+
+    rates = outcome_rates([r.outcome for r in results])
     reached = [r for r in results if r.outcome == "success"]
-
-    def rate(outcome: str) -> float:
-        return sum(r.outcome == outcome for r in results) / count
-
     return BarnSummary(
-        worlds=count,
-        success_rate=rate("success"),
-        collision_rate=rate("collision"),
-        timeout_rate=rate("timeout"),
+        worlds=len(results),
+        **rates,
         mean_time=float(np.mean([r.time for r in reached])) if reached else math.nan,
         mean_time_ratio=(
             float(np.mean([r.time / r.optimal_time for r in reached])) if reached else math.nan
@@ -437,17 +430,6 @@ def evaluate_barn(run: BarnRun, numbers: Sequence[int], jobs: int = 1) -> list[B
     return [by_world[n] for n in numbers]
 
 
-def write_csv(results: Sequence[BarnResult], path: Path) -> None:
-    """One row per world."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in dataclasses.fields(BarnResult)]
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=names)
-        writer.writeheader()
-        for result in results:
-            writer.writerow(dataclasses.asdict(result))
-
-
 @dataclass
 class BarnConfig:
     """`rnd3qn eval --benchmark barn DIR`: the BARN worlds, one episode each."""
@@ -522,7 +504,9 @@ def main(argv: list[str]) -> int:
     controller = "planner" if cfg.planner else str(cfg.model)
     summary = summarize(results, controller, robot, v_max, cfg.seed)
     if cfg.csv is not None:
-        write_csv(results, cfg.csv)
+        from agent.evaluate import write_csv
+
+        write_csv(results, cfg.csv, BarnResult)
     if cfg.json:
         print(
             json.dumps(

@@ -29,6 +29,7 @@ import dataclasses
 import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -94,21 +95,23 @@ class EvalSummary:
         return json.dumps(data, sort_keys=True)
 
 
+def outcome_rates(outcomes: Sequence[str]) -> dict[str, float]:
+    """Share of each of 'success', 'collision' and 'timeout' among `outcomes` (non-empty)."""
+    if not outcomes:
+        raise ValueError("no evaluation episodes to summarise")
+    return {
+        f"{name}_rate": sum(o == name for o in outcomes) / len(outcomes)
+        for name in ("success", "collision", "timeout")
+    }
+
+
 def summarize(episodes: list[EvalEpisode], stage: int, model: str) -> EvalSummary:
     """The summary of a list of episodes."""
-    count = len(episodes)
-    if count == 0:
-        raise ValueError("no evaluation episodes to summarise")
+    rates = outcome_rates([e.outcome for e in episodes])
     reached = [e for e in episodes if e.outcome == "success"]
-
-    def rate(outcome: str) -> float:
-        return sum(e.outcome == outcome for e in episodes) / count
-
     return EvalSummary(
-        episodes=count,
-        success_rate=rate("success"),
-        collision_rate=rate("collision"),
-        timeout_rate=rate("timeout"),
+        episodes=len(episodes),
+        **rates,
         mean_steps=float(np.mean([e.steps for e in reached])) if reached else math.nan,
         mean_path_length=float(np.mean([e.path_length for e in reached])) if reached else math.nan,
         mean_return=float(np.mean([e.episode_return for e in episodes])),
@@ -229,15 +232,15 @@ def run_episodes(
     raise RuntimeError("evaluation did not finish its episodes (no timeout in the task?)")
 
 
-def write_csv(episodes: list[EvalEpisode], path: Path) -> None:
-    """One row per episode."""
+def write_csv(rows: Sequence[Any], path: Path, row_type: type = EvalEpisode) -> None:
+    """One CSV row per dataclass in `rows` (episodes by default), a column per field."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in dataclasses.fields(EvalEpisode)]
+    names = [f.name for f in dataclasses.fields(row_type)]
     with open(path, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=names)
         writer.writeheader()
-        for episode in episodes:
-            writer.writerow(dataclasses.asdict(episode))
+        for row in rows:
+            writer.writerow(dataclasses.asdict(row))
 
 
 def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:

@@ -44,6 +44,18 @@ def parse(cls: type[T], argv: list[str], prog: str, description: str | None = No
     return config
 
 
+def subcommand_args(argv: list[str], prog: str, name: str, usage: str) -> list[str] | int:
+    """The arguments after the one subcommand `name` of `prog`, or the exit status when there
+    is none to run: usage on stdout and 0 for --help, on stderr and 2 for nothing or another."""
+    if not argv or argv[0] in ("-h", "--help"):
+        print(usage, file=sys.stdout if argv else sys.stderr)
+        return 0 if argv else 2
+    if argv[0] != name:
+        print(f"{prog}: unknown subcommand {argv[0]!r}\n\n{usage}", file=sys.stderr)
+        return 2
+    return argv[1:]
+
+
 def to_jsonable(value: Any) -> Any:
     """A dataclass config as plain JSON data (paths and enums as strings)."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):

@@ -174,59 +174,60 @@ def _shape(geometry: ET.Element, transform: np.ndarray) -> Box | Cylinder | None
     raise _Skip(f"{kind} geometry (only boxes and cylinders)")
 
 
-def _model(
-    model: ET.Element,
-    parent: np.ndarray,
-    parent_label: str,
-    parent_static: bool,
-    shapes: list[Box | Cylinder],
-    warnings: list[str],
-) -> None:
-    label = f"{parent_label}{model.get('name', '?')}"
-    try:
-        transform = parent @ _local_pose(model)
-    except _Skip as skip:
-        warnings.append(f"model {label} skipped: {skip}")
-        return
-    static = _flag(model, "static")
-    static = parent_static if static is None else static
-    if not static:
-        warnings.append(f"model {label} skipped: not static")
-        return
-    for child in model:
-        if child.tag == "model":
-            _model(child, transform, f"{label}/", static, shapes, warnings)
-        elif child.tag == "include":
-            warnings.append(f"include in model {label} skipped: included models are not resolved")
-        elif child.tag == "link":
-            _link(child, transform, label, shapes, warnings)
+class _Reader:
+    """Walks models and links, collecting shapes and the warnings of what it skips."""
 
+    def __init__(self) -> None:
+        self.shapes: list[Box | Cylinder] = []
+        self.warnings: list[str] = []
 
-def _link(
-    link: ET.Element,
-    parent: np.ndarray,
-    model_label: str,
-    shapes: list[Box | Cylinder],
-    warnings: list[str],
-) -> None:
-    label = f"{model_label}/{link.get('name', '?')}"
-    try:
-        transform = parent @ _local_pose(link)
-    except _Skip as skip:
-        warnings.append(f"link {label} skipped: {skip}")
-        return
-    for collision in link.findall("collision"):
-        name = f"{label}/{collision.get('name', '?')}"
+    def _placed(self, element: ET.Element, parent: np.ndarray, label: str) -> np.ndarray | None:
+        """`element`'s transform in the world, or None (and a warning) if its pose is unusable."""
         try:
-            geometry = collision.find("geometry")
-            if geometry is None:
-                raise _Skip("no <geometry>")
-            shape = _shape(geometry, transform @ _local_pose(collision))
+            return parent @ _local_pose(element)
         except _Skip as skip:
-            warnings.append(f"skipped {name}: {skip}")
-            continue
-        if shape is not None:
-            shapes.append(shape)
+            self.warnings.append(f"{label} skipped: {skip}")
+            return None
+
+    def model(self, model: ET.Element, parent: np.ndarray, prefix: str, static: bool) -> None:
+        """A model (and its nested models) under a parent frame; `static` is the parent's."""
+        label = f"{prefix}{model.get('name', '?')}"
+        transform = self._placed(model, parent, f"model {label}")
+        if transform is None:
+            return
+        own = _flag(model, "static")
+        static = static if own is None else own
+        if not static:
+            self.warnings.append(f"model {label} skipped: not static")
+            return
+        for child in model:
+            if child.tag == "model":
+                self.model(child, transform, f"{label}/", static)
+            elif child.tag == "include":
+                self.warnings.append(
+                    f"include in model {label} skipped: included models are not resolved"
+                )
+            elif child.tag == "link":
+                self.link(child, transform, label)
+
+    def link(self, link: ET.Element, parent: np.ndarray, model_label: str) -> None:
+        """A link's collision geometries."""
+        label = f"{model_label}/{link.get('name', '?')}"
+        transform = self._placed(link, parent, f"link {label}")
+        if transform is None:
+            return
+        for collision in link.findall("collision"):
+            name = f"{label}/{collision.get('name', '?')}"
+            try:
+                geometry = collision.find("geometry")
+                if geometry is None:
+                    raise _Skip("no <geometry>")
+                shape = _shape(geometry, transform @ _local_pose(collision))
+            except _Skip as skip:
+                self.warnings.append(f"skipped {name}: {skip}")
+                continue
+            if shape is not None:
+                self.shapes.append(shape)
 
 
 def read_sdf(path: str | Path) -> SdfShapes:
@@ -242,16 +243,15 @@ def read_sdf(path: str | Path) -> SdfShapes:
         raise ValueError(f"{path}: not readable as XML: {err}") from None
     if root.tag != "sdf":
         raise ValueError(f"{path}: the root element is <{root.tag}>, not <sdf>")
-    shapes: list[Box | Cylinder] = []
-    warnings: list[str] = []
-    containers = root.findall("world") or [root]
-    for container in containers:
+    reader = _Reader()
+    for container in root.findall("world") or [root]:
         for child in container:
             if child.tag == "model":
-                _model(child, np.eye(4), "", False, shapes, warnings)
+                reader.model(child, np.eye(4), "", static=False)
             elif child.tag == "include":
                 uri = (child.findtext("uri") or "?").strip()
-                warnings.append(f"include {uri} skipped: included models are not resolved")
+                reader.warnings.append(f"include {uri} skipped: included models are not resolved")
+    shapes, warnings = reader.shapes, reader.warnings
     if not root.findall("world") and not root.findall("model"):
         raise ValueError(f"{path}: no <world> or <model> in this SDF file")
     return SdfShapes(

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import tyro
 
-from rnd3qn.config import parse
+from rnd3qn.config import parse, subcommand_args
 
 PROG = "rnd3qn world"
 USAGE = f"usage: {PROG} import FILE.world|model.sdf -o FILE.yaml [options]  (--help for them)"
@@ -54,13 +54,10 @@ class ImportConfig:
 
 def main(argv: list[str]) -> int:
     """`rnd3qn world import`; 0 on success, 2 on a bad file or option."""
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE, file=sys.stdout if argv else sys.stderr)
-        return 0 if argv else 2
-    if argv[0] != "import":
-        print(f"{PROG}: unknown subcommand {argv[0]!r}\n{USAGE}", file=sys.stderr)
-        return 2
-    cfg = parse(ImportConfig, argv[1:], f"{PROG} import", __doc__.splitlines()[0])
+    args = subcommand_args(argv, PROG, "import", USAGE)
+    if isinstance(args, int):
+        return args
+    cfg = parse(ImportConfig, args, f"{PROG} import", __doc__.splitlines()[0])
     from simulator.sdf import read_sdf, shapes_world
     from simulator.worlds import save_world
 

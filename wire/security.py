@@ -31,7 +31,6 @@ import json
 import os
 import re
 import secrets
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -42,7 +41,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from rnd3qn.config import parse
+from rnd3qn.config import parse, subcommand_args
 from wire.keys import DEFAULT_NAMESPACE, validate_namespace
 
 PROG = "rnd3qn secure"
@@ -428,13 +427,10 @@ USAGE = f"""usage: {PROG} init DIR [options]   ({PROG} init --help for the optio
 
 def main(argv: list[str]) -> int:
     """`rnd3qn secure init DIR ...`; 0 on success, 2 on a bad option."""
-    if not argv or argv[0] in ("-h", "--help"):
-        print(USAGE, file=sys.stdout if argv else sys.stderr)
-        return 0 if argv else 2
-    if argv[0] != "init":
-        print(f"{PROG}: unknown subcommand {argv[0]!r}\n\n{USAGE}", file=sys.stderr)
-        return 2
-    cfg = parse(SecureInitConfig, argv[1:], f"{PROG} init", __doc__.splitlines()[0])
+    args = subcommand_args(argv, PROG, "init", USAGE)
+    if isinstance(args, int):
+        return args
+    cfg = parse(SecureInitConfig, args, f"{PROG} init", __doc__.splitlines()[0])
     written = init(cfg)
     print(f"{PROG}: wrote {len(written)} files to {cfg.directory}")
     print(f"  router:   rnd3qn router --zenoh-config {cfg.directory / 'router.json5'}")
