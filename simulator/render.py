@@ -102,7 +102,6 @@ class TopdownRenderer:
         self.camera.distance = 10.0
         self.camera.azimuth = 90.0  # with elevation -90 this puts +x right and +y up
         self.camera.elevation = -90.0
-        self._fit_view(extent)
         self.lidar = Lidar(self.lidar_config, self.model)
         base = self.model.joint("base")
         self._base_qpos = int(base.qposadr[0])
@@ -110,19 +109,16 @@ class TopdownRenderer:
             int(self.model.body(f"mover{i}").mocapid[0]) for i in range(len(world.movers))
         ]
         self._renderer = mujoco.Renderer(self.model, height, width)
+        self._fit_view(extent)
 
     def _fit_view(self, extent: float) -> None:
-        """Make the orthographic view `extent` metres tall. MuJoCo before 4.1 takes the free
-        camera's fovy as that extent; 4.1 as an angle, the extent being 2 distance tan(fovy / 2).
-        The scene's frustum says which one this MuJoCo does."""
+        """Make the orthographic view `extent` metres tall. The free camera's fovy was that
+        extent in the MuJoCo this was written for; MuJoCo 4.1.0 takes it as an angle (extent =
+        2 distance tan(fovy / 2)). The scene's frustum says which one the installed one does."""
         visual = self.model.vis.global_
         visual.fovy = extent
-        scene = mujoco.MjvScene(self.model, maxgeom=16)
-        mujoco.mjv_updateScene(
-            self.model, self.data, mujoco.MjvOption(), None, self.camera,
-            mujoco.mjtCatBit.mjCAT_ALL.value, scene,
-        )  # fmt: skip
-        if not math.isclose(2.0 * scene.camera[0].frustum_top, extent, rel_tol=1e-3):
+        self._renderer.update_scene(self.data, self.camera)
+        if not math.isclose(2.0 * self._renderer.scene.camera[0].frustum_top, extent, rel_tol=1e-3):
             visual.fovy = math.degrees(2.0 * math.atan(extent / (2.0 * self.camera.distance)))
 
     def world_to_pixel(self, xy: Sequence[float] | np.ndarray) -> np.ndarray:
