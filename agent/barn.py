@@ -469,6 +469,10 @@ class BarnConfig:
             raise ValueError(f"BARN folder {str(self.directory)!r} does not exist")
         if self.jobs < 1:
             raise ValueError(f"--jobs must be >= 1, got {self.jobs}")
+        if self.pictures is not None and not (
+            os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY")
+        ):
+            raise ValueError("--pictures on a headless machine needs MUJOCO_GL=egl (or osmesa)")
         if self.robot is not None:
             from agent.robots import robot_spec
 
