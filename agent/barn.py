@@ -42,6 +42,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
+from agent.evaluate import EVAL_SEED
 from agent.task import TaskConfig, TaskTracker, action_to_twist, build_states
 from simulator.lidar import LidarConfig
 from simulator.worlds import World
@@ -444,8 +445,8 @@ class BarnConfig:
     """Run the privileged A*-then-pure-pursuit baseline instead of a model."""
     robot: str | None = None
     """Robot to simulate (default: the model's, waffle_pi for the planner)."""
-    seed: int = 1000
-    """Seed of the lidar noise (each world its own stream)."""
+    seed: int = EVAL_SEED
+    """Seed of the lidar noise (each world its own stream); `rnd3qn eval`'s default."""
     only: tuple[int, ...] = ()
     """Run only these world numbers (default: every world in the folder)."""
     jobs: int = 2

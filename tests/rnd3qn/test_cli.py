@@ -44,6 +44,7 @@ def test_unknown_command_fails_with_usage(capsys: pytest.CaptureFixture[str]) ->
         (["sim", "--stage", "9", "--render", "x.png"], "unknown stage 9"),
         (["sim", "--realtime", "--lockstep"], "choose exactly one of"),
         (["sim", "--robot", "roomba", "--render", "x.png"], "unknown robot 'roomba'"),
+        (["sim", "--world", "nowhere", "--render", "x.png"], "unknown world 'nowhere'"),
         (["demo", "--steps", "0"], "--steps must be >= 1"),
         (["bench", "teleport"], "unknown suite 'teleport'"),
     ],
@@ -88,4 +89,7 @@ def test_bench_sim_json_has_every_batch_size() -> None:
     assert [r["worlds"] for r in report["results"]] == [1, 4]
     assert report["raw_mj_step_per_s_one_core"] > 0
     assert all(r["batch_world_steps_per_s"] > 0 for r in report["results"])
+    raw_decisions = report["raw_mj_step_per_s_one_core"] / report["substeps_per_decision"]
+    assert report["one_env_over_raw_physics"] == report["one_env_steps_per_s"] / raw_decisions
+    assert "one env (TurtleBot3NavEnv)" in result.stdout
     assert report["machine"]["cores"] >= 1
