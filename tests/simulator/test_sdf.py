@@ -218,3 +218,14 @@ def test_barn_world_imports_with_its_cylinders_where_the_sdf_puts_them(tmp_path:
     blue = image[..., 2] - image[..., 0] > 60  # the obstacle material (0.25, 0.45, 0.75)
     assert blue[pixels[:, 1], pixels[:, 0]].all()
     assert not blue[free[:, 1], free[:, 0]].any()
+
+
+def test_a_model_sdf_is_read_like_a_world_with_one_model(tmp_path: Path) -> None:
+    path = tmp_path / "model.sdf"
+    path.write_text(
+        "<sdf version='1.9'><model name='crate'><static>true</static><pose>1 0 0 0 0 0</pose>"
+        "<link name='l'><collision name='c'><pose>0 0.5 0.25 0 0 0</pose><geometry><box>"
+        "<size>0.5 0.5 0.5</size></box></geometry></collision></link></model></sdf>"
+    )
+    (crate,) = read_sdf(path).boxes
+    assert crate.center == pytest.approx((1.0, 0.5)) and crate.height == pytest.approx(0.5)
