@@ -104,8 +104,9 @@ class PurePursuit:
         """(v, omega) towards the lookahead point ahead of the nearest waypoint."""
         x, y, yaw = (float(v) for v in pose)
         ahead = self.path[self._progress :]
-        # Nearest waypoint within the next few metres (not a later part of a winding path).
-        window = ahead[: max(1, int(2.0 / 0.05))]
+        # The nearest of the next 2 m of waypoints (A* spaces them a cell apart or more), so a
+        # later stretch of a winding path that passes close by is never skipped to.
+        window = ahead[: round(2.0 / GRID)]
         self._progress += int(np.argmin(np.hypot(*(window - (x, y)).T)))
         ahead = self.path[self._progress :]
         far = np.flatnonzero(np.hypot(*(ahead - (x, y)).T) >= self.lookahead)
