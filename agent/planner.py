@@ -106,7 +106,7 @@ class PurePursuit:
         ahead = self.path[self._progress :]
         # The nearest of the next 2 m of waypoints (A* spaces them a cell apart or more), so a
         # later stretch of a winding path that passes close by is never skipped to.
-        window = ahead[: round(2.0 / GRID)]
+        window = ahead[: int(2.0 / GRID)]
         self._progress += int(np.argmin(np.hypot(*(window - (x, y)).T)))
         ahead = self.path[self._progress :]
         far = np.flatnonzero(np.hypot(*(ahead - (x, y)).T) >= self.lookahead)
