@@ -403,7 +403,14 @@ def run_worlds(run: BarnRun, numbers: Sequence[int]) -> list[BarnResult]:
     for number in numbers:
         case = load_case(run.folder, number, v_max)
         trail: list[np.ndarray] = []
-        results.append(run_case(case, make(case), run.robot, task, run.seed, trail))
+        result = run_case(case, make(case), run.robot, task, run.seed, trail)
+        results.append(result)
+        # Progress on stderr, so --json output stays one object; a full run takes minutes.
+        print(
+            f"barn world {number}: {result.outcome} at {result.time:.1f} s",
+            file=sys.stderr,
+            flush=True,
+        )
         if run.pictures is not None:
             _picture(run, case, np.array(trail))
     return results
