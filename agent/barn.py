@@ -27,14 +27,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import multiprocessing
 import os
 import re
 import shutil
+import signal
 import sys
 import tarfile
 import tempfile
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal
@@ -426,14 +427,23 @@ def _picture(run: BarnRun, case: BarnCase, trail: np.ndarray) -> None:
     save_png(run.pictures / f"barn_{case.number}.png", image)
 
 
+def _quiet_worker() -> None:
+    """A worker leaves Ctrl-C to the parent and dies silently when the pool terminates it
+    (it would inherit the CLI's SIGTERM-to-KeyboardInterrupt handler and print a traceback)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+
+
 def evaluate_barn(run: BarnRun, numbers: Sequence[int], jobs: int = 1) -> list[BarnResult]:
     """All `numbers`, split over `jobs` processes (each world is seeded by itself, so the
     results do not depend on `jobs`), in the order of `numbers`."""
     if jobs <= 1 or len(numbers) <= 1:
         return run_worlds(run, numbers)
-    shares = [list(numbers[i::jobs]) for i in range(jobs)]
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        parts = list(pool.map(run_worlds, [run] * jobs, shares))
+    shares = [(run, list(numbers[i::jobs])) for i in range(jobs)]
+    # A Pool's exit terminates its workers, so Ctrl-C or SIGTERM (KeyboardInterrupt here)
+    # leaves no process behind still running worlds.
+    with multiprocessing.Pool(jobs, initializer=_quiet_worker) as pool:
+        parts = pool.starmap(run_worlds, shares)
     by_world = {r.world: r for part in parts for r in part}
     return [by_world[n] for n in numbers]
 
