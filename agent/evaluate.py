@@ -22,6 +22,9 @@ Sim-to-real probes (keyword arguments of `run_episode_set` / `evaluate`, off by 
 lidar's range noise σ, lidar dropout (each beam of each scan reported as a no-return with that
 probability) and action latency (the action chosen at decision t is applied at decision t + k;
 an episode applies its first choice at once).
+
+`rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
+(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ import dataclasses
 import json
 import math
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -118,6 +122,16 @@ class EvalSummary:
         return json.dumps(data, sort_keys=True)
 
 
+def outcome_rates(outcomes: Sequence[str]) -> dict[str, float]:
+    """Share of each of 'success', 'collision' and 'timeout' among `outcomes` (non-empty)."""
+    if not outcomes:
+        raise ValueError("no evaluation episodes to summarise")
+    return {
+        f"{name}_rate": sum(o == name for o in outcomes) / len(outcomes)
+        for name in ("success", "collision", "timeout")
+    }
+
+
 def summarize(
     episodes: list[EvalEpisode],
     stage: int,
@@ -128,19 +142,11 @@ def summarize(
     """The summary of a list of episodes (those cut for unstable physics are counted apart)."""
     cut = sum(e.outcome == "physics_reset" for e in episodes)
     episodes = [e for e in episodes if e.outcome != "physics_reset"]
-    count = len(episodes)
-    if count == 0:
-        raise ValueError("no evaluation episodes to summarise")
+    rates = outcome_rates([e.outcome for e in episodes])
     reached = [e for e in episodes if e.outcome == "success"]
-
-    def rate(outcome: str) -> float:
-        return sum(e.outcome == outcome for e in episodes) / count
-
     return EvalSummary(
-        episodes=count,
-        success_rate=rate("success"),
-        collision_rate=rate("collision"),
-        timeout_rate=rate("timeout"),
+        episodes=len(episodes),
+        **rates,
         mean_steps=float(np.mean([e.steps for e in reached])) if reached else math.nan,
         mean_path_length=float(np.mean([e.path_length for e in reached])) if reached else math.nan,
         mean_return=float(np.mean([e.episode_return for e in episodes])),
@@ -329,15 +335,15 @@ def run_episode_set(
     raise RuntimeError("evaluation did not finish its episodes (no timeout in the task?)")
 
 
-def write_csv(episodes: list[EvalEpisode], path: Path) -> None:
-    """One row per episode."""
+def write_csv(rows: Sequence[Any], path: Path, row_type: type = EvalEpisode) -> None:
+    """One CSV row per dataclass in `rows` (episodes by default), a column per field."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in dataclasses.fields(EvalEpisode)]
+    names = [f.name for f in dataclasses.fields(row_type)]
     with open(path, "w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=names)
         writer.writeheader()
-        for episode in episodes:
-            writer.writerow(dataclasses.asdict(episode))
+        for row in rows:
+            writer.writerow(dataclasses.asdict(row))
 
 
 def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
@@ -471,6 +477,10 @@ def main(argv: list[str]) -> int:
     from agent.policy import PolicyError
     from rnd3qn.config import parse
 
+    if any(arg == "--benchmark" or arg.startswith("--benchmark=") for arg in argv):
+        from agent.barn import main as benchmark_main
+
+        return benchmark_main(argv)
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
         if cfg.trust is not None:  # the signature, before either way of running the model

@@ -37,6 +37,9 @@ COMMANDS: dict[str, Command] = {
     "bridge": Command(
         "robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
     ),
+    "world": Command(
+        "simulator.world_cli", "world import FILE.world|model.sdf -o FILE.yaml", "sim"
+    ),
     "router": Command("wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
     "secure": Command("wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"),
     "learn": Command(
