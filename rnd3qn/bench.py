@@ -19,11 +19,11 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 SUITES: dict[str, str] = {
-    "sim": "simulator.bench",
-    "wire": "simulator.wire_bench",
-    "drive": "robot_bridge.bench",
-    "record": "recordings.bench",
-    "fuzz": "agent.fuzz",
+    "sim": "rnd3qn.simulator.bench",
+    "wire": "rnd3qn.simulator.wire_bench",
+    "drive": "rnd3qn.robot_bridge.bench",
+    "record": "rnd3qn.recordings.bench",
+    "fuzz": "rnd3qn.agent.fuzz",
 }
 
 

@@ -25,41 +25,47 @@ class Command:
 
 COMMANDS: dict[str, Command] = {
     "demo": Command(
-        "simulator.demo", "drive a scripted robot through every stage, write pictures", "sim"
+        "rnd3qn.simulator.demo", "drive a scripted robot through every stage, write pictures", "sim"
     ),
     "sim": Command(
-        "simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
+        "rnd3qn.simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
     ),
-    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive, record"),
+    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive, record, fuzz"),
     "drive": Command(
-        "agent.drive", "the deployed ONNX policy: scan + odom + goal in, cmd_vel out", "robot"
+        "rnd3qn.agent.drive",
+        "the deployed ONNX policy: scan + odom + goal in, cmd_vel out",
+        "robot",
     ),
     "bridge": Command(
-        "robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
+        "rnd3qn.robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
     ),
     "world": Command(
-        "simulator.world_cli", "world import FILE.world|model.sdf -o FILE.yaml", "sim"
+        "rnd3qn.simulator.world_cli", "world import FILE.world|model.sdf -o FILE.yaml", "sim"
     ),
-    "router": Command("wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
-    "secure": Command("wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"),
+    "router": Command("rnd3qn.wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
+    "secure": Command(
+        "rnd3qn.wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"
+    ),
     "learn": Command(
-        "agent.learn", "the learner: replay, gradient steps, weights, checkpoints", "train"
+        "rnd3qn.agent.learn", "the learner: replay, gradient steps, weights, checkpoints", "train"
     ),
     "act": Command(
-        "agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner", "train"
+        "rnd3qn.agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner", "train"
     ),
     "train": Command(
-        "agent.train", "a whole training run (router, sims, actors, learner), eval", "train"
+        "rnd3qn.agent.train", "a whole training run (router, sims, actors, learner), eval", "train"
     ),
     "export": Command(
-        "agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked", "train"
+        "rnd3qn.agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked", "train"
     ),
-    "eval": Command("agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"),
+    "eval": Command(
+        "rnd3qn.agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"
+    ),
     "ablate": Command(
-        "agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
+        "rnd3qn.agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
     ),
-    "record": Command("recordings.recorder", "write everything under a namespace to MCAP"),
-    "view": Command("recordings.view", "show an MCAP session in Rerun", "train"),
+    "record": Command("rnd3qn.recordings.recorder", "write everything under a namespace to MCAP"),
+    "view": Command("rnd3qn.recordings.view", "show an MCAP session in Rerun", "train"),
 }
 
 

@@ -24,7 +24,7 @@ from collections.abc import Callable, Iterator
 import pytest
 from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 
-from wire.session import SessionConfig
+from rnd3qn.wire.session import SessionConfig
 
 __all__ = ["ROOT", "RouterProcess", "clean_env", "free_port"]
 

@@ -29,8 +29,8 @@ from mcap.records import (
     Statistics,
 )
 
-from recordings.mcap_writer import Schemas
-from wire import types
+from rnd3qn.recordings.mcap_writer import Schemas
+from rnd3qn.wire import types
 
 MAGIC = b"\x89MCAP0\r\n"
 KEY = "tb3/cmd_vel"

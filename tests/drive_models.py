@@ -49,7 +49,7 @@ def export_steering_model(
     with the `sign` key if given."""
     import torch
 
-    from agent.task import HEADING
+    from rnd3qn.core.task import HEADING
 
     def steer(net: Any, n_actions: int) -> None:
         targets = (2 - torch.arange(n_actions, dtype=torch.float32)) * TARGET_STEP
@@ -83,10 +83,10 @@ def _export_hand_set(
     n_actions)` sets."""
     import torch
 
-    from agent.dqn import preset
-    from agent.export import export_onnx
-    from agent.network import QNetwork
-    from agent.task import TaskConfig
+    from rnd3qn.agent.dqn import preset
+    from rnd3qn.agent.export import export_onnx
+    from rnd3qn.agent.network import QNetwork
+    from rnd3qn.core.task import TaskConfig
 
     task_config = TaskConfig.for_stage(stage, **task)
     net = QNetwork(task_config.state_size, task_config.n_actions, dueling=False)

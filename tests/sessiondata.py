@@ -15,9 +15,9 @@ from typing import Any
 import numpy as np
 import zenoh
 
-from recordings.mcap_writer import Schemas, SessionWriter
-from simulator.worlds import stage, world_to_dict
-from wire import codec, robot, train, types
+from rnd3qn.recordings.mcap_writer import Schemas, SessionWriter
+from rnd3qn.simulator.worlds import stage, world_to_dict
+from rnd3qn.wire import codec, robot, train, types
 
 T0 = 1_700_000_000_000_000_000
 """Receive time of the first message, Unix ns."""

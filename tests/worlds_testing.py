@@ -2,7 +2,7 @@
 
 from collections.abc import Sequence
 
-from simulator.worlds import (
+from rnd3qn.simulator.worlds import (
     Box,
     Cylinder,
     GoalList,

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from zenoh_testing import run_cli
 
-from agent.ablate import LABELS, PAPER, AblateConfig, probe
-from agent.evaluate import run_episodes
-from agent.task import TaskConfig
+from rnd3qn.agent.ablate import LABELS, PAPER, AblateConfig, probe
+from rnd3qn.agent.evaluate import run_episodes
+from rnd3qn.core.task import TaskConfig
 
 
 def _table_rows(text: str, header: str) -> list[list[str]]:

@@ -17,16 +17,16 @@ import pytest
 from sessiondata import transitions
 from zenoh_testing import ROOT, clean_env
 
-from agent.actor import Actor, LocalSim, task_for
-from agent.checkpoint import read_checkpoint
-from agent.dqn import preset
-from agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
-from agent.learn import AlgoOptions, Journal, LearnerService, checkpoint_path, open_learner
-from agent.replay import ReplayMemory
-from agent.train import TrainConfig, train_in_process
-from wire import types
-from wire.session import SessionConfig, open_node
-from wire.train import Transitions
+from rnd3qn.agent.actor import Actor, LocalSim, task_for
+from rnd3qn.agent.checkpoint import read_checkpoint
+from rnd3qn.agent.dqn import preset
+from rnd3qn.agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
+from rnd3qn.agent.learn import AlgoOptions, Journal, LearnerService, checkpoint_path, open_learner
+from rnd3qn.agent.replay import ReplayMemory
+from rnd3qn.agent.train import TrainConfig, train_in_process
+from rnd3qn.wire import types
+from rnd3qn.wire.session import SessionConfig, open_node
+from rnd3qn.wire.train import Transitions
 
 
 def test_actor_streams_are_continuous_across_goals() -> None:

@@ -13,7 +13,7 @@ import pytest
 from barn_testing import barn_dir
 from zenoh_testing import run_cli
 
-from agent.barn import (
+from rnd3qn.agent.barn import (
     GOAL,
     START,
     BarnRun,
@@ -27,7 +27,7 @@ from agent.barn import (
     score,
     world_numbers,
 )
-from agent.task import TaskConfig
+from rnd3qn.core.task import TaskConfig
 
 
 def test_score_against_hand_computed_values() -> None:
@@ -102,9 +102,9 @@ def test_driving_straight_into_the_wall_is_a_collision(barn: Path) -> None:
 
 
 def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path) -> None:
-    from agent.actor import task_for
-    from agent.dqn import Learner, preset
-    from agent.export import export_onnx
+    from rnd3qn.agent.actor import task_for
+    from rnd3qn.agent.dqn import Learner, preset
+    from rnd3qn.agent.export import export_onnx
 
     dqn = preset("rnd3qn", train_start=64, replay_capacity=1_000)
     learner = Learner(dqn, task_for(4, dqn))

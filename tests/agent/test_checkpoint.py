@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from agent.checkpoint import (
+from rnd3qn.agent.checkpoint import (
     _HEADER,
     MAGIC,
     CheckpointError,
@@ -19,8 +19,8 @@ from agent.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from agent.dqn import Learner, preset
-from agent.task import TaskConfig
+from rnd3qn.agent.dqn import Learner, preset
+from rnd3qn.core.task import TaskConfig
 
 
 def _experience(learner: Learner, steps: int, seed: int, worlds: int = 4) -> None:

@@ -11,7 +11,7 @@ import pytest
 import torch
 from torch import nn
 
-from agent.dqn import (
+from rnd3qn.agent.dqn import (
     PRESETS,
     DQNConfig,
     Learner,
@@ -20,9 +20,9 @@ from agent.dqn import (
     config_hash,
     preset,
 )
-from agent.network import QNetwork, load_weights_bytes
-from agent.replay import ReplayBatch
-from agent.task import TaskConfig
+from rnd3qn.agent.network import QNetwork, load_weights_bytes
+from rnd3qn.agent.replay import ReplayBatch
+from rnd3qn.core.task import TaskConfig
 
 SWITCHES = ("dueling", "double", "n_step", "reward_epsilon", "reward_form")
 

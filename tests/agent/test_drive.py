@@ -19,12 +19,20 @@ from drive_models import blocked_command, export_steering_model
 from polling import wait_for
 from zenoh_testing import ROOT, clean_env, free_port
 
-from agent.drive import Decision, DriveNode, Driver, ScanCadence, load_policy, main, parse_goal
-from agent.policy import PolicyError
-from wire import robot as robot_msgs
-from wire import types
-from wire.codec import RejectedInput
-from wire.session import Flow, Node, SessionConfig, open_node
+from rnd3qn.agent.drive import (
+    Decision,
+    DriveNode,
+    Driver,
+    ScanCadence,
+    load_policy,
+    main,
+    parse_goal,
+)
+from rnd3qn.agent.policy import PolicyError
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.codec import RejectedInput
+from rnd3qn.wire.session import Flow, Node, SessionConfig, open_node
 
 
 @pytest.fixture(scope="module")

@@ -14,8 +14,8 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import AutoresetMode
 
-from agent.env import ENV_ID, TurtleBot3NavEnv, TurtleBot3NavVectorEnv
-from agent.task import TaskConfig, angle_reward
+from rnd3qn.agent.env import ENV_ID, TurtleBot3NavEnv, TurtleBot3NavVectorEnv
+from rnd3qn.core.task import TaskConfig, angle_reward
 
 STRAIGHT = 2
 
@@ -50,7 +50,7 @@ def test_check_env_with_rgb_render() -> None:
 def test_make_by_module_string_without_import() -> None:
     code = (
         "import gymnasium as gym; "
-        "env = gym.make('agent.env:rnd3qn/TurtleBot3Nav-v0', stage=2, robot='burger'); "
+        "env = gym.make('rnd3qn.agent.env:rnd3qn/TurtleBot3Nav-v0', stage=2, robot='burger'); "
         "obs, _ = env.reset(seed=0); "
         "assert obs.shape == (28,) and env.unwrapped.robot.name == 'burger'"
     )

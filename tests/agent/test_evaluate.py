@@ -13,15 +13,15 @@ from drive_models import export_steering_model
 from worlds_testing import make_world
 from zenoh_testing import run_cli
 
-from agent.actor import task_for
-from agent.checkpoint import save_checkpoint
-from agent.dqn import Learner, preset
-from agent.evaluate import EvalEpisode, EvalSummary, evaluate, run_episodes, summarize
-from agent.export import export_onnx
-from agent.policy import OnnxPolicy
-from agent.task import TaskConfig
-from simulator.episodes import draw_episodes
-from simulator.worlds import FIRST_GOAL, Cylinder, save_world
+from rnd3qn.agent.actor import task_for
+from rnd3qn.agent.checkpoint import save_checkpoint
+from rnd3qn.agent.dqn import Learner, preset
+from rnd3qn.agent.evaluate import EvalEpisode, EvalSummary, evaluate, run_episodes, summarize
+from rnd3qn.agent.export import export_onnx
+from rnd3qn.agent.policy import OnnxPolicy
+from rnd3qn.core.task import TaskConfig
+from rnd3qn.simulator.episodes import draw_episodes
+from rnd3qn.simulator.worlds import FIRST_GOAL, Cylinder, save_world
 
 
 def test_straight_policy_reaches_the_first_goal_when_asked() -> None:
@@ -129,7 +129,7 @@ def test_export_cli_rejects_a_bad_checkpoint(tmp_path: Path) -> None:
 
 
 def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
-    from agent.checkpoint import load_learner
+    from rnd3qn.agent.checkpoint import load_learner
 
     learner = load_learner(checkpoint)
     model = tmp_path / "model.onnx"

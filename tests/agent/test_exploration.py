@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from agent.exploration import EpsilonConfig, EpsilonSchedule
+from rnd3qn.agent.exploration import EpsilonConfig, EpsilonSchedule
 
 HALF_A_GOAL = EpsilonConfig(threshold_start=0.5)
 

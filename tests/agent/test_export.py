@@ -15,15 +15,15 @@ import onnx.numpy_helper
 import pytest
 import torch
 
-from agent.checkpoint import load_learner
-from agent.dqn import Learner, config_hash, preset
-from agent.export import ExportReport, ParityError, export_onnx, random_states
-from agent.export_cli import recorded_states
-from agent.learn import AlgoOptions, checkpoint_path
-from agent.network import QNetwork
-from agent.policy import METADATA_KEYS, OnnxPolicy, PolicyError
-from agent.task import STATE_LAYOUT, TaskConfig, input_scale
-from agent.train import TrainConfig, train_in_process
+from rnd3qn.agent.checkpoint import load_learner
+from rnd3qn.agent.dqn import Learner, config_hash, preset
+from rnd3qn.agent.export import ExportReport, ParityError, export_onnx, random_states
+from rnd3qn.agent.export_cli import recorded_states
+from rnd3qn.agent.learn import AlgoOptions, checkpoint_path
+from rnd3qn.agent.network import QNetwork
+from rnd3qn.agent.policy import METADATA_KEYS, OnnxPolicy, PolicyError
+from rnd3qn.agent.train import TrainConfig, train_in_process
+from rnd3qn.core.task import STATE_LAYOUT, TaskConfig, input_scale
 
 ROOT = Path(__file__).resolve().parents[2]
 TOLERANCE = 1e-5
@@ -272,7 +272,7 @@ def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
 def test_policy_runs_without_torch(exported: tuple[Learner, ExportReport]) -> None:
     script = (
         "import sys, numpy as np\n"
-        "from agent.policy import OnnxPolicy\n"
+        "from rnd3qn.agent.policy import OnnxPolicy\n"
         f"p = OnnxPolicy({str(exported[1].path)!r}, expect_robot='waffle_pi')\n"
         "action, q = p.act(np.ones(28, dtype=np.float32))\n"
         "assert 0 <= action < 5 and q.shape == (5,)\n"

@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 
-from agent.actor import task_for
-from agent.dqn import preset
-from agent.fuzz import FuzzConfig, hostile_episode, hostile_transitions, run
-from agent.inbound import TaskBounds, check_episode, check_transitions
-from wire import types
-from wire.codec import RejectedInput, WireError, decode
-from wire.train import Transitions
+from rnd3qn.agent.actor import task_for
+from rnd3qn.agent.dqn import preset
+from rnd3qn.agent.fuzz import FuzzConfig, hostile_episode, hostile_transitions, run
+from rnd3qn.agent.inbound import TaskBounds, check_episode, check_transitions
+from rnd3qn.wire import types
+from rnd3qn.wire.codec import RejectedInput, WireError, decode
+from rnd3qn.wire.train import Transitions
 
 
 def test_every_hostile_transition_or_impossible_episode_is_refused() -> None:

@@ -13,21 +13,21 @@ import numpy as np
 import pytest
 from zenoh_testing import run_cli
 
-from agent.actor import Actor, LocalSim, PolicyUpdate, task_for
-from agent.checkpoint import save_checkpoint
-from agent.dqn import Learner, build_network, preset
-from agent.inbound import (
+from rnd3qn.agent.actor import Actor, LocalSim, PolicyUpdate, task_for
+from rnd3qn.agent.checkpoint import save_checkpoint
+from rnd3qn.agent.dqn import Learner, build_network, preset
+from rnd3qn.agent.inbound import (
     EpisodeLedger,
     TaskBounds,
     check_episode,
     check_replay,
     check_transitions,
 )
-from agent.learn import LearnerService, checkpoint_path
-from agent.network import weights_to_bytes
-from wire import types
-from wire.codec import RejectedInput, decode, encode
-from wire.train import Transitions, weights
+from rnd3qn.agent.learn import LearnerService, checkpoint_path
+from rnd3qn.agent.network import weights_to_bytes
+from rnd3qn.wire import types
+from rnd3qn.wire.codec import RejectedInput, decode, encode
+from rnd3qn.wire.train import Transitions, weights
 
 DQN = preset("rnd3qn")
 TASK = task_for(2, DQN)

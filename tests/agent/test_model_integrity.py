@@ -14,9 +14,9 @@ import pytest
 from drive_models import blocked_command, export_steering_model
 from zenoh_testing import ROOT, clean_env, run_cli
 
-from agent import model_integrity
-from agent.drive import load_policy
-from agent.policy import OnnxPolicy, PolicyError
+from rnd3qn.agent import model_integrity
+from rnd3qn.agent.drive import load_policy
+from rnd3qn.agent.policy import OnnxPolicy, PolicyError
 
 
 @pytest.fixture(scope="module")

@@ -7,7 +7,7 @@ import pytest
 import torch
 from torch import nn
 
-from agent.network import QNetwork, epsilon_greedy, load_weights_bytes, weights_to_bytes
+from rnd3qn.agent.network import QNetwork, epsilon_greedy, load_weights_bytes, weights_to_bytes
 
 
 def _set(layer: nn.Module, weight: list[list[float]], bias: list[float]) -> None:

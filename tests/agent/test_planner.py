@@ -7,8 +7,8 @@ import math
 import numpy as np
 from worlds_testing import make_world
 
-from agent.planner import PurePursuit, astar, plan
-from simulator.worlds import Box, Pose2D, World
+from rnd3qn.agent.planner import PurePursuit, astar, plan
+from rnd3qn.simulator.worlds import Box, Pose2D, World
 
 # A wall across the middle with a 0.6 m gap at its top end.
 WALL = Box(center=(0.0, -0.3), size=(0.15, 3.1))

@@ -13,11 +13,11 @@ import pytest
 from drive_models import export_constant_model, export_steering_model
 from zenoh_testing import ROOT, clean_env
 
-from agent.evaluate import evaluate
-from agent.rehearsal import run_rehearsal
-from simulator.episodes import explicit_episodes
-from simulator.worlds import FIRST_GOAL, Pose2D, stage
-from wire.session import SessionConfig
+from rnd3qn.agent.evaluate import evaluate
+from rnd3qn.agent.rehearsal import run_rehearsal
+from rnd3qn.simulator.episodes import explicit_episodes
+from rnd3qn.simulator.worlds import FIRST_GOAL, Pose2D, stage
+from rnd3qn.wire.session import SessionConfig
 
 
 def test_rehearsal_episodes_reach_their_goals(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from agent.replay import ReplayBatch, ReplayMemory
+from rnd3qn.agent.replay import ReplayBatch, ReplayMemory
 
 DIM = 4
 

@@ -16,14 +16,14 @@ from polling import wait_for
 from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
-from agent.checkpoint import read_checkpoint
-from agent.learn import AlgoOptions, LearnConfig, checkpoint_path
-from agent.policy import OnnxPolicy
-from agent.train import TrainConfig, child_args, resume_command
-from recordings.reader import open_recording
-from recordings.recover import recover
+from rnd3qn.agent.checkpoint import read_checkpoint
+from rnd3qn.agent.learn import AlgoOptions, LearnConfig, checkpoint_path
+from rnd3qn.agent.policy import OnnxPolicy
+from rnd3qn.agent.train import TrainConfig, child_args, resume_command
 from rnd3qn.config import parse
-from wire import types
+from rnd3qn.recordings.reader import open_recording
+from rnd3qn.recordings.recover import recover
+from rnd3qn.wire import types
 
 
 def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
@@ -123,10 +123,12 @@ def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
     assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == algo
 
 
-KILL_STEPS, KILL_WORLDS, SEND_EVERY = 1_500, 8, 4
+KILL_STEPS, KILL_WORLDS, SEND_EVERY = 6_000, 8, 4
+"""The run must outlast the kill: on a quiet machine 1,500 steps ended before the killed sim was
+missed (the actor had reached its budget)."""
 RECORDER_KILL_STEPS = 12_000
-"""A killed recorder's run must outlast its restart (1 s back-off, then start-up) to show the new
-file going on: 1,500 steps end about a second after the kill on a quiet machine."""
+"""A killed recorder's run must outlast its restart too (1 s back-off, then start-up) to show the
+new file going on."""
 VICTIMS = {
     "router": "router",
     "sim-0": "sim",

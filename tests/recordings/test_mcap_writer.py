@@ -13,15 +13,15 @@ from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 from sessiondata import T0, assert_same, plain, session, write_session
 
-from recordings.mcap_writer import (
+from rnd3qn.recordings.mcap_writer import (
     RotationPolicy,
     Schemas,
     SessionWriter,
     header_stamp_ns,
     numbered_path,
 )
-from wire import codec, robot, types
-from wire.types import TYPESTORE
+from rnd3qn.wire import codec, robot, types
+from rnd3qn.wire.types import TYPESTORE
 
 
 def _decoded(path: Path) -> list[tuple[str, str, int, int, object, bytes]]:

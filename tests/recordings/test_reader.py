@@ -14,9 +14,9 @@ from mcap.writer import Writer
 from sessiondata import T0, assert_same, plain, session, write_session
 from zenoh_testing import ROOT, clean_env, run_cli
 
-from recordings.mcap_writer import Schemas, SessionWriter
-from recordings.reader import ReadLimits, RecordingError, open_recording
-from wire import codec, robot, types
+from rnd3qn.recordings.mcap_writer import Schemas, SessionWriter
+from rnd3qn.recordings.reader import ReadLimits, RecordingError, open_recording
+from rnd3qn.wire import codec, robot, types
 
 
 def test_messages_come_back_decoded_with_metadata(tmp_path: Path) -> None:

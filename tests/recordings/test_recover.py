@@ -12,8 +12,8 @@ from mcap.records import Chunk
 from mcap.stream_reader import StreamReader, breakup_chunk
 from sessiondata import session, write_session
 
-from recordings.reader import RecordingError, open_recording
-from recordings.recover import recover
+from rnd3qn.recordings.reader import RecordingError, open_recording
+from rnd3qn.recordings.recover import recover
 
 
 def _chunk_ends(path: Path) -> list[tuple[int, int]]:

@@ -15,10 +15,10 @@ import numpy as np
 from sessiondata import session, write_session
 from zenoh_testing import clean_env
 
-from recordings.bench import main as bench_main
-from recordings.reader import open_recording
-from recordings.session import record_command, recording_path
-from wire.session import SessionConfig
+from rnd3qn.recordings.bench import main as bench_main
+from rnd3qn.recordings.reader import open_recording
+from rnd3qn.recordings.session import record_command, recording_path
+from rnd3qn.wire.session import SessionConfig
 
 
 def _sim(cwd: Path, session_config: SessionConfig, namespace: str, *extra: str) -> subprocess.Popen:

@@ -20,9 +20,9 @@ from rerun.chunk import RrdReader
 from sessiondata import fake_sim, matched_publishers, session, write_session
 from zenoh_testing import ROOT, clean_env, free_port
 
-from agent.robots import robot_spec
-from recordings.reader import RecordedMessage
-from recordings.view import (
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.recordings.reader import RecordedMessage
+from rnd3qn.recordings.view import (
     TRAIL_PERIOD_NS,
     SessionLogger,
     find_geometry,
@@ -30,8 +30,8 @@ from recordings.view import (
     recorded_robot,
     viewer_command,
 )
-from wire import codec, robot, train, types
-from wire.session import SessionConfig, open_session
+from rnd3qn.wire import codec, robot, train, types
+from rnd3qn.wire.session import SessionConfig, open_session
 
 VIEW = (sys.executable, "-m", "rnd3qn.cli", "view")
 

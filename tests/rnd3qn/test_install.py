@@ -127,3 +127,21 @@ def test_every_command_extra_is_a_pyproject_extra() -> None:
     for name in {c.extra for c in COMMANDS.values()} | set(EXTRA_MODULES):
         if name is not None:
             assert re.search(rf"^{name} = \[", text, re.M), name
+
+
+def test_the_wheel_installs_one_top_level_package(robot_venv: Path) -> None:
+    """site-packages gets `rnd3qn` only: no `agent` or `simulator` to collide with others."""
+    site = next((robot_venv / "lib").glob("python*/site-packages"))
+    record = next(site.glob("rnd3qn-*.dist-info")) / "RECORD"
+    tops = {line.split(",")[0].split("/")[0] for line in record.read_text().splitlines()}
+    assert {top for top in tops if not top.endswith(".dist-info") and top != ".."} == {"rnd3qn"}
+    probe = "import importlib.util as u; print([n for n in {names} if u.find_spec(n)])"
+    names = ("agent", "simulator", "wire", "recordings", "robot_bridge")
+    found = subprocess.run(
+        [str(robot_venv / "bin" / "python"), "-c", probe.format(names=names)],
+        capture_output=True,
+        text=True,
+        cwd=robot_venv,
+        check=True,
+    ).stdout.strip()
+    assert found == "[]"

@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 from polling import wait_for
 
-from robot_bridge.bridge import Bridge, keyboard_estop, main
-from robot_bridge.ros2 import Ros2Backend, Ros2Options
-from robot_bridge.safety import SafetyLayer
-from wire import robot as robot_msgs
-from wire import types
-from wire.session import SessionConfig, open_node
+from rnd3qn.robot_bridge.bridge import Bridge, keyboard_estop, main
+from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options
+from rnd3qn.robot_bridge.safety import SafetyLayer
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.session import SessionConfig, open_node
 
 
 def test_keys_on_a_terminal_latch_and_release_the_estop(monkeypatch: pytest.MonkeyPatch) -> None:

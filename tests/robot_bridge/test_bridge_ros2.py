@@ -19,13 +19,13 @@ import pytest
 import zenoh
 from polling import wait_for
 
-from robot_bridge.bridge import Bridge
-from robot_bridge.ros2 import Ros2Backend, Ros2Options, rmw_attachment
-from robot_bridge.safety import SafetyLayer
-from wire import robot as robot_msgs
-from wire.codec import decode
-from wire.keys import Distro
-from wire.session import Flow, SessionConfig, open_node
+from rnd3qn.robot_bridge.bridge import Bridge
+from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options, rmw_attachment
+from rnd3qn.robot_bridge.safety import SafetyLayer
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire.codec import decode
+from rnd3qn.wire.keys import Distro
+from rnd3qn.wire.session import Flow, SessionConfig, open_node
 
 # Published values (robot-protocols.md §5b), not computed by the code under test.
 TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"

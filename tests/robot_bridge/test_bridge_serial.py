@@ -21,20 +21,20 @@ import zenoh
 from polling import wait_for
 from zenoh_testing import ROOT, clean_env
 
-from agent.task import wrap_angle
-from robot_bridge.bridge import Bridge
-from robot_bridge.emulators.lds_emulator import Lds01Emulator, Lds02Emulator, LdsFaults
-from robot_bridge.emulators.opencr_emulator import (
+from rnd3qn.core.task import wrap_angle
+from rnd3qn.robot_bridge.bridge import Bridge
+from rnd3qn.robot_bridge.emulators.lds_emulator import Lds01Emulator, Lds02Emulator, LdsFaults
+from rnd3qn.robot_bridge.emulators.opencr_emulator import (
     OpenCREmulator,
     OpenCREmulatorConfig,
     OpenCRFaults,
 )
-from robot_bridge.opencr import TICK_TO_RAD
-from robot_bridge.safety import SafetyConfig, SafetyLayer
-from robot_bridge.serial_backend import SerialBackend, SerialOptions
-from wire import robot as robot_msgs
-from wire import types
-from wire.session import Flow, Node, SessionConfig, open_node
+from rnd3qn.robot_bridge.opencr import TICK_TO_RAD
+from rnd3qn.robot_bridge.safety import SafetyConfig, SafetyLayer
+from rnd3qn.robot_bridge.serial_backend import SerialBackend, SerialOptions
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.session import Flow, Node, SessionConfig, open_node
 
 
 class Commander:

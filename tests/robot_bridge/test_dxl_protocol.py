@@ -8,7 +8,7 @@ import struct
 import pytest
 from dynamixel_sdk import PacketHandler
 
-from robot_bridge import dxl_protocol as dxl
+from rnd3qn.robot_bridge import dxl_protocol as dxl
 
 # robot-protocols.md §2, "Worked packets for the OpenCR".
 WORKED = {

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from robot_bridge.emulators.lds_emulator import (
+from rnd3qn.robot_bridge.emulators.lds_emulator import (
     Lds01Emulator,
     Lds02Emulator,
     Lds02Stream,
@@ -18,7 +18,7 @@ from robot_bridge.emulators.lds_emulator import (
     lds02_packet,
     profile_mm,
 )
-from robot_bridge.lidar_lds import (
+from rnd3qn.robot_bridge.lidar_lds import (
     LD08_DEG_TO_RAD,
     Lds01Assembler,
     Lds02Assembler,

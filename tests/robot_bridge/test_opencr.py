@@ -14,10 +14,14 @@ import serial
 from dynamixel_sdk import COMM_RX_CORRUPT, COMM_RX_TIMEOUT, COMM_SUCCESS, PacketHandler
 from polling import wait_for
 
-from robot_bridge import dxl_protocol as dxl
-from robot_bridge.emulators.opencr_emulator import CYCLE_S, OpenCREmulator, OpenCREmulatorConfig
-from robot_bridge.opencr import Addr, OpenCR, OpenCRError
-from simulator.odometry import WheelOdometry
+from rnd3qn.core.odometry import WheelOdometry
+from rnd3qn.robot_bridge import dxl_protocol as dxl
+from rnd3qn.robot_bridge.emulators.opencr_emulator import (
+    CYCLE_S,
+    OpenCREmulator,
+    OpenCREmulatorConfig,
+)
+from rnd3qn.robot_bridge.opencr import Addr, OpenCR, OpenCRError
 
 # Headroom on the SDK's ~36 ms reply timeout: the test host is shared and loaded.
 MARGIN_MS = 250.0

@@ -7,9 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from agent.robots import robot_spec
-from robot_bridge.safety import SafetyConfig, SafetyLayer, obstacle_ahead
-from wire.codec import RejectedInput
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.core.stop_box import obstacle_ahead
+from rnd3qn.robot_bridge.safety import SafetyConfig, SafetyLayer
+from rnd3qn.wire.codec import RejectedInput
 
 LDS01_INC = 2 * math.pi / 360
 

@@ -11,9 +11,9 @@ import math
 
 import pytest
 
-from agent.robots import robot_spec
-from robot_bridge.opencr import POLL_LENGTH, TICK_TO_RAD, OpenCRState
-from robot_bridge.serial_backend import SerialBackend, SerialOptions
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.robot_bridge.opencr import POLL_LENGTH, TICK_TO_RAD, OpenCRState
+from rnd3qn.robot_bridge.serial_backend import SerialBackend, SerialOptions
 
 WAFFLE = robot_spec("waffle_pi")
 BLANK = OpenCRState.from_block(bytes(POLL_LENGTH))

@@ -6,9 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator.batch import BatchWorld
-from simulator.worlds import stage
-from wire.train import SensorBatch
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.worlds import stage
+from rnd3qn.wire.train import SensorBatch
 
 
 def _script(num_worlds: int, steps: int, seed: int = 7):

@@ -6,9 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from simulator.batch import BatchWorld
-from simulator.episodes import draw_episodes, explicit_episodes
-from simulator.worlds import FIRST_GOAL, Pose2D, resolve_world, stage
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.episodes import draw_episodes, explicit_episodes
+from rnd3qn.simulator.worlds import FIRST_GOAL, Pose2D, resolve_world, stage
 
 
 def test_a_drawn_set_is_fixed_by_world_seed_and_count() -> None:

@@ -7,11 +7,11 @@ import numpy as np
 import pytest
 from worlds_testing import make_world
 
-from agent.robots import BURGER, WAFFLE_PI
-from simulator.batch import BatchWorld
-from simulator.lidar import Lidar, LidarConfig
-from simulator.mjcf import build_model
-from simulator.worlds import Cylinder, Pose2D
+from rnd3qn.core.robots import BURGER, WAFFLE_PI
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.lidar import Lidar, LidarConfig
+from rnd3qn.simulator.mjcf import build_model
+from rnd3qn.simulator.worlds import Cylinder, Pose2D
 
 EXACT_24 = LidarConfig(noise_std=0.0)
 EXACT_360 = LidarConfig(beams=360, angle_increment=2 * math.pi / 360, noise_std=0.0)

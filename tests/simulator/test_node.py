@@ -24,14 +24,14 @@ import pytest
 import zenoh
 from zenoh_testing import ROOT, clean_env
 
-from simulator.batch import BatchWorld
-from simulator.node import RealtimeSim
-from simulator.worlds import stage
-from wire import robot as robot_msgs
-from wire import types
-from wire.codec import encode
-from wire.session import SessionConfig, open_node
-from wire.train import StepCommand, StepResult
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.node import RealtimeSim
+from rnd3qn.simulator.worlds import stage
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.codec import encode
+from rnd3qn.wire.session import SessionConfig, open_node
+from rnd3qn.wire.train import StepCommand, StepResult
 
 
 class SimProcess:

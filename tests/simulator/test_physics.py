@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from worlds_testing import make_world
 
-from agent.robots import BURGER, WAFFLE_PI, RobotSpec
-from simulator.batch import BatchWorld
-from simulator.lidar import LidarConfig
-from simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
-from simulator.worlds import Box, MovingCylinder, Pose2D, RotationMotion
+from rnd3qn.core.robots import BURGER, WAFFLE_PI, RobotSpec
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.lidar import LidarConfig
+from rnd3qn.simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
+from rnd3qn.simulator.worlds import Box, MovingCylinder, Pose2D, RotationMotion
 
 # (v, omega) commands: the five training actions' extremes, an in-place spin, and two beyond the
 # firmware limits (which must come out clamped, not as commanded).
@@ -128,7 +128,7 @@ def test_a_mover_hitting_a_standing_robot_reports_contact() -> None:
 
 
 def test_model_layout() -> None:
-    from simulator.worlds import stage
+    from rnd3qn.simulator.worlds import stage
 
     model = build_model(stage(3), "burger")
     assert model.opt.timestep == DEFAULT_PHYSICS_DT

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from simulator.render import TopdownRenderer, render_topdown, save_png
-from simulator.worlds import stage
+from rnd3qn.simulator.render import TopdownRenderer, render_topdown, save_png
+from rnd3qn.simulator.worlds import stage
 
 WIDTH, HEIGHT = 400, 300  # not square, so swapped axes would show
 GOAL = (1.0, -0.8)  # off every axis of symmetry, so a flipped view would show

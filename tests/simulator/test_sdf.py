@@ -11,10 +11,10 @@ import pytest
 from barn_testing import barn_dir
 from zenoh_testing import run_cli
 
-from agent.barn import barn_folder
-from simulator.mjcf import build_model
-from simulator.sdf import read_sdf, shapes_world
-from simulator.worlds import GoalList, GridGoals, load_world
+from rnd3qn.agent.barn import barn_folder
+from rnd3qn.simulator.mjcf import build_model
+from rnd3qn.simulator.sdf import read_sdf, shapes_world
+from rnd3qn.simulator.worlds import GoalList, GridGoals, load_world
 
 # Every case the importer distinguishes, with the expected results worked out by hand below.
 WORLD = """<?xml version="1.0"?>
@@ -192,7 +192,7 @@ def test_barn_world_imports_with_its_cylinders_where_the_sdf_puts_them(tmp_path:
     import os
 
     os.environ.setdefault("MUJOCO_GL", "egl")
-    from simulator.render import TopdownRenderer
+    from rnd3qn.simulator.render import TopdownRenderer
 
     folder = barn_folder(barn_dir(), cache=tmp_path / "cache")
     source = folder / "world_0.world"

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import yaml
 
-from simulator.worlds import (
+from rnd3qn.simulator.worlds import (
     BUNDLED_DIR,
     Box,
     Cylinder,

@@ -15,8 +15,8 @@ from __future__ import annotations
 import sys
 import time
 
-from wire import robot
-from wire.session import Flow, Node, SessionConfig, run_node
+from rnd3qn.wire import robot
+from rnd3qn.wire.session import Flow, Node, SessionConfig, run_node
 
 
 def main(argv: list[str]) -> int:

@@ -17,8 +17,8 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from msgtools import assert_same, plain
 
-from wire import codec, robot, types
-from wire.codec import (
+from rnd3qn.wire import codec, robot, types
+from rnd3qn.wire.codec import (
     CDR_LE,
     DecodeError,
     DropCounter,

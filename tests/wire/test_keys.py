@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import pytest
 
-from wire import types
-from wire.keys import (
+from rnd3qn.wire import types
+from rnd3qn.wire.keys import (
     DEFAULT_NAMESPACE,
     KEY_SPECS,
     Keys,

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from wire.ratelog import RateLimitedLog
+from rnd3qn.wire.ratelog import RateLimitedLog
 
 
 def test_first_line_in_full_then_one_count_per_interval() -> None:

@@ -16,7 +16,7 @@ import pytest
 from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 
 from rnd3qn.cli import COMMANDS
-from wire.session import SessionConfig, open_session
+from rnd3qn.wire.session import SessionConfig, open_session
 
 
 def run_router(*args: str, timeout: float = 20.0) -> subprocess.CompletedProcess[str]:
@@ -41,7 +41,7 @@ def port_is_free(port: int) -> bool:
 
 
 def test_router_is_a_cli_command() -> None:
-    assert COMMANDS["router"].module == "wire.router"
+    assert COMMANDS["router"].module == "rnd3qn.wire.router"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])

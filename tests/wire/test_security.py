@@ -36,13 +36,13 @@ from cryptography import x509
 from polling import wait_for
 from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 
-from recordings.view import viewer_command
-from robot_bridge.emulators.lds_emulator import Lds01Emulator
-from robot_bridge.emulators.opencr_emulator import OpenCREmulator, OpenCREmulatorConfig
-from wire import robot as robot_msgs
-from wire import types
-from wire.security import IDENTITIES, SecureInitConfig, init, output_names
-from wire.session import (
+from rnd3qn.recordings.view import viewer_command
+from rnd3qn.robot_bridge.emulators.lds_emulator import Lds01Emulator
+from rnd3qn.robot_bridge.emulators.opencr_emulator import OpenCREmulator, OpenCREmulatorConfig
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.security import IDENTITIES, SecureInitConfig, init, output_names
+from rnd3qn.wire.session import (
     PEER_LISTEN,
     ConnectError,
     Flow,

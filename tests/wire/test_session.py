@@ -12,7 +12,7 @@ import pytest
 import tyro
 from zenoh_testing import free_port
 
-from wire.session import (
+from rnd3qn.wire.session import (
     DEFAULT_ENDPOINT,
     OVERRIDE_ENV,
     SESSION_CONFIG_ENV,

@@ -15,10 +15,10 @@ import pytest
 from polling import wait_for
 from zenoh_testing import RouterProcess, clean_env
 
-from wire import robot, types
-from wire.codec import CDR_LE, encode
-from wire.session import OVERRIDE_ENV, Flow, Node, SessionConfig, open_node
-from wire.train import SensorBatch, StepCommand, StepResult
+from rnd3qn.wire import robot, types
+from rnd3qn.wire.codec import CDR_LE, encode
+from rnd3qn.wire.session import OVERRIDE_ENV, Flow, Node, SessionConfig, open_node
+from rnd3qn.wire.train import SensorBatch, StepCommand, StepResult
 
 PEER = Path(__file__).with_name("peer_process.py")
 

@@ -11,9 +11,9 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from msgtools import assert_same, plain
 
-from wire import types
-from wire.codec import DecodeError, decode, encode
-from wire.train import (
+from rnd3qn.wire import types
+from rnd3qn.wire.codec import DecodeError, decode, encode
+from rnd3qn.wire.train import (
     ResetResult,
     SensorBatch,
     StepCommand,

@@ -1,0 +1,521 @@
+"""`rnd3qn eval`: greedy evaluation episodes of an exported ONNX policy.
+
+Torch-free: the policy runs in ONNX Runtime (`agent.policy.OnnxPolicy`), as on the robot. The
+worlds are a `BatchWorld` in this process, N of them stepped together for speed, scored by the
+shared task module.
+
+An evaluation is a fixed episode set (`simulator.episodes`): `--episodes` one-goal episodes of
+the world, each with its start pose, goal and random streams drawn from (world, `--seed`,
+count) before any policy runs. An episode ends when the goal is reached (success), at a
+collision or at the timeout (the task's decisions per episode, counted from the goal's start).
+Each parallel world runs its share of the set, every episode to its end, so `--worlds` changes
+the speed only, never the numbers. The world's fixed first goal (ROBOTIS (0.6, 0)) is not in the
+set unless `--first-goal`. Per episode: outcome, decisions, path length (ground truth), return,
+start and goal. Summary: success, collision and timeout rates, and mean decisions and path
+length over the reached goals. `rnd3qn train` evaluates with the same default seed, `EVAL_SEED`.
+
+`--world` picks any world `simulator.worlds.resolve_world` knows (stage1-4, corridor, warehouse,
+random:SEED, a world file, e.g. one `rnd3qn world import` wrote); the reward profile (and so the
+return) is `--stage`'s, else the world's stage, else the model's training stage.
+
+Sim-to-real probes (keyword arguments of `run_episode_set` / `evaluate`, off by default): the
+lidar's range noise σ, lidar dropout (each beam of each scan reported as a no-return with that
+probability) and action latency (the action chosen at decision t is applied at decision t + k;
+an episode applies its first choice at once).
+
+`rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
+(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rnd3qn.agent.policy import OnnxPolicy
+from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.simulator.episodes import EpisodeSet
+from rnd3qn.simulator.lidar import LidarConfig
+from rnd3qn.simulator.worlds import World
+from rnd3qn.wire.session import SessionArgs, SessionConfig
+
+EVAL_SEED = 1_000
+"""The default seed of an evaluation set, for `rnd3qn eval` and `rnd3qn train`'s final eval alike
+(one set for every model, so their numbers compare)."""
+
+
+@dataclass(frozen=True)
+class EvalEpisode:
+    """One evaluation episode (one goal)."""
+
+    index: int
+    """Episode number in the set."""
+    world: int
+    """Parallel world that ran it."""
+    outcome: str
+    """'success', 'collision', 'timeout', or 'physics_reset' (cut by the simulator for unstable
+    physics: says nothing about the policy, and counts in none of the rates)."""
+    steps: int
+    """Decisions taken."""
+    path_length: float
+    """Distance the robot drove (ground truth), m."""
+    episode_return: float
+    """Sum of the task's rewards."""
+    start_distance: float
+    """Goal distance when the episode began, m."""
+    start_x: float = math.nan
+    """Start pose x, m (world frame)."""
+    start_y: float = math.nan
+    """Start pose y, m."""
+    start_yaw: float = math.nan
+    """Start heading, rad."""
+    goal_x: float = math.nan
+    """Goal x, m."""
+    goal_y: float = math.nan
+    """Goal y, m."""
+
+
+@dataclass(frozen=True)
+class EvalSummary:
+    """Rates and means over the evaluation episodes."""
+
+    episodes: int
+    """Number of episodes scored (those cut for unstable physics left out)."""
+    success_rate: float
+    """Share of episodes that reached the goal."""
+    collision_rate: float
+    """Share that ended in a collision."""
+    timeout_rate: float
+    """Share that timed out."""
+    mean_steps: float
+    """Mean decisions per reached goal (NaN if none was reached)."""
+    mean_path_length: float
+    """Mean path length per reached goal, m (NaN if none was reached)."""
+    mean_return: float
+    """Mean episode return."""
+    stage: int
+    """Stage evaluated."""
+    model: str
+    """The model file."""
+    world: str = ""
+    """The world's name."""
+    seed: int | None = None
+    """Seed of the episode set."""
+    physics_resets: int = 0
+    """Episodes of the set cut for unstable physics (not scored)."""
+
+    def to_json(self) -> str:
+        """One JSON object (NaN written as null)."""
+        data = {
+            k: (None if isinstance(v, float) and math.isnan(v) else v)
+            for k, v in dataclasses.asdict(self).items()
+        }
+        return json.dumps(data, sort_keys=True)
+
+
+def outcome_rates(outcomes: Sequence[str]) -> dict[str, float]:
+    """Share of each of 'success', 'collision' and 'timeout' among `outcomes` (non-empty)."""
+    if not outcomes:
+        raise ValueError("no evaluation episodes to summarise")
+    return {
+        f"{name}_rate": sum(o == name for o in outcomes) / len(outcomes)
+        for name in ("success", "collision", "timeout")
+    }
+
+
+def summarize(
+    episodes: list[EvalEpisode],
+    stage: int,
+    model: str,
+    world: str = "",
+    seed: int | None = None,
+) -> EvalSummary:
+    """The summary of a list of episodes (those cut for unstable physics are counted apart)."""
+    cut = sum(e.outcome == "physics_reset" for e in episodes)
+    episodes = [e for e in episodes if e.outcome != "physics_reset"]
+    rates = outcome_rates([e.outcome for e in episodes])
+    reached = [e for e in episodes if e.outcome == "success"]
+    return EvalSummary(
+        episodes=len(episodes),
+        **rates,
+        mean_steps=float(np.mean([e.steps for e in reached])) if reached else math.nan,
+        mean_path_length=float(np.mean([e.path_length for e in reached])) if reached else math.nan,
+        mean_return=float(np.mean([e.episode_return for e in episodes])),
+        stage=stage,
+        model=model,
+        world=world,
+        seed=seed,
+        physics_resets=cut,
+    )
+
+
+def run_episodes(
+    act: Any,
+    task: TaskConfig,
+    stage: int,
+    robot: str,
+    episodes: int,
+    worlds: int = 16,
+    seed: int = EVAL_SEED,
+    *,
+    world: str | World | None = None,
+    first_goal: bool = False,
+    **probes: Any,
+) -> list[EvalEpisode]:
+    """Draw the fixed set of `episodes` episodes of `world` (default: `stage`'s) with `seed`
+    (`simulator.episodes.draw_episodes`; `first_goal` keeps the world's fixed first goal as
+    episode 0) and run it with `run_episode_set` on `worlds` parallel worlds."""
+    from rnd3qn.simulator.episodes import draw_episodes
+
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    chosen = draw_episodes(arena_of(stage, world), episodes, seed, first_goal=first_goal)
+    return run_episode_set(act, task, chosen, robot, worlds, **probes)
+
+
+def arena_of(stage: int | None, world: str | World | None) -> World:
+    """`world` (a World, or a name or file `resolve_world` knows), else stage `stage`'s."""
+    from rnd3qn.simulator.worlds import resolve_world
+    from rnd3qn.simulator.worlds import stage as stage_world
+
+    if world is None:
+        if stage is None:
+            raise ValueError("give a stage or a world to evaluate on")
+        return stage_world(stage)
+    return world if isinstance(world, World) else resolve_world(world)
+
+
+def run_episode_set(
+    act: Any,
+    task: TaskConfig,
+    episodes: EpisodeSet,
+    robot: str,
+    worlds: int = 16,
+    *,
+    lidar_noise: float | None = None,
+    dropout: float = 0.0,
+    latency: int = 0,
+) -> list[EvalEpisode]:
+    """Run every episode of `episodes` to its end on `worlds` parallel worlds; one result per
+    episode, in the set's order.
+
+    `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0), asked for
+    every world at once (rows of worlds that are not driving are ignored). World w runs the
+    episodes `episodes.shares(worlds)[w]`, one after the other, each from its own start at
+    t = 0 with its own random streams, so the results are the same for any number of worlds.
+    `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency` (decisions)
+    are the sim-to-real probes.
+    """
+    from rnd3qn.simulator.batch import BatchWorld
+
+    if worlds < 1:
+        raise ValueError(f"worlds must be >= 1, got {worlds}")
+    if lidar_noise is not None and not lidar_noise >= 0:
+        raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {lidar_noise}")
+    if not 0.0 <= dropout < 1.0:
+        raise ValueError(f"dropout must be a probability in [0, 1), got {dropout}")
+    if latency < 0:
+        raise ValueError(f"latency must be >= 0 decisions, got {latency}")
+    shares = episodes.shares(worlds)
+    worlds = len(shares)
+    lidar = LidarConfig.training()
+    if lidar_noise is not None:
+        lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
+    sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
+    sim.reset()
+    # Dropout draws from each episode's own stream, so a dropout run sees the same goals and
+    # noise as a clean one, whichever world runs it.
+    drop_rngs = [np.random.default_rng(0)] * worlds
+
+    def sense(ranges: np.ndarray) -> np.ndarray:
+        if dropout == 0.0:
+            return ranges
+        lost = np.stack([rng.random(ranges.shape[1]) for rng in drop_rngs]) < dropout
+        return np.where(lost, np.float32(lidar.no_return_value), ranges)
+
+    running = np.full(worlds, -1)  # the episode each world runs, -1 once its share is done
+    next_of = [0] * worlds  # position in each world's share
+
+    def place(mask: np.ndarray) -> np.ndarray:
+        """Start the next episode of each world in `mask`; returns the worlds that got one."""
+        ids = [w for w in np.flatnonzero(mask) if next_of[w] < len(shares[w])]
+        running[mask] = -1
+        for w in ids:
+            running[w] = shares[w][next_of[w]]
+            next_of[w] += 1
+            drop_rngs[w] = np.random.default_rng([episodes.episodes[running[w]].seed, 0xD50])
+        sim.place(ids, [episodes.episodes[running[w]] for w in ids])
+        placed = np.zeros(worlds, dtype=bool)
+        placed[ids] = True
+        return placed
+
+    tracker = TaskTracker(task, worlds)
+    b = task.beams
+    states = np.zeros((worlds, task.state_size), dtype=np.float32)
+    start = np.zeros(worlds)
+    path = np.zeros(worlds)
+    last_xy = np.zeros((worlds, 2))
+    # A world placed at the end of one decision is held and sensed during the next, and takes
+    # its first decision (`fresh`) in the one after.
+    placed = place(np.ones(worlds, dtype=bool))
+    fresh = np.zeros(worlds, dtype=bool)
+    # Chosen actions not applied yet, oldest first; a world starting an episode has none.
+    pending = np.zeros((latency, worlds), dtype=np.int64)
+    done: dict[int, EvalEpisode] = {}
+    # A hard cap in case a policy or world never ends an episode (cannot happen with a timeout).
+    longest = max(len(share) for share in shares)
+    for _ in range(longest * (task.timeout + 2) + 10):
+        stepped = (running >= 0) & ~placed
+        actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
+        if stepped.any():
+            actions = np.asarray(act(states), dtype=np.int64)
+        if latency:
+            pending[:, fresh] = actions[fresh]
+            queue = np.concatenate([pending, actions[None]])
+            actions, pending = queue[0], queue[1:]
+        v, omega = action_to_twist(actions, task)
+        sensors = sim.step(v, omega, hold=~stepped)
+        new = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
+        if placed.any():
+            tracker.reset(new, placed)
+            start[placed] = new[placed, b + 1]
+            path[placed] = 0.0
+        xy = sensors.true_pose[:, :2]
+        path[stepped] += np.hypot(*(xy[stepped] - last_xy[stepped]).T)
+        last_xy = xy.copy()
+        _, terminated, truncated, goal, info = tracker.step(
+            states,
+            new,
+            actions,
+            contact=sensors.contact,
+            mask=stepped,
+            physics_reset=sensors.physics_reset,
+        )
+        ended = terminated | truncated | goal
+        for w in np.flatnonzero(ended):
+            index = int(running[w])
+            episode = episodes.episodes[index]
+            outcome = (
+                "physics_reset"
+                if sensors.physics_reset[w]
+                else "collision"
+                if terminated[w]
+                else "success"
+                if goal[w]
+                else "timeout"
+            )
+            done[index] = EvalEpisode(
+                index=index,
+                world=int(w),
+                outcome=outcome,
+                steps=int(info["episode_length"][w]),
+                path_length=float(path[w]),
+                episode_return=float(info["episode_return"][w]),
+                start_distance=float(start[w]),
+                start_x=episode.start.x,
+                start_y=episode.start.y,
+                start_yaw=episode.start.yaw,
+                goal_x=episode.goal[0],
+                goal_y=episode.goal[1],
+            )
+        if len(done) == len(episodes):
+            return [done[i] for i in range(len(episodes))]
+        states = new
+        fresh = placed
+        placed = place(ended)
+    raise RuntimeError("evaluation did not finish its episodes (no timeout in the task?)")
+
+
+def write_csv(rows: Sequence[Any], path: Path, row_type: type = EvalEpisode) -> None:
+    """One CSV row per dataclass in `rows` (episodes by default), a column per field."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = [f.name for f in dataclasses.fields(row_type)]
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=names)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow(dataclasses.asdict(row))
+
+
+def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
+    """The task a model was trained with (from its metadata), on `stage`'s reward profile."""
+    config = json.loads(policy.metadata["config"])
+    fields = dict(config["task"])
+    fields.pop("stage", None)
+    profile = TaskConfig.for_stage(stage)
+    # The stage's terminal values, the model's cleaning, timeout and reward form.
+    for name in ("collision_value", "goal_value", "proximity_penalty"):
+        fields[name] = getattr(profile, name)
+    return TaskConfig(stage=stage, **fields)
+
+
+def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
+    """The stage whose reward profile scores an evaluation: `stage` if given, else the world's
+    own stage number, else the stage the model was trained on."""
+    if stage is not None:
+        return stage
+    if world is not None:
+        digits = world.name.removeprefix("stage")
+        if world.name.startswith("stage") and digits in ("1", "2", "3", "4"):
+            return int(digits)
+    return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
+
+
+def evaluate(
+    model: Path,
+    stage: int | None,
+    episodes: int | EpisodeSet = 100,
+    worlds: int = 16,
+    seed: int = EVAL_SEED,
+    robot: str | None = None,
+    csv_path: Path | None = None,
+    *,
+    world: str | World | None = None,
+    first_goal: bool = False,
+    **probes: Any,
+) -> tuple[EvalSummary, list[EvalEpisode]]:
+    """Evaluate an exported model greedily on a fixed episode set: `episodes` episodes of
+    `world` (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with
+    `seed`, or the EpisodeSet given (world, seed and first_goal then come from it); optionally
+    write the per-episode CSV. `stage` picks the reward profile (see `profile_stage`); `probes`
+    are the sim-to-real keyword arguments of `run_episode_set`."""
+    from rnd3qn.simulator.episodes import draw_episodes
+
+    policy = OnnxPolicy(model)
+    if isinstance(episodes, EpisodeSet):
+        if world is not None or first_goal:
+            raise ValueError("an EpisodeSet brings its world and goals: drop world and first_goal")
+        chosen = episodes
+    else:
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        arena = arena_of(stage, world)
+        chosen = draw_episodes(arena, episodes, seed, first_goal=first_goal)
+    profile = profile_stage(policy, chosen.world, stage)
+    task = policy_task(policy, profile)
+    if not np.array_equal(policy.action_table, task.action_table):
+        raise ValueError(f"{model}: its action table does not match its own task config")
+
+    def act(states: np.ndarray) -> np.ndarray:
+        return np.argmax(policy.q_values(states), axis=1)
+
+    done = run_episode_set(act, task, chosen, robot or policy.robot, worlds, **probes)
+    if csv_path is not None:
+        write_csv(done, csv_path)
+    return summarize(done, profile, str(model), chosen.world.name, chosen.seed), done
+
+
+@dataclass
+class EvalConfig:
+    """`rnd3qn eval`: greedy evaluation episodes (one goal each) of an exported model."""
+
+    model: Path
+    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train`."""
+    stage: int | None = None
+    """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
+    world's stage, else the model's)."""
+    world: str | None = None
+    """A world instead of a stage: stage1..stage4, corridor, warehouse, random:SEED, or a world
+    file (.yaml, e.g. one `rnd3qn world import` wrote)."""
+    episodes: int = 100
+    """Number of evaluation episodes (the fixed set drawn from world, seed and this count)."""
+    worlds: int = 16
+    """Worlds run in parallel (speed only: the results are the same for any number)."""
+    seed: int = EVAL_SEED
+    """Seed of the episode set: starts, goals and lidar noise (`rnd3qn train` uses the same)."""
+    first_goal: bool = False
+    """Make the world's fixed first goal (ROBOTIS (0.6, 0), from the spawn) episode 0."""
+    robot: str | None = None
+    """Robot to simulate (default: the one in the model's metadata)."""
+    json: bool = False
+    """Print the summary as one JSON object instead of a table."""
+    csv: Path | None = None
+    """Write one CSV row per episode here."""
+    trust: Path | None = None
+    """A certificate (e.g. lab-pki/ca.pem): refuse a model not signed with its key."""
+    realtime: bool = False
+    """Rehearsal: run the episodes with `rnd3qn drive` against `rnd3qn sim --realtime` through
+    the router (--connect), exactly over the robot's topics, instead of in process."""
+    pace: float = 1.0
+    """With --realtime: sim seconds per wall second (above 1 rehearses faster than real time)."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+
+    def validate(self) -> None:
+        """ValueError naming the first bad value."""
+        from rnd3qn.simulator.worlds import resolve_world
+
+        if not self.pace > 0:
+            raise ValueError(f"--pace must be > 0, got {self.pace}")
+        self.zenoh.validate()
+        if self.stage is not None and self.stage not in (1, 2, 3, 4):
+            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
+        if self.world is not None:
+            if self.realtime:
+                raise ValueError("--realtime rehearses a stage: drop --world or --realtime")
+            resolve_world(self.world)  # a bad name or file fails here, listing the choices
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+        if self.worlds < 1:
+            raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
+        if not self.model.is_file():
+            raise ValueError(f"model file {str(self.model)!r} does not exist")
+        if self.trust is not None and not self.trust.is_file():
+            raise ValueError(f"--trust {str(self.trust)!r} does not exist")
+
+
+def main(argv: list[str]) -> int:
+    """`rnd3qn eval`."""
+    from rnd3qn.agent.policy import PolicyError
+    from rnd3qn.config import parse
+
+    if any(arg == "--benchmark" or arg.startswith("--benchmark=") for arg in argv):
+        from rnd3qn.agent.barn import main as benchmark_main
+
+        return benchmark_main(argv)
+    cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
+    try:
+        if cfg.trust is not None:  # the signature, before either way of running the model
+            OnnxPolicy(cfg.model, trust=cfg.trust)
+        if cfg.realtime:
+            from rnd3qn.agent.rehearsal import rehearse  # imports this module: no top-level import
+
+            summary, episodes = rehearse(
+                cfg.model,
+                1 if cfg.stage is None else cfg.stage,
+                cfg.episodes,
+                cfg.zenoh,
+                robot=cfg.robot,
+                seed=cfg.seed,
+                pace=cfg.pace,
+            )
+            if cfg.csv is not None:
+                write_csv(episodes, cfg.csv)
+        else:
+            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
+            summary, _ = evaluate(
+                cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
+                world=cfg.world, first_goal=cfg.first_goal,
+            )  # fmt: skip
+    except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
+        print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
+        return 2
+    if cfg.json:
+        print(summary.to_json())
+    else:
+        print(
+            f"{summary.episodes} episodes on {summary.world or f'stage {summary.stage}'} (seed "
+            f"{summary.seed}): success "
+            f"{summary.success_rate:.1%}, collision {summary.collision_rate:.1%}, timeout "
+            f"{summary.timeout_rate:.1%}; per reached goal {summary.mean_steps:.1f} steps, "
+            f"{summary.mean_path_length:.2f} m"
+        )
+    return 0

@@ -1,0 +1,118 @@
+"""`rnd3qn export --checkpoint PATH --out model.onnx`: a learner checkpoint to one ONNX file.
+
+The parity check (`agent.export.export_onnx`) runs on recorded states, i.e. states the actors
+met (sampled from the checkpoint's replay memory), plus random plausible ones; the file is only
+written when ONNX Runtime matches torch. The robot comes from `--robot`, else from the run
+folder's config.json next to the checkpoint, else waffle_pi.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from rnd3qn.agent.export import ExportReport
+from rnd3qn.core.robots import robot_spec
+
+
+def recorded_states(learner: object, count: int, seed: int = 0) -> np.ndarray | None:
+    """Up to `count` states from a learner's replay (None when it holds no complete window)."""
+    replay = learner.replay  # type: ignore[attr-defined]
+    if replay.ready == 0 or count == 0:
+        return None
+    return replay.sample(min(count, replay.ready), np.random.default_rng(seed)).obs
+
+
+def run_robot(checkpoint: Path) -> str | None:
+    """The robot named in the run folder's config.json (checkpoints/<file> -> ../config.json)."""
+    config = checkpoint.resolve().parent.parent / "config.json"
+    try:
+        return str(json.loads(config.read_text())["robot"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
+def export_checkpoint(
+    checkpoint: Path,
+    out: Path,
+    robot: str | None = None,
+    recorded: int = 512,
+    seed: int = 0,
+    sign: Path | None = None,
+) -> ExportReport:
+    """Export a checkpoint's online network with parity on recorded and random states, signed
+    with the `sign` key if given."""
+    from rnd3qn.agent.checkpoint import load_learner
+    from rnd3qn.agent.export import export_onnx
+
+    learner = load_learner(checkpoint, device="cpu")
+    return export_onnx(
+        learner.online,
+        out,
+        config=learner.config,
+        task=learner.task,
+        robot=robot or run_robot(checkpoint) or "waffle_pi",
+        training_steps=learner.updates,
+        states=recorded_states(learner, recorded, seed),
+        seed=seed,
+        sign=sign,
+    )
+
+
+@dataclass
+class ExportConfig:
+    """`rnd3qn export`: one ONNX file from a learner checkpoint, parity-checked."""
+
+    checkpoint: Path
+    """Learner checkpoint (e.g. runs/<run>/checkpoints/learner.ckpt)."""
+    out: Path = Path("model.onnx")
+    """The ONNX file to write (replaced atomically, only if parity holds)."""
+    robot: str | None = None
+    """Robot the model is for (default: the run's config.json, else waffle_pi)."""
+    recorded: int = 512
+    """Replay states in the parity check (plus 256 random ones)."""
+    seed: int = 0
+    """Seed of the state draws."""
+    sign: Path | None = None
+    """A PEM ECDSA private key (e.g. lab-pki/ca.key): sign the model, for `drive --trust`."""
+
+    def validate(self) -> None:
+        """ValueError naming the first bad value."""
+
+        if not self.checkpoint.is_file():
+            raise ValueError(f"checkpoint {str(self.checkpoint)!r} does not exist")
+        if self.robot is not None:
+            robot_spec(self.robot)  # ValueError naming the robots
+        if self.sign is not None:
+            from rnd3qn.agent.model_integrity import load_signing_key
+
+            load_signing_key(self.sign)  # IntegrityError (a ValueError) naming the problem
+        if self.recorded < 0:
+            raise ValueError(f"--recorded must be >= 0, got {self.recorded}")
+
+
+def main(argv: list[str]) -> int:
+    """`rnd3qn export`."""
+    from rnd3qn.agent.checkpoint import CheckpointError
+    from rnd3qn.agent.export import ParityError
+    from rnd3qn.config import parse
+
+    cfg = parse(ExportConfig, argv, "rnd3qn export", __doc__)
+    try:
+        report = export_checkpoint(
+            cfg.checkpoint, cfg.out, cfg.robot, cfg.recorded, cfg.seed, cfg.sign
+        )
+    except (CheckpointError, ParityError, ValueError) as exc:
+        print(f"rnd3qn export: error: {exc}", file=sys.stderr)
+        return 2
+    signed = ", signed" if cfg.sign is not None else ""
+    print(
+        f"wrote {report.path}{signed}: parity max |dQ| {report.max_abs_error:.2e} over "
+        f"{report.states_checked} states, {report.metadata['training_steps']} updates, "
+        f"robot {report.metadata['robot']}, stage {report.metadata['stage']}"
+    )
+    return 0

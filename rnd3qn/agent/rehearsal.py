@@ -1,0 +1,351 @@
+"""Rehearsal: evaluation episodes of `rnd3qn drive` against `rnd3qn sim --realtime`, over Zenoh.
+
+The very processes of a robot run, with the sim in the robot's place: a real-time sim child
+process and a drive child process meet on a router, the drive sees only scans and odometry on
+the robot plane and answers with cmd_vel; this process only resets the sim, sets goals and
+scores. Episodes are one goal each, as in `agent.evaluate`, but not its fixed episode set: the
+real-time sim cannot put the robot at a start pose, so the first goal is the world's fixed one,
+after a success the robot drives on from where it stands to the next goal the world's goal rule
+draws (from `seed`), and after a collision or timeout it is reset to the spawn; the timeout
+counts decisions from the goal's start. The summary is `agent.evaluate.summarize`'s, so the two
+compare statistically (and episode by episode against an in-process `explicit_episodes` set of
+the same starts and goals).
+
+Scoring runs the task module on what the drive saw: every scan is one decision; its state (the
+same resampling and cleaning as the drive) decides goal, collision and timeout, and the
+TaskTracker computes the return with the action the drive took for the previous scan (the
+cmd_vel whose header stamp is that scan's). Two differences to the in-process evaluation,
+both **choices**: the real-time sim publishes no contact flag, so a collision is the ranges'
+rule only (plus the drive's own obstacle stop, set to the collision distance); path lengths come
+from odometry (the sim's odometry frame is its world frame), not ground truth. Between episodes
+the drive is held by `<ns>/estop` while the sim resets.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from rnd3qn.agent.drive import DECISION_PERIOD, load_policy
+from rnd3qn.agent.evaluate import EvalEpisode, EvalSummary, policy_task, summarize
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.core.stop_box import obstacle_ahead
+from rnd3qn.core.task import TaskConfig, TaskTracker, build_state, resample_scan
+from rnd3qn.simulator.worlds import world_from_dict
+from rnd3qn.wire import robot as robot_msgs
+from rnd3qn.wire import types
+from rnd3qn.wire.keys import validate_name
+from rnd3qn.wire.session import Flow, Node, SessionConfig, open_node
+from rnd3qn.wire.train import ResetResult, reset_request, world_info_dict
+
+SCAN_SILENCE = 5.0
+"""Seconds without a scan after which the sim counts as gone (RuntimeError)."""
+
+
+class _Child:
+    """A `python -m rnd3qn.cli ...` child process with its output in a temporary file."""
+
+    def __init__(self, name: str, argv: list[str]) -> None:
+        self.name = name
+        # Closed in stop(); a file, not a pipe, so a chatty child can never block on it.
+        self.output: IO[str] = tempfile.TemporaryFile("w+")  # noqa: SIM115
+        root = Path(__file__).resolve().parent.parent
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "rnd3qn.cli", *argv],
+            stdout=self.output,
+            stderr=subprocess.STDOUT,
+            text=True,
+            env=env,
+            cwd=root,
+        )
+
+    def check(self) -> None:
+        """RuntimeError with the child's output if it has exited."""
+        if self.proc.poll() is not None:
+            raise RuntimeError(f"{self.name} exited ({self.proc.returncode}): {self.text()}")
+
+    def text(self) -> str:
+        """Everything it printed so far."""
+        self.output.flush()
+        self.output.seek(0)
+        return self.output.read()[-2000:]
+
+    def stop(self) -> None:
+        """SIGTERM, then SIGKILL after 10 s."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.output.close()
+
+
+def _zenoh_args(cfg: SessionConfig) -> list[str]:
+    args = ["--namespace", cfg.namespace]
+    for endpoint in cfg.connect:
+        args += ["--connect", endpoint]
+    if cfg.zenoh_config is not None:
+        args += ["--zenoh-config", str(cfg.zenoh_config)]
+    if cfg.zenoh_mode is not None:
+        args += ["--zenoh-mode", cfg.zenoh_mode]
+    return args
+
+
+@contextlib.contextmanager
+def _children(children: list[_Child]) -> Iterator[list[_Child]]:
+    try:
+        yield children
+    finally:
+        for child in children:
+            child.stop()
+
+
+class _Plane:
+    """What the rehearsal hears on the robot plane: scans (queued), odometry, drive actions."""
+
+    def __init__(self, node: Node, task: TaskConfig) -> None:
+        self.task = task
+        self.scans: queue.Queue[Any] = queue.Queue()
+        self.pose: tuple[float, float, float] | None = None
+        self.path = 0.0
+        self.actions: dict[int, int] = {}
+        self.drive_heard = threading.Event()
+        """Set by the drive's first cmd_vel: its subscriptions are declared, goals reach it."""
+        self._lock = threading.Lock()
+        keys = node.keys
+        self._subs = [
+            node.subscribe(keys.scan, types.LASER_SCAN, lambda m, _: self.scans.put(m)),
+            node.subscribe(keys.odom, types.ODOMETRY, self._on_odom),
+            node.subscribe(keys.cmd_vel, types.TWIST_STAMPED, self._on_cmd),
+        ]
+
+    def _on_odom(self, msg: Any, _: Any) -> None:
+        x, y, yaw, _, _ = robot_msgs.odometry_values(msg)
+        with self._lock:
+            if self.pose is not None:
+                self.path += math.hypot(x - self.pose[0], y - self.pose[1])
+            self.pose = (x, y, yaw)
+
+    def _on_cmd(self, msg: Any, _: Any) -> None:
+        self.drive_heard.set()
+        v, omega = robot_msgs.twist_values(msg)
+        if v == 0.0 and omega == 0.0:
+            return  # a stop, not an action
+        middle = (self.task.n_actions - 1) // 2
+        action = min(max(round(middle - omega / self.task.angular_step), 0), 2 * middle)
+        with self._lock:
+            self.actions[robot_msgs.stamp_to_ns(msg.header.stamp)] = action
+
+    def action_for(self, stamp_ns: int) -> int:
+        """The drive's action for the scan stamped `stamp_ns` (middle action if none came)."""
+        with self._lock:
+            return self.actions.pop(stamp_ns, (self.task.n_actions - 1) // 2)
+
+    def restart_path(self) -> None:
+        """Path length from now on."""
+        with self._lock:
+            self.path = 0.0
+
+    def drain(self) -> None:
+        """Forget queued scans (from before a reset)."""
+        with contextlib.suppress(queue.Empty):
+            while True:
+                self.scans.get_nowait()
+
+
+def rehearse(
+    model: str | Path,
+    stage: int,
+    episodes: int,
+    session_cfg: SessionConfig,
+    *,
+    robot: str | None = None,
+    seed: int = 0,
+    pace: float = 1.0,
+    sim_id: str = "rehearsal",
+    startup_timeout: float = 60.0,
+    log: Callable[[str], None] | None = None,
+) -> tuple[EvalSummary, list[EvalEpisode]]:
+    """Run `episodes` rehearsal episodes; returns what `agent.evaluate.evaluate` returns.
+
+    Starts `rnd3qn sim --realtime` (stage, robot, seed, `pace` sim seconds per wall second) and
+    `rnd3qn drive` as child processes reaching the router of `session_cfg` (which must be
+    running), in its namespace; stops them at the end. RuntimeError if one of them dies or
+    the sim goes silent; PolicyError for a model the drive would refuse.
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if not pace > 0:
+        raise ValueError(f"pace must be > 0, got {pace}")
+    validate_name(sim_id, "sim id")
+    session_cfg.validate()
+    say = log or (lambda _: None)
+    policy, _ = load_policy(model, robot or _model_robot(model))
+    robot = policy.robot
+    task = policy_task(policy, stage)
+    zenoh_args = _zenoh_args(session_cfg)
+    # Scored into the eval's files: the children do not each leave a recorded run folder.
+    sim = _Child(
+        "sim",
+        ["sim", "--realtime", "--stage", str(stage), "--robot", robot, "--seed", str(seed),
+         "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args],
+    )  # fmt: skip
+    drive = _Child(
+        "drive",
+        ["drive", "--model", str(model), "--robot", robot,
+         "--stop-distance", repr(task.collision_distance), "--no-record", *zenoh_args],
+    )  # fmt: skip
+    with _children([sim, drive]), open_node(session_cfg, "rehearsal", sim_id) as node:
+        plane = _Plane(node, task)
+        info_client = node.client(node.keys.sim_info(sim_id), types.WORLD_INFO, timeout=2.0)
+        deadline = time.monotonic() + startup_timeout
+        while True:
+            sim.check()
+            try:
+                info = world_info_dict(info_client.call())
+                break
+            except TimeoutError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"no sim answered within {startup_timeout} s") from None
+        world = world_from_dict(info["world"])
+        # A goal published before the drive subscribed would be lost (episode 0 would time out
+        # with the robot parked): wait for its first command, a stop while it has no goal.
+        while not plane.drive_heard.wait(0.5):
+            drive.check()
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"the drive sent no cmd_vel within {startup_timeout} s")
+        reset = node.client(node.keys.sim_reset(sim_id), types.RESET_REPLY, timeout=10.0)
+        estop = node.publisher(node.keys.estop, Flow.CONTROL)
+        goal_pub = node.publisher(node.keys.goal_pose, Flow.CONTROL)
+        rng = np.random.default_rng(seed)
+        runner = _Runner(plane, task, robot, (sim, drive))
+        done: list[EvalEpisode] = []
+        goal = world.goals.first
+        restart = True
+        while len(done) < episodes:
+            if restart:
+                estop.put(robot_msgs.estop(True))
+                ResetResult.from_msg(reset.call(reset_request(seed + len(done))))
+            goal_pub.put(robot_msgs.pose_stamped(*goal))
+            if restart:
+                time.sleep(3 * DECISION_PERIOD / pace)  # scans from before the reset go by
+                estop.put(robot_msgs.estop(False))
+            episode = runner.episode(goal, len(done))
+            done.append(episode)
+            say(f"episode {episode.index}: {episode.outcome} in {episode.steps} decisions")
+            restart = episode.outcome != "success"
+            goal = world.goals.sample(rng, goal)
+        estop.put(robot_msgs.estop(True))
+    return summarize(done, stage, str(model)), done
+
+
+def _model_robot(model: str | Path) -> str:
+    from rnd3qn.agent.policy import OnnxPolicy
+
+    return OnnxPolicy(model).robot
+
+
+class _Runner:
+    """Scores one episode at a time from the plane's scans."""
+
+    def __init__(
+        self, plane: _Plane, task: TaskConfig, robot: str, children: tuple[_Child, ...]
+    ) -> None:
+        self.plane, self.task, self.children = plane, task, children
+        self.tracker = TaskTracker(task, 1)
+        self.half_width = robot_spec(robot).footprint[1] / 2.0
+
+    def _next_scan(self) -> Any:
+        deadline = time.monotonic() + SCAN_SILENCE
+        while True:
+            for child in self.children:
+                child.check()
+            try:
+                return self.plane.scans.get(timeout=0.5)
+            except queue.Empty:
+                if time.monotonic() > deadline:
+                    raise RuntimeError(f"no scan from the sim for {SCAN_SILENCE} s") from None
+
+    def _state(self, scan: Any, goal: tuple[float, float]) -> np.ndarray:
+        ranges = resample_scan(
+            scan.ranges,
+            float(scan.angle_min),
+            float(scan.angle_increment),
+            float(scan.range_min),
+            float(scan.range_max),
+            config=self.task,
+        )
+        pose = self.plane.pose or (0.0, 0.0, 0.0)
+        return build_state(ranges, pose, goal, self.task)
+
+    def episode(self, goal: tuple[float, float], index: int) -> EvalEpisode:
+        """Follow the drive from the next scan until goal, collision or timeout."""
+        self.plane.drain()
+        scan = self._next_scan()
+        state = self._state(scan, goal)
+        self.tracker.reset(state[None])
+        self.plane.restart_path()
+        start = float(state[self.task.beams + 1])
+        while True:
+            action = self.plane.action_for(robot_msgs.stamp_to_ns(scan.header.stamp))
+            scan = self._next_scan()
+            new = self._state(scan, goal)
+            # The drive stops for this (its stop distance is the collision distance): a contact.
+            blocked = obstacle_ahead(
+                scan.ranges,
+                float(scan.angle_min),
+                float(scan.angle_increment),
+                self.task.collision_distance,
+                self.half_width,
+            )
+            contact = np.array([blocked is not None])
+            _, terminated, truncated, reached, info = self.tracker.step(
+                state[None], new[None], np.array([action]), contact=contact
+            )
+            state = new
+            if terminated[0] or truncated[0] or reached[0]:
+                outcome = "collision" if terminated[0] else "success" if reached[0] else "timeout"
+                return EvalEpisode(
+                    index=index,
+                    world=0,
+                    outcome=outcome,
+                    steps=int(info["episode_length"][0]),
+                    path_length=self.plane.path,
+                    episode_return=float(info["episode_return"][0]),
+                    start_distance=start,
+                )
+
+
+def run_rehearsal(
+    model: str | Path,
+    stage: int,
+    episodes: int,
+    session_cfg: SessionConfig,
+    **options: Any,
+) -> dict[str, Any]:
+    """`rehearse` as a summary dict: `EvalSummary`'s fields (NaN as None) plus `mode`
+    ("realtime") and `pace`; options as `rehearse`."""
+    summary, _ = rehearse(model, stage, episodes, session_cfg, **options)
+    data = {
+        k: (None if isinstance(v, float) and math.isnan(v) else v)
+        for k, v in dataclasses.asdict(summary).items()
+    }
+    return {**data, "mode": "realtime", "pace": options.get("pace", 1.0)}

@@ -1,0 +1,380 @@
+"""N independent copies of one World with one TurtleBot3 each, stepped together per decision.
+
+Physics runs in ``mujoco.batch.Batch`` (MuJoCo 4): one ``rollout`` call per decision advances
+every stepped world by all its substeps in C, on a thread pool, bit-identical at any thread
+count. Wheel commands and mover positions are fed per substep as the rollout's control
+(mjSTATE_CTRL | mjSTATE_MOCAP_POS); wheel angles and contact sensors are recorded per substep
+for odometry and contact events; the lidar is cast once per decision with ``Batch.ray``.
+
+Frames (a documented choice): the odometry frame coincides with the world frame, because
+odometry restarts at the spawn pose whenever a world is reset, so goals in the world frame are
+already in the odometry frame.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from collections.abc import Sequence
+
+import mujoco
+import mujoco.batch
+import numpy as np
+
+from rnd3qn.core.odometry import WheelOdometry
+from rnd3qn.core.robots import RobotSpec, robot_spec
+from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.lidar import Lidar, LidarConfig
+from rnd3qn.simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
+from rnd3qn.simulator.worlds import World
+from rnd3qn.wire.train import SensorBatch
+
+log = logging.getLogger(__name__)
+
+ODOM_PERIOD = 0.05
+"""turtlebot3_node integrates odometry at 20 Hz; the sim does the same when decisions allow."""
+
+_CONTROL = int(mujoco.mjtState.mjSTATE_CTRL)
+_CONTROL_MOVERS = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS)
+
+
+class BatchWorld:
+    """``num_worlds`` copies of ``world`` with ``robot``, stepped together one decision at a time.
+
+    ``step`` follows gymnasium's next-step autoreset: a world flagged ``reset`` goes back to the
+    spawn (goal kept, odometry restarted), a world flagged ``new_goal`` draws its next goal; such
+    worlds are not advanced, only re-sensed. Every other world holds its commanded (v, omega),
+    clamped as the robot's firmware does, for ``decision_dt`` seconds.
+
+    Randomness (goals, lidar noise) comes from per-world streams spawned from ``seed``, so a
+    seed and a sequence of actions reproduce every array bit for bit, at any thread count, and
+    world i behaves the same whatever ``num_worlds`` is.
+
+    Args: ``world`` the arena; ``robot`` "burger", "waffle_pi" or a RobotSpec; ``num_worlds``
+    copies; ``seed`` for the random streams; ``lidar`` the sensor (default
+    ``LidarConfig.training()``); ``physics_dt`` the MuJoCo timestep (default
+    ``DEFAULT_PHYSICS_DT``, 0.01 s); ``decision_dt`` the time one step covers, a whole multiple of
+    ``physics_dt``; ``threads`` for the physics (default: one per CPU, at most one per world).
+    """
+
+    def __init__(
+        self,
+        world: World,
+        robot: str | RobotSpec,
+        num_worlds: int,
+        *,
+        seed: int,
+        lidar: LidarConfig | None = None,
+        physics_dt: float | None = None,
+        decision_dt: float = 0.2,
+        threads: int | None = None,
+    ) -> None:
+        if (
+            isinstance(num_worlds, bool)
+            or not isinstance(num_worlds, int | np.integer)
+            or num_worlds < 1
+        ):
+            raise ValueError(f"num_worlds must be a positive integer, got {num_worlds!r}")
+        physics_dt = DEFAULT_PHYSICS_DT if physics_dt is None else float(physics_dt)
+        if not physics_dt > 0 or not decision_dt > 0:
+            raise ValueError(
+                f"physics_dt and decision_dt must be positive, got {physics_dt}, {decision_dt}"
+            )
+        substeps = round(decision_dt / physics_dt)
+        if substeps < 1 or abs(substeps * physics_dt - decision_dt) > 1e-9 * decision_dt:
+            raise ValueError(
+                f"decision_dt ({decision_dt} s) must be a whole multiple of physics_dt "
+                f"({physics_dt} s)"
+            )
+        if threads is None:
+            threads = min(os.cpu_count() or 1, int(num_worlds))
+        if threads < 1:
+            raise ValueError(f"threads must be at least 1, got {threads}")
+
+        self.num_worlds = int(num_worlds)
+        self.world = world
+        self.robot = robot_spec(robot)
+        self.lidar = LidarConfig.training() if lidar is None else lidar
+        self.physics_dt = physics_dt
+        self.decision_dt = float(decision_dt)
+        self.substeps = substeps
+        self.threads = threads
+        self.model = build_model(world, self.robot, physics_dt)
+        self._batch = mujoco.batch.Batch(self.model, self.num_worlds, nthread=threads)
+        self._lidar = Lidar(self.lidar, self.model)
+
+        model = self.model
+        base = model.joint("base")
+        self._base_adr = int(base.qposadr[0])
+        self._wheel_adr = np.array(
+            [int(model.joint(f"wheel_{s}").qposadr[0]) for s in ("left", "right")]
+        )
+        self._contact_adr = np.array(
+            [
+                int(model.sensor_adr[i])
+                for i in range(model.nsensor)
+                if model.sensor(i).name.startswith("contact_")
+            ]
+        )
+        site = self._lidar.site_id
+        # _observe aims the beams with the base's own axes.
+        if int(model.site_bodyid[site]) != int(model.jnt_bodyid[base.id]) or not np.array_equal(
+            model.site_quat[site], [1.0, 0.0, 0.0, 0.0]
+        ):
+            raise ValueError("the lidar site must sit unrotated on the robot's base body")
+        self._site_local = model.site_pos[site].copy()
+        self._beam_cos = np.cos(self.lidar.angles)
+        self._beam_sin = np.sin(self.lidar.angles)
+
+        # Odometry at 20 Hz when the decision splits into whole odometry periods, else per step.
+        updates = round(self.decision_dt / ODOM_PERIOD)
+        if (
+            updates < 1
+            or substeps % updates
+            or abs(updates * ODOM_PERIOD - self.decision_dt) > 1e-9
+        ):
+            updates = 1
+        self._odom_samples = np.arange(1, updates + 1) * (substeps // updates) - 1
+        self._odom_dt = self.decision_dt / updates
+        self._odom = WheelOdometry(
+            self.num_worlds, self.robot.wheel_radius, self.robot.wheel_separation
+        )
+
+        # Movers: positions on the substep grid, shared by all worlds and extended on demand to
+        # the longest time since a reset (16 bytes per mover per substep).
+        self._movers = tuple(world.movers)
+        self._mocap_ids = np.array(
+            [int(model.body(f"mover{i}").mocapid[0]) for i in range(len(self._movers))],
+            dtype=np.int64,
+        )
+        self._mover_table = np.zeros((0, len(self._movers), 3))
+        self._control_spec = _CONTROL_MOVERS if self._movers else _CONTROL
+        self._substep_offsets = np.arange(substeps)
+
+        self._qpos = self._batch.bind("qpos")
+        self._time = self._batch.bind("time")
+        self._mocap = self._batch.bind("mocap_pos")
+        self._steps = np.zeros(self.num_worlds, dtype=np.int64)
+        self._goal = np.zeros((self.num_worlds, 2))
+        self._contact = np.zeros(self.num_worlds, dtype=bool)
+        self._physics_reset = np.zeros(self.num_worlds, dtype=bool)
+        self.physics_resets = 0
+        """Worlds MuJoCo has reset for unstable physics since construction."""
+        self._spawn = np.array([world.spawn.x, world.spawn.y, world.spawn.yaw], dtype=np.float64)
+        self._seed(seed)
+
+    # ----------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None) -> SensorBatch:
+        """Every world back to time 0: robot at the spawn, odometry at the spawn pose, goal =
+        the world's first goal. A seed restarts the random streams."""
+        if seed is not None:
+            self._seed(seed)
+        self._reset_worlds(np.ones(self.num_worlds, dtype=bool))
+        self._goal[:] = self.world.goals.first
+        self._contact[:] = False
+        self._physics_reset[:] = False
+        return self._observe()
+
+    def step(
+        self,
+        v: np.ndarray | float,
+        omega: np.ndarray | float,
+        reset: np.ndarray | None = None,
+        new_goal: np.ndarray | None = None,
+        hold: np.ndarray | None = None,
+    ) -> SensorBatch:
+        """Advance the unflagged worlds by one decision at (v, omega) each (m/s, rad/s; arrays
+        of N or scalars), reset the ``reset`` worlds, redraw goals of the ``new_goal`` worlds;
+        ``hold`` worlds stay as they are (a world just `place`d, or one with nothing to do)."""
+        v = self._per_world(v, "v")
+        omega = self._per_world(omega, "omega")
+        reset = self._flags(reset, "reset")
+        new_goal = self._flags(new_goal, "new_goal")
+        run = ~(reset | new_goal | self._flags(hold, "hold"))
+        self._contact[:] = False
+        self._physics_reset[:] = False
+        if run.all():
+            self._advance(slice(None), None, v, omega)
+        elif run.any():
+            ids = np.flatnonzero(run)
+            self._advance(ids, ids, v[ids], omega[ids])
+        if reset.any():
+            self._reset_worlds(reset)
+        self.draw_goals(new_goal)
+        return self._observe()
+
+    def draw_goals(self, mask: np.ndarray) -> np.ndarray:
+        """Draw the next goal of the worlds in `mask` from their own streams (nothing is
+        stepped or sensed: the goal changes in the same instant); returns all goals [N, 2]."""
+        for i in np.flatnonzero(self._flags(mask, "mask")):
+            previous = (float(self._goal[i, 0]), float(self._goal[i, 1]))
+            self._goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
+        return self._goal.copy()
+
+    def place(self, ids: Sequence[int], episodes: Sequence[Episode]) -> None:
+        """Start episode ``episodes[k]`` in world ``ids[k]``: its clock and movers back to t = 0,
+        the robot at rest at the episode's start (odometry too), its goal, and its random
+        streams seeded from the episode's seed. Nothing is stepped or sensed: the next `step`
+        senses it (hold it there to keep it from moving first)."""
+        ids = np.asarray(ids, dtype=np.int64)
+        if len(ids) != len(episodes) or len(set(ids.tolist())) != len(ids):
+            raise ValueError(f"one episode per distinct world, got ids {ids.tolist()}")
+        if len(ids) and not (ids.min() >= 0 and ids.max() < self.num_worlds):
+            raise ValueError(f"world ids {ids.tolist()} out of range [0, {self.num_worlds})")
+        mask = np.zeros(self.num_worlds, dtype=bool)
+        mask[ids] = True
+        self._reset_worlds(mask)
+        a = self._base_adr
+        for i, episode in zip(ids, episodes, strict=True):
+            start = episode.start
+            self._qpos[i, a : a + 2] = (start.x, start.y)
+            self._qpos[i, a + 3 : a + 7] = (
+                math.cos(start.yaw / 2),
+                0.0,
+                0.0,
+                math.sin(start.yaw / 2),
+            )
+            self._odom.reset(i, (start.x, start.y, start.yaw), 0.0)
+            self._goal[i] = episode.goal
+            goal_stream, noise_stream = np.random.SeedSequence(episode.seed).spawn(2)
+            self._goal_rngs[i] = np.random.default_rng(goal_stream)
+            self._lidar_rngs[i] = np.random.default_rng(noise_stream)
+
+    def set_goal(self, index: int, goal: tuple[float, float]) -> None:
+        """Give world ``index`` a goal of the caller's (odometry frame = world frame)."""
+        if not 0 <= index < self.num_worlds:
+            raise ValueError(f"world index {index} out of range [0, {self.num_worlds})")
+        self._goal[index] = np.asarray(goal, dtype=np.float64).reshape(2)
+
+    def data(self, index: int) -> mujoco.MjData:
+        """World ``index`` as a fresh MjData with its kinematics computed (for rendering)."""
+        if not 0 <= index < self.num_worlds:
+            raise ValueError(f"world index {index} out of range [0, {self.num_worlds})")
+        data = self._batch.get_data(index)
+        mujoco.mj_forward(self.model, data)
+        return data
+
+    # ----------------------------------------------------------------------------------------
+    def _seed(self, seed: int) -> None:
+        streams = [child.spawn(2) for child in np.random.SeedSequence(seed).spawn(self.num_worlds)]
+        self._goal_rngs = [np.random.default_rng(goal) for goal, _ in streams]
+        self._lidar_rngs = [np.random.default_rng(noise) for _, noise in streams]
+
+    def _per_world(self, value: np.ndarray | float, name: str) -> np.ndarray:
+        array = np.asarray(value, dtype=np.float64)
+        if array.ndim == 0:
+            array = np.full(self.num_worlds, float(array))
+        if array.shape != (self.num_worlds,):
+            raise ValueError(
+                f"{name} must be a scalar or have shape ({self.num_worlds},), got {array.shape}"
+            )
+        if not np.isfinite(array).all():
+            raise ValueError(f"{name} must be finite, got {array}")
+        return array
+
+    def _flags(self, flags: np.ndarray | None, name: str) -> np.ndarray:
+        if flags is None:
+            return np.zeros(self.num_worlds, dtype=bool)
+        array = np.asarray(flags)
+        if array.shape != (self.num_worlds,) or array.dtype != bool:
+            raise ValueError(
+                f"{name} must be a bool array of shape ({self.num_worlds},), "
+                f"got {array.dtype} {array.shape}"
+            )
+        return array
+
+    def _mover_positions(self, steps: np.ndarray) -> np.ndarray:
+        """Mocap positions (..., nmocap, 3) of the movers at substep counts ``steps``."""
+        need = int(steps.max()) + 1
+        have = len(self._mover_table)
+        if need > have:
+            size = max(need, 2 * have, 64)
+            extra = np.zeros((size - have, len(self._movers), 3))
+            for row, k in enumerate(range(have, size)):
+                t = k * self.physics_dt
+                for mocap, mover in zip(self._mocap_ids, self._movers, strict=True):
+                    extra[row, mocap, :2] = mover.position(t)
+            self._mover_table = np.concatenate([self._mover_table, extra])
+        return self._mover_table[steps]
+
+    def _advance(
+        self, rows: slice | np.ndarray, ids: np.ndarray | None, v: np.ndarray, omega: np.ndarray
+    ) -> None:
+        """Run one decision for the worlds ``rows`` (``ids`` for the batch, None for all)."""
+        count = len(v)
+        wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
+        nu = self.model.nu
+        control = np.empty((count, self.substeps, nu + 3 * len(self._movers)))
+        control[:, :, 0] = wl[:, None]
+        control[:, :, 1] = wr[:, None]
+        steps = self._steps[rows]
+        if self._movers:
+            # Each substep sees the movers where they are at its start time.
+            at = steps[:, None] + self._substep_offsets[None, :]
+            control[:, :, nu:] = self._mover_positions(at).reshape(count, self.substeps, -1)
+        out = self._batch.rollout(
+            self.substeps,
+            control,
+            control_spec=self._control_spec,
+            record=("qpos", "sensordata"),
+            ids=ids,
+        )
+        qpos = out["qpos"]
+        wheels = qpos[:, self._odom_samples][:, :, self._wheel_adr]
+        self._odom.update(wheels, self._odom_dt, index=rows)
+        touched = out["sensordata"][:, :, self._contact_adr] > 0.0
+        self._contact[rows] = touched.any(axis=(1, 2))
+        steps = steps + self.substeps
+        self._steps[rows] = steps
+        # MuJoCo resets a world whose state blows up (NaN or huge qacc/qvel) and carries on from
+        # the model's defaults, and the rollout stops stepping a world that raised any warning:
+        # either way its clock lags the substep count. Put it back properly (odometry and movers
+        # too) and report it, rather than let it go on as if nothing happened. The clock is a
+        # running sum of the timestep, so it is compared in whole substeps.
+        unstable = np.rint(self._time[rows] / self.physics_dt) != steps
+        if unstable.any():
+            faulted = np.zeros(self.num_worlds, dtype=bool)
+            faulted[rows] = unstable
+            log.warning("physics warning: worlds %s reset", np.flatnonzero(faulted).tolist())
+            self._reset_worlds(faulted)
+            self._contact[faulted] = False
+            self._physics_reset |= faulted
+            self.physics_resets += int(faulted.sum())
+            steps = self._steps[rows]
+        if self._movers:
+            # The state after the last substep: movers at the worlds' new time.
+            self._mocap[rows] = self._mover_positions(steps)
+
+    def _reset_worlds(self, mask: np.ndarray) -> None:
+        # The model's defaults are the spawn: robot pose, zero wheel angles, movers at t = 0.
+        self._batch.reset(mask, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        self._steps[mask] = 0
+        self._odom.reset(mask, self._spawn, 0.0)
+
+    def _observe(self) -> SensorBatch:
+        a = self._base_adr
+        position = self._qpos[:, a : a + 3]
+        w, x, y, z = self._qpos[:, a + 3 : a + 7].T
+        # The base's axes in the world (columns of its rotation matrix); the lidar site shares
+        # them, so beam i points along cos(angle_i) * forward + sin(angle_i) * left.
+        forward = np.stack([1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)], 1)
+        left = np.stack([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)], 1)
+        up = np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], 1)
+        sx, sy, sz = self._site_local
+        origin = position + sx * forward + sy * left + sz * up
+        directions = (self._beam_cos[:, None] * forward[:, None, :]
+                      + self._beam_sin[:, None] * left[:, None, :])  # fmt: skip
+        dist, _ = self._batch.ray(origin[:, None, :], directions, geomgroup=self._lidar.geomgroup)
+        yaw = np.arctan2(forward[:, 1], forward[:, 0])
+        return SensorBatch(
+            ranges=self._lidar.measure(dist, self._lidar_rngs),
+            odom_pose=self._odom.pose.copy(),
+            odom_twist=self._odom.twist.copy(),
+            true_pose=np.stack([position[:, 0], position[:, 1], yaw], axis=1),
+            goal=self._goal.copy(),
+            contact=self._contact.copy(),
+            physics_reset=self._physics_reset.copy(),
+            sim_time=self._steps * self.physics_dt,
+            mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
+        )

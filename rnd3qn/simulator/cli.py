@@ -1,0 +1,166 @@
+"""`rnd3qn sim`: a picture of a world, or the simulator as a Zenoh node.
+
+rnd3qn sim --render stage2.png --stage 2          top view with robot, rays and goal
+rnd3qn sim --realtime [--connect ENDPOINT]        the robot plane, like a real TurtleBot3,
+                                                  recorded to runs/sim-<time>/ (--no-record: not)
+rnd3qn sim --lockstep --worlds 64                 the training plane: batched step queries
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+from rnd3qn.config import parse
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
+from rnd3qn.wire.keys import validate_name
+from rnd3qn.wire.session import SessionArgs, SessionConfig, run_node
+
+
+@dataclass
+class SimConfig:
+    """MuJoCo TurtleBot3 worlds: render one, or serve them over Zenoh."""
+
+    stage: int = 1
+    """Training stage 1-4 (ignored when --world is given)."""
+    world: str | None = None
+    """A world instead of a stage: stage1..stage4, a bundled name (corridor, warehouse), a
+    YAML file, or random:SEED."""
+    robot: str = "waffle_pi"
+    """burger or waffle_pi."""
+    render: Path | None = None
+    """Write a top-view PNG of the world (robot at the spawn, lidar rays, goal) and exit."""
+    realtime: bool = False
+    """Serve the robot plane (scan, odom, cmd_vel, goal_pose) on the sim clock at real-time pace."""
+    lockstep: bool = False
+    """Serve batched step queries for --worlds worlds as fast as the CPU allows."""
+    worlds: int = 1
+    """Worlds stepped together in lockstep mode."""
+    sim_id: str = "0"
+    """This sim's id in its keys (<ns>/sim/<id>/...): distinct per sim sharing a namespace."""
+    seed: int = 0
+    """Seed of goals and lidar noise."""
+    threads: int | None = None
+    """Physics threads in lockstep mode (default: one per core, at most one per world)."""
+    pace: float = 1.0
+    """Real-time mode: sim seconds per wall second."""
+    cmd_timeout: float = 0.5
+    """Real-time mode: stop when no cmd_vel came for this long, s (as the robot's firmware)."""
+    width: int = 640
+    """Picture width, pixels."""
+    height: int = 640
+    """Picture height, pixels."""
+    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
+    rec: RecordArgs = dataclasses.field(default_factory=RecordOptions)
+    """Real-time mode: the run folder and its MCAP recording (`--no-record`, `--run-dir`)."""
+
+    def validate(self) -> None:
+        modes = [m for m in ("render", "realtime", "lockstep") if getattr(self, m)]
+        if len(modes) != 1:
+            raise ValueError("choose exactly one of --render FILE.png, --realtime, --lockstep")
+        if self.world is None and self.stage not in (1, 2, 3, 4):
+            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
+        robot_spec(self.robot)  # ValueError naming the robots
+        if self.world is not None:
+            self.resolved_world()  # a bad name or file fails here, listing the choices
+        if self.worlds < 1:
+            raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
+        if self.realtime and self.worlds != 1:
+            raise ValueError("--realtime runs one world: drop --worlds")
+        if not self.pace > 0:
+            raise ValueError(f"--pace must be > 0, got {self.pace}")
+        if not self.cmd_timeout > 0:
+            raise ValueError(f"--cmd-timeout must be > 0 s, got {self.cmd_timeout}")
+        validate_name(self.sim_id, "--sim-id")
+        self.resolved_world()  # ValueError naming what --world accepts
+        self.zenoh.validate()
+        if not self.render:  # a picture writes no run folder
+            self.rec.validate()
+
+    def resolved_world(self):
+        from rnd3qn.simulator.worlds import resolve_world, stage
+
+        return resolve_world(self.world) if self.world is not None else stage(self.stage)
+
+
+def render(cfg: SimConfig) -> int:
+    from rnd3qn.simulator.render import render_topdown, save_png
+
+    world = cfg.resolved_world()
+    image = render_topdown(
+        world,
+        cfg.robot,
+        goal=world.goals.first,
+        width=cfg.width,
+        height=cfg.height,
+        seed=cfg.seed,
+    )
+    save_png(cfg.render, image)
+    print(f"wrote {cfg.render}")
+    return 0
+
+
+def serve(cfg: SimConfig) -> int:
+    from rnd3qn.simulator.batch import BatchWorld
+    from rnd3qn.simulator.lidar import LidarConfig
+    from rnd3qn.simulator.node import LockstepSim, RealtimeSim, describe
+
+    try:
+        world = cfg.resolved_world()
+    except ValueError as exc:
+        print(f"rnd3qn sim: error: {exc}", file=sys.stderr)
+        return 2
+    info = {
+        "stage": cfg.stage if cfg.world is None else None,
+        "seed": cfg.seed,
+        "mode": "realtime" if cfg.realtime else "lockstep",
+    }
+
+    def body(node) -> int:
+        if cfg.realtime:
+            # 20 Hz odometry ticks; the scan goes out every fourth (5 Hz), 360 beams like LDS-01.
+            sim = BatchWorld(
+                world,
+                cfg.robot,
+                1,
+                seed=cfg.seed,
+                lidar=LidarConfig.lds01(),
+                decision_dt=0.05,
+                threads=1,
+            )
+            server = RealtimeSim(
+                node, sim, cfg.sim_id, info, cmd_timeout=cfg.cmd_timeout, pace=cfg.pace
+            )
+            print(
+                f"sim {cfg.sim_id}: real time, {describe(world)}, robot {cfg.robot}, "
+                f"namespace {node.keys.ns}",
+                flush=True,
+            )
+            with recording(node, cfg.rec.recording_dir("sim"), cfg):
+                server.run(node.stop)
+        else:
+            sim = BatchWorld(world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads)
+            LockstepSim(node, sim, cfg.sim_id, info)
+            print(
+                f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "
+                f"robot {cfg.robot}, namespace {node.keys.ns}",
+                flush=True,
+            )
+            node.stop.wait()
+        if node.drops.total:
+            print(f"sim {cfg.sim_id}: {node.drops}", file=sys.stderr)
+        if sim.physics_resets:
+            print(
+                f"sim {cfg.sim_id}: {sim.physics_resets} unstable-physics resets", file=sys.stderr
+            )
+        return 0
+
+    return run_node(cfg.zenoh, "sim", cfg.sim_id, body)
+
+
+def main(argv: list[str]) -> int:
+    cfg = parse(SimConfig, argv, "rnd3qn sim", __doc__)
+    return render(cfg) if cfg.render is not None else serve(cfg)

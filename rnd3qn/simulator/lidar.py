@@ -1,0 +1,154 @@
+"""Simulated 2-D lidar: beam layout, ray casting in MuJoCo, range limits, noise, no-return codes.
+
+Beams leave the model's ``lidar`` site (the TurtleBot3 ``base_scan`` frame) in its local x-y
+plane, at ``angle_min + i * angle_increment`` counter-clockwise from its x axis (REP 103, as a
+ROS ``LaserScan`` orders them). Only geoms in ``simulator.mjcf.WORLD_GROUP`` are seen, so the
+robot's own body never shadows a beam.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import mujoco
+import numpy as np
+
+from rnd3qn.simulator.mjcf import WORLD_GROUP
+
+NoReturn = Literal["inf", "zero", "nan"]
+_NO_RETURN_VALUES: dict[str, float] = {"inf": math.inf, "zero": 0.0, "nan": math.nan}
+
+
+@dataclass(frozen=True)
+class LidarConfig:
+    """Beam layout, range limits and noise model of a simulated lidar."""
+
+    beams: int = 24
+    """Number of beams in one scan."""
+    angle_min: float = 0.0
+    """Angle of beam 0 from the sensor's x axis, rad (counter-clockwise positive)."""
+    angle_increment: float = 2.0 * math.pi / 23.0
+    """Angle between consecutive beams, rad."""
+    range_min: float = 0.12
+    """Shortest range the sensor reports, m; anything closer is a no-return."""
+    range_max: float = 3.5
+    """Longest range the sensor reports, m; anything farther (or no hit) is a no-return."""
+    noise_std: float = 0.01
+    """Standard deviation of the Gaussian range noise, m (below ``noise_rel_from``)."""
+    noise_rel: float = 0.0
+    """Standard deviation as a fraction of the range, used from ``noise_rel_from`` on."""
+    noise_rel_from: float = math.inf
+    """Range from which the noise is relative (``noise_rel``) instead of absolute, m."""
+    no_return: NoReturn = "inf"
+    """What a beam with no valid return reports: "inf" (Gazebo, REP 117), "zero" (the hls
+    driver) or "nan"."""
+
+    def __post_init__(self) -> None:
+        if self.beams < 1:
+            raise ValueError(f"lidar beams must be at least 1, got {self.beams}")
+        if not 0.0 <= self.range_min < self.range_max:
+            raise ValueError(
+                f"lidar needs 0 <= range_min < range_max, got {self.range_min}, {self.range_max}"
+            )
+        if self.noise_std < 0 or self.noise_rel < 0:
+            raise ValueError("lidar noise_std and noise_rel must be non-negative")
+        if self.no_return not in _NO_RETURN_VALUES:
+            raise ValueError(
+                f"lidar no_return must be one of inf, zero, nan; got {self.no_return!r}"
+            )
+
+    @classmethod
+    def training(cls) -> LidarConfig:
+        """ROBOTIS's simulated training sensor: 24 beams over [0, 2π] (beams 0 and 23 both
+        point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (task.md §2)."""
+        return cls()
+
+    @classmethod
+    def lds01(cls) -> LidarConfig:
+        """The LDS-01 as hls_lfcd_lds_driver publishes it: 360 beams at 1°, 0.12-3.5 m, no return
+        as 0.0. Accuracy ±15 mm below 0.5 m and ±5 % beyond, read as 2σ (**choice**)."""
+        return cls(
+            beams=360,
+            angle_min=0.0,
+            angle_increment=2.0 * math.pi / 360.0,
+            noise_std=0.0075,
+            noise_rel=0.025,
+            noise_rel_from=0.5,
+            no_return="zero",
+        )
+
+    @property
+    def angles(self) -> np.ndarray:
+        """Beam angles in the sensor frame, rad."""
+        return self.angle_min + self.angle_increment * np.arange(self.beams)
+
+    @property
+    def angle_max(self) -> float:
+        """Angle of the last beam, rad (a LaserScan's angle_max)."""
+        return float(self.angles[-1])
+
+    @property
+    def no_return_value(self) -> float:
+        """The float a no-return beam reports."""
+        return _NO_RETURN_VALUES[self.no_return]
+
+
+class Lidar:
+    """Casts a LidarConfig's beams from a model's ``lidar`` site and turns hits into ranges."""
+
+    def __init__(self, config: LidarConfig, model: mujoco.MjModel, site: str = "lidar") -> None:
+        self.config = config
+        self.site_id = model.site(site).id
+        # Beam directions in the site frame; rotated by the site orientation at cast time.
+        angles = config.angles
+        self.local_directions = np.stack(
+            [np.cos(angles), np.sin(angles), np.zeros_like(angles)], axis=1
+        )
+        self.geomgroup = np.zeros(mujoco.mjNGROUP, dtype=np.uint8)
+        self.geomgroup[WORLD_GROUP] = 1
+        # Geoms farther than this cannot give a valid return, so mj_multiRay may skip them.
+        self.cutoff = config.range_max * 1.5 + 1.0
+        self._dist = np.zeros(config.beams)
+        self._geomid = np.zeros(config.beams, dtype=np.int32)
+
+    def cast(
+        self, model: mujoco.MjModel, data: mujoco.MjData, rng: np.random.Generator
+    ) -> np.ndarray:
+        """One scan (float32[beams]) from ``data``'s current kinematics (run mj_forward or
+        mj_kinematics first), with noise drawn from ``rng``."""
+        origin = data.site_xpos[self.site_id]
+        rotation = data.site_xmat[self.site_id].reshape(3, 3)
+        directions = self.local_directions @ rotation.T
+        mujoco.mj_multiRay(
+            model,
+            data,
+            origin,
+            directions.reshape(-1),
+            self.geomgroup,
+            1,
+            -1,
+            self._geomid,
+            self._dist,
+            None,
+            self.config.beams,
+            self.cutoff,
+        )
+        return self.measure(self._dist[None], [rng])[0]
+
+    def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
+        miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code."""
+        cfg = self.config
+        dist = np.asarray(distances, dtype=np.float64)
+        hit = dist >= 0.0
+        noise = np.stack([rng.standard_normal(cfg.beams) for rng in rngs])
+        if cfg.noise_rel > 0.0:
+            sigma = np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
+        else:
+            sigma = cfg.noise_std
+        ranges = dist + noise * sigma
+        valid = hit & (ranges >= cfg.range_min) & (ranges <= cfg.range_max)
+        return np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
