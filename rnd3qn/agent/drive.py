@@ -17,7 +17,7 @@ one extra decision per scan, and it is never more than one, however the scans co
 
 It publishes zero velocity instead, at the same 5 Hz, while there is no goal, once the goal is
 reached (until a new goal arrives), while `<ns>/estop` holds, while a return lies inside the stop
-distance ahead (`robot_bridge.safety.obstacle_ahead`), and when the scan or the odometry goes
+distance ahead (`core.stop_box.obstacle_ahead`), and when the scan or the odometry goes
 stale. It refuses a model whose robot, state layout, action table or range handling does not
 match what it runs, whose bytes do not match the digest written at export, and, with
 `--trust CERT`, one not signed with that certificate's key (`agent.policy.PolicyError`).
