@@ -443,8 +443,8 @@ class EvalConfig:
     trust: Path | None = None
     """A certificate (e.g. lab-pki/ca.pem): refuse a model not signed with its key."""
     realtime: bool = False
-    """Rehearsal: run the episodes with `rnd3qn drive` against `rnd3qn sim --realtime` through
-    the router (--connect), exactly over the robot's topics, instead of in process."""
+    """Rehearsal: run the same episodes with `rnd3qn drive` against `rnd3qn sim --realtime`
+    through the router (--connect), exactly over the robot's topics, instead of in process."""
     pace: float = 1.0
     """With --realtime: sim seconds per wall second (above 1 rehearses faster than real time)."""
     zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
@@ -459,8 +459,6 @@ class EvalConfig:
         if self.stage is not None and self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         if self.world is not None:
-            if self.realtime:
-                raise ValueError("--realtime rehearses a stage: drop --world or --realtime")
             resolve_world(self.world)  # a bad name or file fails here, listing the choices
         if self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
@@ -485,22 +483,17 @@ def main(argv: list[str]) -> int:
     try:
         if cfg.trust is not None:  # the signature, before either way of running the model
             OnnxPolicy(cfg.model, trust=cfg.trust)
+        stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
         if cfg.realtime:
             from rnd3qn.agent.rehearsal import rehearse  # imports this module: no top-level import
 
             summary, episodes = rehearse(
-                cfg.model,
-                1 if cfg.stage is None else cfg.stage,
-                cfg.episodes,
-                cfg.zenoh,
-                robot=cfg.robot,
-                seed=cfg.seed,
-                pace=cfg.pace,
-            )
+                cfg.model, stage, cfg.episodes, cfg.zenoh, world=cfg.world, robot=cfg.robot,
+                seed=cfg.seed, first_goal=cfg.first_goal, pace=cfg.pace,
+            )  # fmt: skip
             if cfg.csv is not None:
                 write_csv(episodes, cfg.csv)
         else:
-            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
             summary, _ = evaluate(
                 cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
                 world=cfg.world, first_goal=cfg.first_goal,

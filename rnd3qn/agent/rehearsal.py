@@ -3,13 +3,11 @@
 The very processes of a robot run, with the sim in the robot's place: a real-time sim child
 process and a drive child process meet on a router, the drive sees only scans and odometry on
 the robot plane and answers with cmd_vel; this process only resets the sim, sets goals and
-scores. Episodes are one goal each, as in `agent.evaluate`, but not its fixed episode set: the
-real-time sim cannot put the robot at a start pose, so the first goal is the world's fixed one,
-after a success the robot drives on from where it stands to the next goal the world's goal rule
-draws (from `seed`), and after a collision or timeout it is reset to the spawn; the timeout
-counts decisions from the goal's start. The summary is `agent.evaluate.summarize`'s, so the two
-compare statistically (and episode by episode against an in-process `explicit_episodes` set of
-the same starts and goals).
+scores. The episodes are `agent.evaluate`'s fixed episode set for the same world, seed and count
+(`simulator.episodes.draw_episodes`): before each one the sim is reset with the episode's start
+pose, goal and random-stream seed (a `wire.train.Placement`), the drive is given the goal, and the
+timeout counts decisions from there. So a rehearsal and an in-process evaluation of one model run
+the same episodes and compare one by one.
 
 Scoring runs the task module on what the drive saw: every scan is one decision; its state (the
 same resampling and cleaning as the drive) decides goal, collision and timeout, and the
@@ -25,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import json
 import math
 import os
 import queue
@@ -41,16 +40,24 @@ from typing import IO, Any
 import numpy as np
 
 from rnd3qn.agent.drive import DECISION_PERIOD, load_policy
-from rnd3qn.agent.evaluate import EvalEpisode, EvalSummary, policy_task, summarize
+from rnd3qn.agent.evaluate import (
+    EVAL_SEED,
+    EvalEpisode,
+    EvalSummary,
+    arena_of,
+    policy_task,
+    profile_stage,
+    summarize,
+)
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import obstacle_ahead
 from rnd3qn.core.task import TaskConfig, TaskTracker, build_state, resample_scan
-from rnd3qn.simulator.worlds import world_from_dict
+from rnd3qn.simulator.worlds import world_to_dict
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.keys import validate_name
 from rnd3qn.wire.session import Flow, Node, SessionConfig, open_node
-from rnd3qn.wire.train import ResetResult, reset_request, world_info_dict
+from rnd3qn.wire.train import Placement, ResetResult, reset_request, world_info_dict
 
 SCAN_SILENCE = 5.0
 """Seconds without a scan after which the sim counts as gone (RuntimeError)."""
@@ -173,24 +180,29 @@ class _Plane:
 
 def rehearse(
     model: str | Path,
-    stage: int,
+    stage: int | None,
     episodes: int,
     session_cfg: SessionConfig,
     *,
+    world: str | None = None,
     robot: str | None = None,
-    seed: int = 0,
+    seed: int = EVAL_SEED,
+    first_goal: bool = False,
     pace: float = 1.0,
     sim_id: str = "rehearsal",
     startup_timeout: float = 60.0,
     log: Callable[[str], None] | None = None,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
-    """Run `episodes` rehearsal episodes; returns what `agent.evaluate.evaluate` returns.
+    """Run the fixed set of `episodes` episodes that `agent.evaluate.evaluate` runs for the same
+    (world or stage, seed, first_goal); returns what it returns.
 
-    Starts `rnd3qn sim --realtime` (stage, robot, seed, `pace` sim seconds per wall second) and
+    Starts `rnd3qn sim --realtime` (the world, robot, `pace` sim seconds per wall second) and
     `rnd3qn drive` as child processes reaching the router of `session_cfg` (which must be
-    running), in its namespace; stops them at the end. RuntimeError if one of them dies or
-    the sim goes silent; PolicyError for a model the drive would refuse.
+    running), in its namespace; stops them at the end. RuntimeError if one of them dies, the sim
+    goes silent or runs another world; PolicyError for a model the drive would refuse.
     """
+    from rnd3qn.simulator.episodes import draw_episodes
+
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if not pace > 0:
@@ -200,12 +212,16 @@ def rehearse(
     say = log or (lambda _: None)
     policy, _ = load_policy(model, robot or _model_robot(model))
     robot = policy.robot
-    task = policy_task(policy, stage)
+    arena = arena_of(stage, world)
+    chosen = draw_episodes(arena, episodes, seed, first_goal=first_goal)
+    profile = profile_stage(policy, arena, stage)
+    task = policy_task(policy, profile)
     zenoh_args = _zenoh_args(session_cfg)
+    where = ["--world", world] if world is not None else ["--stage", str(stage)]
     # Scored into the eval's files: the children do not each leave a recorded run folder.
     sim = _Child(
         "sim",
-        ["sim", "--realtime", "--stage", str(stage), "--robot", robot, "--seed", str(seed),
+        ["sim", "--realtime", *where, "--robot", robot, "--seed", str(seed),
          "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args],
     )  # fmt: skip
     drive = _Child(
@@ -225,7 +241,10 @@ def rehearse(
             except TimeoutError:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"no sim answered within {startup_timeout} s") from None
-        world = world_from_dict(info["world"])
+        if info["world"] != json.loads(json.dumps(world_to_dict(arena))):
+            raise RuntimeError(
+                f"the sim runs world {info['world'].get('name')!r}, not {arena.name}"
+            )
         # A goal published before the drive subscribed would be lost (episode 0 would time out
         # with the robot parked): wait for its first command, a stop while it has no goal.
         while not plane.drive_heard.wait(0.5):
@@ -235,26 +254,28 @@ def rehearse(
         reset = node.client(node.keys.sim_reset(sim_id), types.RESET_REPLY, timeout=10.0)
         estop = node.publisher(node.keys.estop, Flow.CONTROL)
         goal_pub = node.publisher(node.keys.goal_pose, Flow.CONTROL)
-        rng = np.random.default_rng(seed)
         runner = _Runner(plane, task, robot, (sim, drive))
         done: list[EvalEpisode] = []
-        goal = world.goals.first
-        restart = True
-        while len(done) < episodes:
-            if restart:
-                estop.put(robot_msgs.estop(True))
-                ResetResult.from_msg(reset.call(reset_request(seed + len(done))))
-            goal_pub.put(robot_msgs.pose_stamped(*goal))
-            if restart:
-                time.sleep(3 * DECISION_PERIOD / pace)  # scans from before the reset go by
-                estop.put(robot_msgs.estop(False))
-            episode = runner.episode(goal, len(done))
-            done.append(episode)
-            say(f"episode {episode.index}: {episode.outcome} in {episode.steps} decisions")
-            restart = episode.outcome != "success"
-            goal = world.goals.sample(rng, goal)
+        for index, episode in enumerate(chosen.episodes):
+            start = (episode.start.x, episode.start.y, episode.start.yaw)
+            estop.put(robot_msgs.estop(True))
+            placement = Placement(start, episode.goal, episode.seed)
+            ResetResult.from_msg(reset.call(reset_request(seed, placement)))
+            goal_pub.put(robot_msgs.pose_stamped(*episode.goal))
+            time.sleep(3 * DECISION_PERIOD / pace)  # scans from before the reset go by
+            estop.put(robot_msgs.estop(False))
+            result = dataclasses.replace(
+                runner.episode(episode.goal, index),
+                start_x=start[0],
+                start_y=start[1],
+                start_yaw=start[2],
+                goal_x=episode.goal[0],
+                goal_y=episode.goal[1],
+            )
+            done.append(result)
+            say(f"episode {index}: {result.outcome} in {result.steps} decisions")
         estop.put(robot_msgs.estop(True))
-    return summarize(done, stage, str(model)), done
+    return summarize(done, profile, str(model), arena.name, seed), done
 
 
 def _model_robot(model: str | Path) -> str:
@@ -336,7 +357,7 @@ class _Runner:
 
 def run_rehearsal(
     model: str | Path,
-    stage: int,
+    stage: int | None,
     episodes: int,
     session_cfg: SessionConfig,
     **options: Any,

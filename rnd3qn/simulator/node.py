@@ -20,12 +20,13 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.simulator.batch import BatchWorld
-from rnd3qn.simulator.worlds import World, world_to_dict
+from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.worlds import Pose2D, World, world_to_dict
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import DecodeError, RejectedInput, TwistLimits, validate_twist
 from rnd3qn.wire.session import Flow, Node
-from rnd3qn.wire.train import StepCommand, StepResult
+from rnd3qn.wire.train import Placement, StepCommand, StepResult
 
 log = logging.getLogger(__name__)
 
@@ -104,6 +105,8 @@ class LockstepSim:
 
     def reset(self, request: Any) -> Any:
         seed = int(request.seed)
+        if Placement.from_msg(request) is not None:
+            raise RejectedInput("unsupported", "a lockstep sim resets to the spawn: drop place")
         with self._lock:
             sensors = self.sim.reset(None if seed < 0 else seed)
         return types.ResetReply(
@@ -150,7 +153,8 @@ class RealtimeSim:
         self.command = Command()
         self.ticks = 0
         self._lock = threading.Lock()
-        self._pending_reset: int | None = None  # a reset asked over the wire, applied by the loop
+        # A reset asked over the wire (seed, placement), applied by the loop.
+        self._pending_reset: tuple[int, Placement | None] | None = None
         self._reset_done = threading.Condition(self._lock)
         self._info = world_info(sim, sim_id, info)
         keys = node.keys
@@ -191,8 +195,11 @@ class RealtimeSim:
             self.sim.set_goal(0, (x, y))
 
     def _on_reset(self, request: Any) -> Any:
+        placement = Placement.from_msg(request)
+        if placement is not None:
+            self._check_start(placement)
         with self._lock:
-            self._pending_reset = int(request.seed)
+            self._pending_reset = (int(request.seed), placement)
             if not self._reset_done.wait_for(lambda: self._pending_reset is None, timeout=5.0):
                 raise TimeoutError("the sim loop did not apply the reset within 5 s")
             sensors = self.sensors
@@ -201,6 +208,20 @@ class RealtimeSim:
             observation=StepResult(0, self.sim_id, sensors).to_msg(),
             error="",
         )
+
+    def _check_start(self, placement: Placement) -> None:
+        """RejectedInput for a start outside the arena or inside an obstacle."""
+        x, y, _ = placement.start
+        xmin, xmax, ymin, ymax = self.sim.world.bounds
+        inside = xmin < x < xmax and ymin < y < ymax
+        if not inside or float(self.sim.world.distance(np.array([[x, y]]))[0]) <= 0.0:
+            raise RejectedInput("out_of_range", f"reset start ({x:g}, {y:g}) is not free space")
+
+    def _place(self, placement: Placement) -> None:
+        """Start the placement's episode: robot, odometry and goal there, sensed, not moved."""
+        x, y, yaw = placement.start
+        self.sim.place([0], [Episode(Pose2D(x, y, yaw), placement.goal, placement.seed)])
+        self.sensors = self.sim.step(np.zeros(1), np.zeros(1), hold=np.ones(1, dtype=bool))
 
     # --- the loop ----------------------------------------------------------------------------
     def stamp_ns(self) -> int:
@@ -211,8 +232,10 @@ class RealtimeSim:
         """Advance one odometry period with the command in force, publish odom (and scan)."""
         with self._lock:
             if self._pending_reset is not None:
-                seed = self._pending_reset
+                seed, placement = self._pending_reset
                 self.sensors = self.sim.reset(None if seed < 0 else seed)
+                if placement is not None:
+                    self._place(placement)
                 self.epoch_ns = time.time_ns()
                 self.command = Command()
                 self._pending_reset = None

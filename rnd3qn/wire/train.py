@@ -11,13 +11,14 @@ declared counts.
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from rnd3qn.wire import types
-from rnd3qn.wire.codec import DecodeError
+from rnd3qn.wire.codec import DecodeError, RejectedInput, validate_point
 
 
 def _array(value: Any, dtype: type, shape: tuple[int, ...], name: str) -> np.ndarray:
@@ -428,8 +429,46 @@ class ResetResult:
         return cls(int(msg.seed), StepResult.from_msg(msg.observation), msg.error)
 
 
-def reset_request(seed: int | None = None) -> Any:
-    """A ResetRequest: reseed with `seed`, or keep the current random streams (None)."""
+@dataclass(frozen=True)
+class Placement:
+    """Where a reset puts the robot of a real-time sim: an evaluation episode's start and goal
+    (world frame) and the seed of its random streams, instead of the spawn."""
+
+    start: tuple[float, float, float]
+    """Start pose (x, y, yaw): m, m, rad."""
+    goal: tuple[float, float]
+    """Goal (x, y), m."""
+    seed: int
+    """Seed of the episode's own random streams."""
+
+    @classmethod
+    def from_msg(cls, msg: Any) -> Placement | None:
+        """The placement a ResetRequest asks for (None: back to the spawn); RejectedInput for a
+        non-finite or far-out pose or goal."""
+        if not msg.place:
+            return None
+        x, y, yaw = float(msg.start_x), float(msg.start_y), float(msg.start_yaw)
+        validate_point(x, y, what="reset start")
+        if not math.isfinite(yaw):
+            raise RejectedInput("non_finite", f"reset start yaw = {yaw} is not finite")
+        goal = (float(msg.goal_x), float(msg.goal_y))
+        validate_point(*goal, what="reset goal")
+        return cls((x, y, yaw), goal, int(msg.episode_seed))
+
+
+def reset_request(seed: int | None = None, placement: Placement | None = None) -> Any:
+    """A ResetRequest: reseed with `seed`, or keep the current random streams (None); with a
+    `placement`, start that episode instead of going back to the spawn (real-time sim)."""
     if seed is not None and seed < 0:
         raise ValueError(f"seed {seed} is negative: give a seed >= 0, or None to keep the streams")
-    return types.ResetRequest(seed=-1 if seed is None else int(seed))
+    at = placement or Placement((0.0, 0.0, 0.0), (0.0, 0.0), 0)
+    return types.ResetRequest(
+        seed=-1 if seed is None else int(seed),
+        place=placement is not None,
+        start_x=float(at.start[0]),
+        start_y=float(at.start[1]),
+        start_yaw=float(at.start[2]),
+        goal_x=float(at.goal[0]),
+        goal_y=float(at.goal[1]),
+        episode_seed=int(at.seed),
+    )

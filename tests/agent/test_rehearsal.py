@@ -8,15 +8,11 @@ import subprocess
 import sys
 from pathlib import Path
 
-import numpy as np
 import pytest
 from drive_models import export_constant_model, export_steering_model
 from zenoh_testing import ROOT, clean_env
 
-from rnd3qn.agent.evaluate import evaluate
 from rnd3qn.agent.rehearsal import run_rehearsal
-from rnd3qn.simulator.episodes import explicit_episodes
-from rnd3qn.simulator.worlds import FIRST_GOAL, Pose2D, stage
 from rnd3qn.wire.session import SessionConfig
 
 
@@ -79,30 +75,34 @@ def test_eval_realtime_matches_in_process_eval(
     assert len((tmp_path / "rt.csv").read_text().splitlines()) == 1 + 6
 
 
-def test_eval_realtime_scores_collisions_as_in_process_eval(
+def test_eval_realtime_runs_the_in_process_episode_set(
     tmp_path: Path, session_config: SessionConfig
 ) -> None:
-    """A policy that only drives straight ahead reaches stage 1's first goal (straight ahead),
-    then drives on into the wall (the next goal, drawn from seed 5, is off that line): the
-    rehearsal and the in-process eval of the same two episodes (the second from where the
-    first ended) score the same collision after the same decisions and distance."""
+    """A policy that only drives straight ahead, from the fixed set's starts (headings drawn):
+    the rehearsal runs exactly the in-process eval's episodes (same starts and goals) and scores
+    each with the same outcome after the same decisions and distance."""
     model = tmp_path / "straight.onnx"
     export_constant_model(model, action=2)
-    world = stage(1)
-    _, (first,) = evaluate(model, 1, explicit_episodes(world, [(world.spawn, FIRST_GOAL)]), 1)
-    # The rehearsal's next goal: its own draw after the first goal, from --seed 5.
-    second = world.goals.sample(np.random.default_rng(5), FIRST_GOAL)
-    pairs = [(world.spawn, FIRST_GOAL), (Pose2D(first.path_length, 0.0, 0.0), second)]
-    evaluate(model, 1, explicit_episodes(world, pairs, seed=5), 1, csv_path=tmp_path / "ip.csv")
-    run_eval(model, *realtime_args(session_config, 2), "--csv", str(tmp_path / "rt.csv"))
+    run_eval(model, "--episodes", "4", "--csv", str(tmp_path / "ip.csv"))
+    run_eval(model, *realtime_args(session_config, 4), "--csv", str(tmp_path / "rt.csv"))
     episodes = {}
     for name in ("ip", "rt"):
         with (tmp_path / f"{name}.csv").open() as f:
             episodes[name] = list(csv.DictReader(f))
     for in_process, rehearsal in zip(episodes["ip"], episodes["rt"], strict=True):
+        for field in ("start_x", "start_y", "start_yaw", "goal_x", "goal_y"):
+            assert float(rehearsal[field]) == float(in_process[field])
         assert rehearsal["outcome"] == in_process["outcome"]
         assert abs(int(rehearsal["steps"]) - int(in_process["steps"])) <= 1
         assert float(rehearsal["path_length"]) == pytest.approx(
             float(in_process["path_length"]), abs=0.03
         )
-    assert [e["outcome"] for e in episodes["rt"]] == ["success", "collision"]
+    assert {e["outcome"] for e in episodes["rt"]} >= {"collision"}
+
+
+def test_eval_realtime_takes_a_world(tmp_path: Path, session_config: SessionConfig) -> None:
+    """`eval --realtime --world` rehearses on that world (the sim child runs it)."""
+    model = tmp_path / "steer.onnx"
+    export_steering_model(model, "waffle_pi", stage=1)
+    summary = run_eval(model, *realtime_args(session_config, 2), "--world", "corridor")
+    assert summary["world"] == "corridor" and summary["episodes"] == 2

@@ -25,13 +25,13 @@ import zenoh
 from zenoh_testing import ROOT, clean_env
 
 from rnd3qn.simulator.batch import BatchWorld
-from rnd3qn.simulator.node import RealtimeSim
+from rnd3qn.simulator.node import LockstepSim, RealtimeSim
 from rnd3qn.simulator.worlds import stage
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
-from rnd3qn.wire.codec import encode
+from rnd3qn.wire.codec import RejectedInput, encode
 from rnd3qn.wire.session import SessionConfig, open_node
-from rnd3qn.wire.train import StepCommand, StepResult
+from rnd3qn.wire.train import Placement, StepCommand, StepResult, reset_request
 
 
 class SimProcess:
@@ -180,7 +180,7 @@ def test_lockstep_equals_in_process_batched_world(session_config: SessionConfig)
         assert (info.num_worlds, info.num_beams, info.num_movers) == (n, 24, 4)
         step = node.client(node.keys.sim_step("0"), types.STEP_REPLY)
         reset = node.client(node.keys.sim_reset("0"), types.RESET_REPLY)
-        first = StepResult.from_msg(reset.call(types.ResetRequest(seed=seed)).observation).sensors
+        first = StepResult.from_msg(reset.call(reset_request(seed)).observation).sensors
 
         local = BatchWorld(stage(3), "waffle_pi", n, seed=seed)
         expected = local.reset()
@@ -370,3 +370,29 @@ def test_wildcard_cmd_vel_does_not_drive_the_sim(session_config: SessionConfig) 
     assert status == 0
     # cmd_vel got all 40; goal_pose the 20 on `<ns>/*` and `<ns>/**` (the payload never mattered)
     assert "dropped 60 (foreign_key=60)" in err, err
+
+
+def test_realtime_reset_places_an_episode(session_config: SessionConfig) -> None:
+    """A reset with a placement starts the robot, odometry and goal there; a start inside a wall
+    is rejected; a lockstep sim refuses placements (it resets every world to the spawn)."""
+    world = BatchWorld(stage(2), "burger", 1, seed=0, threads=1)
+    placement = Placement((-1.2, 0.4, 1.0), (1.0, -1.0), 11)
+    with open_node(session_config, "sim", "rt") as node:
+        sim = RealtimeSim(node, world, "rt", {"stage": 2})
+        sim.tick()
+        request = reset_request(4, placement)
+        reply: list[object] = []
+        asker = threading.Thread(target=lambda: reply.append(sim._on_reset(request)))
+        asker.start()
+        while asker.is_alive():
+            sim.tick()
+            time.sleep(0.01)
+        odom = sim.sensors.odom_pose[0]
+        assert reply and odom[:2] == pytest.approx(placement.start[:2], abs=0.02)
+        assert sim.sensors.goal[0].tolist() == list(placement.goal)
+        wall = reset_request(4, Placement((0.6, 0.6, 0.0), (1.0, 0.0), 1))  # in a stage-2 post
+        with pytest.raises(RejectedInput, match="not free space"):
+            sim._on_reset(wall)
+        lockstep = LockstepSim(node, BatchWorld(stage(2), "burger", 2, seed=0, threads=1), "ls", {})
+        with pytest.raises(RejectedInput, match="spawn"):
+            lockstep.reset(request)

@@ -12,8 +12,9 @@ from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from msgtools import assert_same, plain
 
 from rnd3qn.wire import types
-from rnd3qn.wire.codec import DecodeError, decode, encode
+from rnd3qn.wire.codec import DecodeError, RejectedInput, decode, encode
 from rnd3qn.wire.train import (
+    Placement,
     ResetResult,
     SensorBatch,
     StepCommand,
@@ -215,3 +216,17 @@ def test_64_world_step_codec_is_cheap() -> None:
     per_step = (time.perf_counter() - start) / reps
     assert len(data) > 64 * 360 * 4
     assert per_step < 2e-3, f"{per_step * 1e6:.0f} us per 64-world encode + decode"
+
+
+def test_reset_placement_round_trips_and_is_validated() -> None:
+    """A placement survives the wire; a non-finite or far-out start is rejected, named."""
+    placement = Placement((0.5, -0.25, 1.0), (1.0, 0.0), 3)
+    msg = decode(encode(reset_request(1, placement)), types.RESET_REQUEST)
+    assert Placement.from_msg(msg) == placement
+    assert Placement.from_msg(decode(encode(reset_request(1)), types.RESET_REQUEST)) is None
+    msg.start_yaw = float("nan")
+    with pytest.raises(RejectedInput, match="yaw"):
+        Placement.from_msg(msg)
+    msg.start_yaw, msg.goal_x = 0.0, 5e3
+    with pytest.raises(RejectedInput, match="reset goal x"):
+        Placement.from_msg(msg)
