@@ -61,6 +61,11 @@ COMMANDS: dict[str, Command] = {
     "eval": Command(
         "rnd3qn.agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"
     ),
+    "generalise": Command(
+        "rnd3qn.agent.generalisation",
+        "trained policies on unseen worlds and BARN: one table, spread over seeds",
+        "train",
+    ),
     "ablate": Command(
         "rnd3qn.agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
     ),
