@@ -1,7 +1,8 @@
 """`rnd3qn bench <suite>`: benchmarks, each measured within one run and printed as a table.
 
-Suites live beside what they measure (`simulator.bench`, `wire.bench`, `robot_bridge.bench`);
-this module only dispatches, so `bench drive` on the robot never imports MuJoCo or torch.
+Suites live beside what they measure (`simulator.bench`, `simulator.wire_bench`,
+`robot_bridge.bench`, `recordings.bench`, `agent.fuzz`); this module only dispatches, so
+`bench drive` on the robot never imports MuJoCo or torch.
 """
 
 from __future__ import annotations

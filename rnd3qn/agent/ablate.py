@@ -40,7 +40,7 @@ PAPER: dict[int, dict[str, float]] = {
     3: dict(zip(PRESETS, (0.0, 0.8, 0.9, 1.2, 2.0, 2.8, 3.3), strict=True)),
     4: dict(zip(PRESETS, (0.0, 0.1, 0.1, 3.4, 3.8, 5.7, 6.1), strict=True)),
 }
-"""The paper's results table (task.md section 7), success rate in %, by stage and preset."""
+"""The paper's results table (docs/spec/task.md §7), success rate in %, by stage and preset."""
 
 LABELS = {
     "dqn_sparse": "DQN'",

@@ -9,7 +9,7 @@ The sim follows gymnasium's next-step autoreset: a world flagged `reset` (after 
 timeout) or `new_goal` (after a reached goal) is not advanced on the next step, only re-sensed.
 So a goal step's transition is held back one step and completed with the re-sensed state that
 already points at the new goal: within an episode a transition's `next_obs` is then always the
-next transition's `obs`, as the replay's n-step windows need (task.md section 6: the episode
+next transition's `obs`, as the replay's n-step windows need (docs/spec/task.md §6: the episode
 goes on after a goal).
 
 `rnd3qn act` runs one actor as a process (`main`): it waits for a learner's weights, sends

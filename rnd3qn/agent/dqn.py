@@ -1,6 +1,6 @@
 """The learner core: `DQNConfig`, the paper's ablation presets and the `Learner`.
 
-One implementation with switches covers the whole ablation ladder (task.md section 7):
+One implementation with switches covers the whole ablation ladder (docs/spec/task.md §7):
 
 | preset      | dueling | double | n_step | reward-based epsilon | reward form |
 |-------------|---------|--------|--------|----------------------|-------------|
@@ -12,7 +12,7 @@ One implementation with switches covers the whole ablation ladder (task.md secti
 | nd3qn       | yes     | yes    | 3      | no                   | robotis     |
 | rnd3qn      | yes     | yes    | 3      | yes                  | robotis     |
 
-"dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see task.md).
+"dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see docs/spec/task.md).
 
 Targets: y = reward_scale * R_n + discount * Q_target(s_boot, a*), with R_n and discount
 (gamma^k, 0 after a terminal) from the replay's n-step windows and a* = argmax_a Q_online(s_boot,

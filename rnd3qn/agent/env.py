@@ -3,7 +3,7 @@
 `TurtleBot3NavEnv` is one world, `TurtleBot3NavVectorEnv` N worlds stepped together through one
 `simulator.batch.BatchWorld` (next-step autoreset). Both put `core.task` on top of the
 simulator's raw sensors: the simulator knows physics, spawns and goals, the task computes state,
-reward and episode ends (design.md, "One task definition").
+reward and episode ends (docs/architecture.md, "One task module").
 
 Importing this module registers `ENV_ID`;
 `gymnasium.make("rnd3qn.agent.env:rnd3qn/TurtleBot3Nav-v0", stage=2, robot="burger")` imports it
@@ -11,7 +11,7 @@ on demand (gymnasium 1.x has no plugin entry points), and
 `gymnasium.make_vec(ENV_ID, num_envs=8, vectorization_mode="vector_entry_point")` builds the
 batched vector env.
 
-Episodes follow task.md section 6: a collision terminates; a timeout (500 decisions) truncates;
+Episodes follow docs/spec/task.md §6: a collision terminates; a timeout (500 decisions) truncates;
 a reached goal gives the goal value and a new goal at once (the returned observation already
 points at it), and the episode goes on. A new episode puts the robot back at the spawn and keeps
 the goal (ROBOTIS: a failed goal is retried); `reset(options={"new_goal": True})`, or

@@ -1,9 +1,9 @@
 """Wheel odometry as turtlebot3_node computes it, vectorised over N robots (pure numpy).
 
-robot-protocols.md §1.6: from wheel angle differences, Δs = r(Δφr+Δφl)/2, Δθ = r(Δφr−Δφl)/L,
-x += Δs·cos(θ+Δθ/2), y += Δs·sin(θ+Δθ/2), θ += Δθ; twist = (Δs/dt, Δθ/dt). The heading comes
-from the wheels (``odometry.use_imu: false``) unless the caller passes its own Δθ: the hardware
-bridge reuses this class with encoder ticks converted to radians and, as the node does by
+docs/spec/robot-protocols.md §1.6: from wheel angle differences, Δs = r(Δφr+Δφl)/2,
+Δθ = r(Δφr−Δφl)/L, x += Δs·cos(θ+Δθ/2), y += Δs·sin(θ+Δθ/2), θ += Δθ; twist = (Δs/dt, Δθ/dt). The
+heading comes from the wheels (``odometry.use_imu: false``) unless the caller passes its own Δθ: the
+hardware bridge reuses this class with encoder ticks converted to radians and, as the node does by
 default, the IMU's yaw change as Δθ; so it must not import MuJoCo.
 """
 

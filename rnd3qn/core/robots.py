@@ -1,9 +1,10 @@
 """TurtleBot3 robot descriptions and differential-drive kinematics (pure numpy).
 
-Geometry and limits come from task.md §1 (ROBOTIS turtlebot3_description) and robot-protocols.md
-§1.4 (OpenCR firmware). Frames follow REP 103: x forward, y left, z up, positive yaw = left.
-Positions are relative to ``base_link``, which sits ``base_link_height`` above the floor
-(``base_footprint``). The robot imports this module, so it must not import MuJoCo or torch.
+Geometry and limits come from docs/spec/task.md §1 (ROBOTIS turtlebot3_description) and
+docs/spec/robot-protocols.md §1.4 (OpenCR firmware). Frames follow REP 103: x forward, y left, z up,
+positive yaw = left. Positions are relative to ``base_link``, which sits ``base_link_height`` above
+the floor (``base_footprint``). The robot imports this module, so it must not import MuJoCo or
+torch.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ import numpy as np
 
 ArrayLike = float | np.ndarray
 
-# XL430 velocity unit (robot-protocols.md §1.4): 0.229 rpm per unit, in rad/s.
+# XL430 velocity unit (docs/spec/robot-protocols.md §1.4): 0.229 rpm per unit, in rad/s.
 XL430_VELOCITY_UNIT = 0.229 * 2.0 * math.pi / 60.0
 # The firmware clamps each wheel's goal velocity to this many XL430 units.
 FIRMWARE_WHEEL_LIMIT_UNITS = 337
@@ -102,7 +103,7 @@ class RobotSpec:
 
         The OpenCR firmware clamps v and omega to its limits, splits them into wheel speeds and
         clamps each wheel to ±337 units on its own, so a fast turn at speed also loses some
-        forward speed (robot-protocols.md §1.4).
+        forward speed (docs/spec/robot-protocols.md §1.4).
         """
         v = np.clip(
             np.asarray(v, dtype=np.float64), -self.firmware_max_linear, self.firmware_max_linear

@@ -2,7 +2,7 @@
 
 Pure numpy on purpose: the robot's `drive` imports this module, and the training env, the actors
 and evaluation use the very same functions, so the policy sees identical numbers everywhere
-(task.md sections 3, 5 and 6; ROBOTIS turtlebot3_machine_learning, ROS 1 version).
+(docs/spec/task.md §3, §5, §6; ROBOTIS turtlebot3_machine_learning, ROS 1 version).
 
 Conventions (REP 103): x forward, y left, positive yaw and positive omega turn LEFT. Action 0 is
 the hard left turn (+1.5 rad/s), action 4 the hard right turn (-1.5 rad/s).

@@ -1,4 +1,4 @@
-"""DYNAMIXEL Protocol 2.0 packet codec (robot-protocols.md §2).
+"""DYNAMIXEL Protocol 2.0 packet codec (docs/spec/robot-protocols.md §2).
 
 The host side talks to the OpenCR through ROBOTIS' own `dynamixel_sdk`; this module is the
 project's independent implementation of the wire format, used by the OpenCR emulator and by the

@@ -1,6 +1,7 @@
 """LDS-01 (HLS-LFCD2) and LDS-02 (LD08) serial lidars: packet parsing, scan assembly, reader.
 
-Both assemblers reproduce what the ROBOTIS ROS 2 drivers publish (robot-protocols.md §3, §4, §6):
+Both assemblers reproduce what the ROBOTIS ROS 2 drivers publish
+(docs/spec/robot-protocols.md §3, §4, §6):
 
 - LDS-01, as ``hls_lfcd_lds_driver``: wait for ``FA A0``, take the next 2518 bytes as one
   revolution of 60 blocks of 42 bytes, accept a block only if it starts with ``FA`` and the

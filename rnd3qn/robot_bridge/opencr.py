@@ -1,7 +1,7 @@
 """Host-side client for the TurtleBot3 OpenCR board (DYNAMIXEL Protocol 2.0 slave, ID 200).
 
-It does on the wire what `turtlebot3_node` does (robot-protocols.md §1.3), through ROBOTIS'
-`dynamixel_sdk`: a link check reading the model number, the start-up IMU recalibration, one
+It does on the wire what `turtlebot3_node` does (docs/spec/robot-protocols.md §1.3), through
+ROBOTIS' `dynamixel_sdk`: a link check reading the model number, the start-up IMU recalibration, one
 172-byte READ from address 10 per poll, an incrementing heartbeat byte at 19, and one 24-byte
 WRITE at 150 per velocity command. Every communication failure (timeout, corrupt reply, error
 status, a vanished serial device) surfaces as :class:`OpenCRError` carrying the SDK's text; no
@@ -52,7 +52,7 @@ _INT32 = 2**31
 
 
 class Addr(enum.IntEnum):
-    """Control table addresses used by the host (robot-protocols.md §1.2)."""
+    """Control table addresses used by the host (docs/spec/robot-protocols.md §1.2)."""
 
     MODEL_NUMBER = 0
     MODEL_INFORMATION = 2

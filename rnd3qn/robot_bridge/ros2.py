@@ -1,6 +1,6 @@
 """The `ros2` bridge backend: a TurtleBot3 running its own ROS 2 stack, reached over Zenoh.
 
-Two ways the robot's ROS 2 topics appear on Zenoh (robot-protocols.md §5):
+Two ways the robot's ROS 2 topics appear on Zenoh (docs/spec/robot-protocols.md §5):
 
 - `ros2dds` (default): zenoh-bridge-ros2dds next to the robot's DDS nodes. Key = the ROS name
   without the leading `/`, prefixed by the bridge's `namespace` option (`--ros2.robot-namespace`):

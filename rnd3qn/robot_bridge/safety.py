@@ -7,7 +7,7 @@ this order (the first that applies wins, and names the reason):
    bridge's terminal, until released the same way;
 2. no command yet, or none for `cmd_timeout` s (0.4): zero velocity. The OpenCR keeps executing
    the last velocity as long as its heartbeat changes, so this watchdog is what stops the robot
-   when the driver dies (robot-protocols.md §1.5);
+   when the driver dies (docs/spec/robot-protocols.md §1.5);
 3. forward motion with no scan for `scan_timeout` s: the obstacle check below would be blind;
 4. forward motion with a return inside the stop distance ahead (`obstacle_ahead`): zero.
    Commands that do not drive forward (turning in place, reversing) still pass in cases 3 and 4,

@@ -1,14 +1,14 @@
 """The `serial` bridge backend: the OpenCR board and the lidar on serial ports, no ROS at all.
 
-Per control period it does what turtlebot3_node does on the wire (robot-protocols.md §1.3),
-through `robot_bridge.opencr.OpenCR`: the heartbeat write every 100 ms (the firmware's watchdog
-stops the wheels 0.5 s after it stops changing), the 24-byte velocity write, and the 172-byte
-block read whose wheel ticks become odometry as the node computes it
-(`core.odometry.WheelOdometry` on ticks x TICK_TO_RAD, dt from the board's clock; the
-heading change from the IMU yaw in the same block, as the node's default `odometry.use_imu`,
-or from the wheels with `--serial.no-use-imu`). The
-velocity is written every period, so the safety layer's zero reaches the board within one period
-(the firmware would otherwise keep the last velocity for as long as the heartbeat changes).
+Per control period it does what turtlebot3_node does on the wire (docs/spec/robot-protocols.md
+§1.3), through `robot_bridge.opencr.OpenCR`: the heartbeat write every 100 ms (the firmware's
+watchdog stops the wheels 0.5 s after it stops changing), the 24-byte velocity write, and the
+172-byte block read whose wheel ticks become odometry as the node computes it
+(`core.odometry.WheelOdometry` on ticks x TICK_TO_RAD, dt from the board's clock; the heading change
+from the IMU yaw in the same block, as the node's default `odometry.use_imu`, or from the wheels
+with `--serial.no-use-imu`). The velocity is written every period, so the safety layer's zero
+reaches the board within one period (the firmware would otherwise keep the last velocity for as long
+as the heartbeat changes).
 
 The lidar (`LdsReader`, LDS-01 or LDS-02) publishes every revolution as a LaserScan. Nothing a
 device does crashes the bridge: failed exchanges are counted, a vanished OpenCR or lidar is

@@ -63,7 +63,7 @@ class LidarConfig:
     @classmethod
     def training(cls) -> LidarConfig:
         """ROBOTIS's simulated training sensor: 24 beams over [0, 2π] (beams 0 and 23 both
-        point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (task.md §2)."""
+        point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (docs/spec/task.md §2)."""
         return cls()
 
     @classmethod

@@ -12,9 +12,9 @@ Layout of the model (names the rest of the simulator relies on):
 - Sensors: ``contact_walls`` and ``contact_mover{i}`` count contacts between the robot and the
   world (sensordata, "found" data).
 
-Physics choices (task.md §1 notes, re-measured here): sphere wheel geoms for traction (they touch
-only the floor) plus thin cylinders with the real wheel width for hitting walls; wheel armature
-0.005; the centre of mass sits at the chassis box centre, behind the axle; implicitfast
+Physics choices (docs/spec/task.md §1 notes, re-measured here): sphere wheel geoms for traction
+(they touch only the floor) plus thin cylinders with the real wheel width for hitting walls; wheel
+armature 0.005; the centre of mass sits at the chassis box centre, behind the axle; implicitfast
 integration at ``DEFAULT_PHYSICS_DT``.
 """
 

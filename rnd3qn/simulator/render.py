@@ -37,7 +37,7 @@ GOAL_ZONE_RGBA = (0.90, 0.10, 0.90, 0.30)
 PATH_RGBA = (1.00, 0.55, 0.00, 1.0)
 """Colour of the robot's path (orange)."""
 GOAL_RADIUS = 0.20
-"""Radius of the drawn goal zone, m (task.md §6: reached below 0.20 m)."""
+"""Radius of the drawn goal zone, m (docs/spec/task.md §6: reached below 0.20 m)."""
 MAX_PATH_SEGMENTS = 2000
 """Longer paths are thinned to this many segments to stay within the scene's geom budget."""
 

@@ -1,4 +1,4 @@
-"""Worlds: the four training stages of task.md §4, YAML world files and random obstacle fields.
+"""Worlds: the four training stages (docs/spec/task.md §4), world files and random obstacle fields.
 
 A `World` is pure geometry (numpy + pyyaml, no MuJoCo): static boxes (every wall, the outer ones
 included) and cylinders, moving cylinders with their paths, the robot's spawn pose and the rule that
@@ -19,20 +19,20 @@ import numpy as np
 import yaml
 
 WALL_THICKNESS = 0.15
-"""Outer and inner wall thickness of the stages, m (task.md §4)."""
+"""Outer and inner wall thickness of the stages, m (docs/spec/task.md §4)."""
 WALL_HEIGHT = 0.5
-"""Wall and obstacle height of the stages, m (task.md §4)."""
+"""Wall and obstacle height of the stages, m (docs/spec/task.md §4)."""
 FIRST_GOAL = (0.6, 0.0)
 """The first goal of every run in stages 1-4."""
 STAGE3_ANGULAR_SPEED = 2 * math.pi / 40
 """Angular speed of stage 3's rotating cylinders about the origin, rad/s: one turn per 40 s, as
 ROBOTIS's maintained ROS 2 turtlebot3_gazebo obstacle plugin moves them (**choice**, against
-task.md §4's 0.5 rad/s: see `STAGE3_ROS1_ANGULAR_SPEED`)."""
+docs/spec/task.md §4's 0.5 rad/s: see `STAGE3_ROS1_ANGULAR_SPEED`)."""
 STAGE3_ROS1_ANGULAR_SPEED = 0.5
-"""The ROS 1 node's stage-3 speed (task.md §4), world `stage3_ros1`. That node re-set the velocity
-every 0.1 s against Gazebo's friction, so its cylinders really turned slower; at a true 0.5 rad/s
-their rims move at 0.42 m/s, and the ring is a wall for a 0.15 m/s robot: no policy reaches the
-goals beyond it (docs/worlds.md)."""
+"""The ROS 1 node's stage-3 speed (docs/spec/task.md §4), world `stage3_ros1`. That node re-set the
+velocity every 0.1 s against Gazebo's friction, so its cylinders really turned slower; at a true 0.5
+rad/s their rims move at 0.42 m/s, and the ring is a wall for a 0.15 m/s robot: no policy reaches
+the goals beyond it (docs/worlds.md)."""
 STAGE4_MOVER_SPEEDS = (0.1, 0.08)
 """**choice**: speeds of stage 4's cylinders A and B along their loops, m/s (spec: 0.05-0.2)."""
 
@@ -448,8 +448,8 @@ class GridGoals:
     """Goals on a grid over a rectangle, minus excluded squares and points near obstacles.
 
     A draw is uniform over the free grid points that are at least `min_separation` from the
-    previous goal along x OR along y: one closer than that along both axes is rejected (task.md §4:
-    "rejecting one that is less than 1 m from the previous goal along both axes").
+    previous goal along x OR along y: one closer than that along both axes is rejected
+    (docs/spec/task.md §4: closer than 1 m along both axes is rejected).
     """
 
     first: tuple[float, float]
@@ -627,8 +627,8 @@ def stage(
     mover_speeds: tuple[float, float] = STAGE4_MOVER_SPEEDS,
     ring_speed: float = STAGE3_ANGULAR_SPEED,
 ) -> World:
-    """Training stage 1-4 of task.md §4; `mover_speeds` (m/s, cylinders A and B) is for stage 4,
-    `ring_speed` (rad/s about the origin) for stage 3's cylinders."""
+    """Training stage 1-4 of docs/spec/task.md §4; `mover_speeds` (m/s, cylinders A and B) is for
+    stage 4, `ring_speed` (rad/s about the origin) for stage 3's cylinders."""
     if isinstance(number, bool) or number not in (1, 2, 3, 4):
         raise ValueError(f"unknown stage {number!r}: stages are 1, 2, 3 and 4")
     if number == 4:

@@ -5,7 +5,7 @@ Layout under a namespace `<ns>` (default `tb3`, one or more chunks such as `lab/
 | plane | key | payload |
 |---|---|---|
 | robot | `<ns>/scan`, `<ns>/odom`, `<ns>/cmd_vel`, `<ns>/goal_pose`, `<ns>/estop` | ROS 2 Jazzy |
-| robot | `<ns>/imu`, `<ns>/joint_states`, `<ns>/battery_state` | forwarded by the bridge |
+| robot | `<ns>/imu`, `<ns>/joint_states`, `<ns>/battery_state` | reserved, none published yet |
 | sim | `<ns>/sim/<id>/reset`, `<ns>/sim/<id>/info`, `<ns>/sim/<id>/step` | queryables |
 | train | `<ns>/train/transitions/<actor>`, `<ns>/train/episodes/<actor>` | per actor |
 | train | `<ns>/train/weights`, `<ns>/train/learner_stats` | from the learner |

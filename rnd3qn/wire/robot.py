@@ -1,8 +1,8 @@
 """Builders and parsers for the robot plane's ROS 2 messages, laid out as TurtleBot3 sends them.
 
-Defaults follow robot-protocols.md: LaserScan as the LDS-01 driver publishes it (360 beams from
-angle 0 counter-clockwise, 0.12-3.5 m, frame `base_scan`), Odometry in frame `odom` with child
-`base_footprint` and zero covariances, TwistStamped on cmd_vel (header ignored by the robot).
+Defaults follow docs/spec/robot-protocols.md §6: LaserScan as the LDS-01 driver publishes it (360
+beams from angle 0 counter-clockwise, 0.12-3.5 m, frame `base_scan`), Odometry in frame `odom` with
+child `base_footprint` and zero covariances, TwistStamped on cmd_vel (header ignored by the robot).
 Parsers return plain floats and numpy arrays and raise `RejectedInput` for unusable values.
 """
 

@@ -65,8 +65,8 @@ ROUTER_CONFIG_ENV = "ZENOH_ROUTER_CONFIG_URI"
 
 Mode = Literal["client", "peer", "router"]
 
-# Reconnect quickly: Zenoh's own default backs off to 4 s, design.md asks for ~2 s after a
-# router restart.
+# Reconnect quickly: Zenoh's own default backs off to 4 s; a restarted router should be rejoined
+# within about 2 s (docs/architecture.md, "Quick reconnects, no scouting").
 _RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 _ENDPOINT = re.compile(r"[a-z0-9][a-z0-9-]*/\S+")  # tcp/..., unixsock-stream//path, ...
 

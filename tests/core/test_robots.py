@@ -34,7 +34,7 @@ def test_task_md_geometry() -> None:
 
 
 def test_firmware_limits_match_robot_protocols() -> None:
-    # robot-protocols.md §1.4 (computed there): Burger 0.2108 m/s, 2.635 rad/s;
+    # docs/spec/robot-protocols.md §1.4 (computed there): Burger 0.2108 m/s, 2.635 rad/s;
     # Waffle 0.2661 m/s, 1.854 rad/s.
     assert BURGER.firmware_max_linear == pytest.approx(0.2108, abs=1e-4)
     assert BURGER.firmware_max_angular == pytest.approx(2.635, abs=1e-3)

@@ -1,4 +1,4 @@
-"""The task definition against hand-computed values (task.md sections 3, 5, 6)."""
+"""The task definition against hand-computed values (docs/spec/task.md sections 3, 5, 6)."""
 
 from __future__ import annotations
 

@@ -27,7 +27,7 @@ from rnd3qn.wire.codec import decode
 from rnd3qn.wire.keys import Distro
 from rnd3qn.wire.session import Flow, SessionConfig, open_node
 
-# Published values (robot-protocols.md §5b), not computed by the code under test.
+# Published values (docs/spec/robot-protocols.md §5b), not computed by the code under test.
 TWIST_HASH = "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
 TWIST_STAMPED_HASH = "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
 LASER_SCAN_HASH = "RIHS01_64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828"

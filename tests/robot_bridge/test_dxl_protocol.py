@@ -1,4 +1,4 @@
-"""DYNAMIXEL Protocol 2.0 codec: CRC, stuffing, the worked packets of robot-protocols.md §2."""
+"""DYNAMIXEL Protocol 2.0 codec: CRC, stuffing, the packets of docs/spec/robot-protocols.md §2."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ from dynamixel_sdk import PacketHandler
 
 from rnd3qn.robot_bridge import dxl_protocol as dxl
 
-# robot-protocols.md §2, "Worked packets for the OpenCR".
+# docs/spec/robot-protocols.md §2, "Packets for the OpenCR".
 WORKED = {
     "ping": (dxl.ping_packet(200), "FF FF FD 00 C8 03 00 01 3B FA"),
     "poll": (dxl.read_packet(200, 10, 172), "FF FF FD 00 C8 07 00 02 0A 00 AC 00 B6 2F"),

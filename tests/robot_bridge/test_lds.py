@@ -63,7 +63,7 @@ def check_lds02_scan(scan: Scan, profile: np.ndarray, min_coverage: float = 0.9)
 
 
 def hand_made_revolution(ranges_by_raw_angle: list[int]) -> bytes:
-    """2520 bytes built straight from robot-protocols.md §3 (not with the emulator)."""
+    """2520 bytes built straight from docs/spec/robot-protocols.md §3 (not with the emulator)."""
     out = b""
     for k in range(60):
         block = struct.pack("<BBH", 0xFA, 0xA0 + k, 3000)
@@ -173,7 +173,7 @@ def test_lds01_truncated_packets_counted_and_skipped() -> None:
 
 
 def test_crc8_matches_the_driver_table() -> None:
-    # First entries of ld08_driver's CrcTable (robot-protocols.md §4: poly 0x4D).
+    # First entries of ld08_driver's CrcTable (docs/spec/robot-protocols.md §4: poly 0x4D).
     assert [crc8_ld08(bytes((i,))) for i in range(1, 8)] == [
         0x4D,
         0x9A,
@@ -208,7 +208,7 @@ def test_ld08_transform_parallax() -> None:
     angle, dist = ld08_transform(raw_angle, raw_mm)
     expected_angle, expected_mm = [], []
     for a, d in ((10.0, 1000), (0.0, 1000), (50.0, 160)):  # distance 0 is dropped
-        x, y = d + 5.9, 0.11923 * d - 20.14  # robot-protocols.md §4
+        x, y = d + 5.9, 0.11923 * d - 20.14  # docs/spec/robot-protocols.md §4
         phi = (360.0 - a) + math.degrees(math.atan(y / x))
         expected_angle.append(phi - 360.0 if phi > 360.0 else phi)
         expected_mm.append(math.trunc(math.hypot(x, y)))

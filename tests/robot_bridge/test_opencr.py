@@ -25,7 +25,7 @@ from rnd3qn.robot_bridge.opencr import Addr, OpenCR, OpenCRError
 
 # Headroom on the SDK's ~36 ms reply timeout: the test host is shared and loaded.
 MARGIN_MS = 250.0
-# Firmware limits, recomputed here from robot-protocols.md §1.4 (r = 0.033 m).
+# Firmware limits, recomputed here from docs/spec/robot-protocols.md §1.4 (r = 0.033 m).
 BURGER_VMAX = 0.033 * 2 * math.pi * 61 / 60
 BURGER_WMAX = BURGER_VMAX / 0.080
 WAFFLE_VMAX = 0.033 * 2 * math.pi * 77 / 60

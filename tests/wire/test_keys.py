@@ -15,7 +15,7 @@ from rnd3qn.wire.keys import (
     validate_namespace,
 )
 
-# robot-protocols.md section 5b, "RIHS01 type hashes (Jazzy)".
+# docs/spec/robot-protocols.md section 5b, "RIHS01 type hashes (Jazzy)".
 SPEC_HASHES = {
     "sensor_msgs/msg/LaserScan": "64c191398013af96509d518dac71d5164f9382553fce5c1f8cca5be7924bd828",
     "nav_msgs/msg/Odometry": "3cc97dc7fb7502f8714462c526d369e35b603cfc34d946e3f2eda2766dfec6e0",

@@ -1,4 +1,4 @@
-"""LDS-01 and LDS-02 lidars emulated on a pseudo-terminal (robot-protocols.md §3, §4).
+"""LDS-01 and LDS-02 lidars emulated on a pseudo-terminal (docs/spec/robot-protocols.md §3, §4).
 
 Each emulator streams revolutions of a 360-value range profile at the real packet rate. The
 profile is given the way a driver publishes it: ``profile[i]`` is the range in metres at

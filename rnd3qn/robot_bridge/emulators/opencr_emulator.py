@@ -1,8 +1,8 @@
 """An OpenCR board (TurtleBot3 ROS 2 firmware) emulated on a pseudo-terminal.
 
 A DYNAMIXEL Protocol 2.0 slave with ID 200 that answers PING, READ and WRITE like the
-firmware's Dynamixel2Arduino slave (robot-protocols.md §1): the control table of §1.2 (only
-registered items read back, a write lands only on items it covers completely), the write
+firmware's Dynamixel2Arduino slave (docs/spec/robot-protocols.md §1): the control table of §1.2
+(only registered items read back, a write lands only on items it covers completely), the write
 callbacks of §1.4 (cmd clamp to the model's limits), a 20 ms firmware cycle that turns the
 command into XL430 wheel units (v ± ω·L/2, × 1263.632956882, clamp ±337, truncation) and
 integrates the wheels, and the heartbeat watchdog of §1.5.
