@@ -378,3 +378,210 @@ class BatchWorld:
             sim_time=self._steps * self.physics_dt,
             mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
         )
+
+
+class SingleWorld(BatchWorld):
+    """One world on a plain ``MjData``: the results of a one-world ``BatchWorld`` bit for bit
+    (the same model, random streams and arithmetic; tests/agent/test_env.py compares seeded
+    rollouts), without the batch's per-call cost, which at N = 1 exceeds the physics'.
+
+    ``advance`` is the fast path (what the single Gymnasium env calls): one decision, then the
+    sensing, into the attributes below, with scalar math where the batch runs numpy on 1-row
+    arrays. The inherited API (``reset``, ``step``, ``place``, ``draw_goals``) works as on a
+    BatchWorld and also updates them.
+    """
+
+    def __init__(
+        self,
+        world: World,
+        robot: str | RobotSpec,
+        *,
+        seed: int,
+        lidar: LidarConfig | None = None,
+        physics_dt: float | None = None,
+        decision_dt: float = 0.2,
+    ) -> None:
+        super().__init__(
+            world, robot, 1, seed=seed, lidar=lidar, physics_dt=physics_dt,
+            decision_dt=decision_dt, threads=1,
+        )  # fmt: skip
+        self._data = mujoco.MjData(self.model)
+        # The inherited code reads and writes these as the batch's [1, ...] rows.
+        self._qpos = self._data.qpos[None]
+        self._mocap = self._data.mocap_pos[None]
+        samples = set(self._odom_samples.tolist())
+        self._sample_after = [k in samples for k in range(self.substeps)]
+        self._contact_list = self._contact_adr.tolist()
+        self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
+        beams = self.lidar.beams
+        self._beam_cos_col = self._beam_cos[:, None].copy()
+        self._beam_sin_col = self._beam_sin[:, None].copy()
+        self._forward = np.zeros(3)
+        self._left = np.zeros(3)
+        self._origin = np.zeros(3)
+        self._along = np.zeros((beams, 3))
+        self._directions = np.zeros((beams, 3))
+        self._flat_directions = self._directions.reshape(-1)
+        self._dist = np.zeros(beams)
+        self._geomid = np.zeros(beams, dtype=np.int32)
+        self.ranges = np.zeros(beams, dtype=np.float32)
+        """float32[beams]: the latest scan as the sensor reports it."""
+        self.true_pose = (0.0, 0.0, 0.0)
+        """Ground-truth (x, y, yaw) of base_footprint in the world frame."""
+        self.odom_pose = self._odom.pose[0]
+        """(x, y, yaw) from wheel odometry (a live view: copy it to keep it)."""
+        self.goal = self._goal[0]
+        """The goal (x, y) in the odometry frame (a live view)."""
+        self.contact = False
+        """The robot touched a wall or obstacle during the last decision."""
+        self.physics_reset = False
+        """MuJoCo found the physics unstable during the last decision (see BatchWorld)."""
+
+    @property
+    def sim_time(self) -> float:
+        """Simulated seconds since the world's last reset."""
+        return int(self._steps[0]) * self.physics_dt
+
+    def advance(self, v: float, omega: float) -> None:
+        """One decision at (v, omega) (m/s, rad/s, finite), then a new scan: ``step(v, omega)``
+        without building a SensorBatch."""
+        self._run(v, omega)
+        self._sense()
+
+    # ----------------------------------------------------------------------------------------
+    def _advance(
+        self, rows: slice | np.ndarray, ids: np.ndarray | None, v: np.ndarray, omega: np.ndarray
+    ) -> None:
+        self._run(float(v[0]), float(omega[0]))
+
+    def _run(self, v: float, omega: float) -> None:
+        """The physics of one decision, odometry and contacts: ``BatchWorld._advance`` for one
+        world, substep by substep on the MjData as ``Batch.rollout`` runs it."""
+        wheels = self._wheel_speeds.get((v, omega))
+        if wheels is None:
+            wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
+            wheels = self._wheel_speeds[(v, omega)] = (float(wl), float(wr))
+        model, data = self.model, self._data
+        data.ctrl[:] = wheels
+        self._physics_reset[0] = self.physics_reset = False
+        steps = int(self._steps[0])
+        substeps = self.substeps
+        movers = self._mover_positions(np.arange(steps, steps + substeps)) if self._movers else None
+        sensordata, qpos = data.sensordata, data.qpos
+        left, right = self._wheel_adr.tolist()
+        warnings = int(data.warning.number.sum())
+        stopped = False
+        contact = False
+        samples = []
+        for k, sample in enumerate(self._sample_after):
+            if k == substeps - 1:
+                # The batch stops stepping a world whose warnings rose; only the last substep
+                # may raise one and still complete the decision.
+                stopped = int(data.warning.number.sum()) > warnings
+            if movers is not None:
+                data.mocap_pos[:] = movers[k]
+            mujoco.mj_step(model, data)
+            if not contact:
+                for adr in self._contact_list:
+                    if sensordata[adr] > 0.0:
+                        contact = True
+            if sample:
+                samples.append((float(qpos[left]), float(qpos[right])))
+        self._update_odometry(samples)
+        steps += substeps
+        self._steps[0] = steps
+        if stopped or round(data.time / self.physics_dt) != steps:
+            log.warning("physics warning: worlds [0] reset")
+            self._reset_worlds(np.ones(1, dtype=bool))
+            contact = False
+            self._physics_reset[0] = self.physics_reset = True
+            self.physics_resets += 1
+            steps = 0
+        self._contact[0] = self.contact = contact
+        if self._movers:
+            self._mocap[0] = self._mover_positions(np.array([steps]))[0]
+
+    def _update_odometry(self, samples: list[tuple[float, float]]) -> None:
+        """``WheelOdometry.update`` for one robot, term by term in the same order."""
+        odom = self._odom
+        r, separation = odom.wheel_radius, odom.wheel_separation
+        x, y, theta0 = odom.pose[0].tolist()
+        last_left, last_right = odom._last_wheels[0].tolist()
+        ds, dtheta, heading = [], [], []
+        total = 0.0
+        for k, (wl, wr) in enumerate(samples):
+            d_left, d_right = wl - last_left, wr - last_right
+            last_left, last_right = wl, wr
+            step = r * (d_right + d_left) / 2.0
+            turn = r * (d_right - d_left) / separation
+            total = turn if k == 0 else total + turn  # np.cumsum
+            ds.append(step)
+            dtheta.append(turn)
+            heading.append((theta0 + total) - turn / 2.0)
+        angles = np.array(heading)
+        moves = np.array(ds)
+        x += float((moves * np.cos(angles)).sum())
+        y += float((moves * np.sin(angles)).sum())
+        theta = theta0 + total
+        odom.pose[0] = (x, y, (theta + math.pi) % (2.0 * math.pi) - math.pi)  # wrap_angle
+        odom.twist[0] = (ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt)
+        odom._last_wheels[0] = (last_left, last_right)
+
+    def _sense(self) -> None:
+        """The scan and true pose from the current state: ``BatchWorld._observe`` for one world
+        (``Batch.ray`` runs mj_kinematics and casts each beam as mj_ray does)."""
+        model, data = self.model, self._data
+        mujoco.mj_kinematics(model, data)
+        a = self._base_adr
+        px, py, pz, w, x, y, z = data.qpos[a : a + 7].tolist()
+        fx, fy, fz = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)
+        lx, ly, lz = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)
+        ux, uy, uz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
+        sx, sy, sz = self._site_local.tolist()
+        origin = self._origin
+        origin[:] = (
+            px + sx * fx + sy * lx + sz * ux,
+            py + sx * fy + sy * ly + sz * uy,
+            pz + sx * fz + sy * lz + sz * uz,
+        )
+        self._forward[:] = (fx, fy, fz)
+        self._left[:] = (lx, ly, lz)
+        np.multiply(self._beam_cos_col, self._forward, out=self._along)
+        np.multiply(self._beam_sin_col, self._left, out=self._directions)
+        np.add(self._along, self._directions, out=self._directions)
+        mujoco.mj_multiRay(
+            model, data, origin, self._flat_directions, self._lidar.geomgroup, 1, -1,
+            self._geomid, self._dist, None, self.lidar.beams, mujoco.mjMAXVAL,
+        )  # fmt: skip
+        self.ranges = self._lidar.measure(self._dist[None], self._lidar_rngs)[0]
+        self.true_pose = (px, py, float(np.arctan2(fy, fx)))
+
+    def _reset_worlds(self, mask: np.ndarray) -> None:
+        if mask[0]:
+            mujoco.mj_resetData(self.model, self._data)
+            self._steps[0] = 0
+            self._odom.reset(0, self._spawn, 0.0)
+
+    def _observe(self) -> SensorBatch:
+        self._sense()
+        self.contact = bool(self._contact[0])
+        self.physics_reset = bool(self._physics_reset[0])
+        return SensorBatch(
+            ranges=self.ranges[None],
+            odom_pose=self._odom.pose.copy(),
+            odom_twist=self._odom.twist.copy(),
+            true_pose=np.array([self.true_pose]),
+            goal=self._goal.copy(),
+            contact=self._contact.copy(),
+            physics_reset=self._physics_reset.copy(),
+            sim_time=self._steps * self.physics_dt,
+            mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
+        )
+
+    def data(self, index: int) -> mujoco.MjData:
+        if index != 0:
+            raise ValueError(f"world index {index} out of range [0, 1)")
+        data = mujoco.MjData(self.model)
+        mujoco.mj_copyData(data, self.model, self._data)
+        mujoco.mj_forward(self.model, data)
+        return data
