@@ -39,9 +39,11 @@ from rnd3qn.core.task import (
     TaskTracker,
     action_to_twist,
     build_states,
+    clean_ranges,
+    input_scale,
     normalize_state,
 )
-from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.batch import BatchWorld, SingleWorld
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World, resolve_world
 from rnd3qn.simulator.worlds import stage as stage_world
@@ -239,6 +241,180 @@ class NavWorlds:
         return StepResult(states, reward, terminated, truncated, goal, stepped, sensors, episode)
 
 
+def _action_index(action: Any, config: TaskConfig) -> int:
+    """One action as an int in 0..n_actions - 1, or the error `action_to_twist` gives."""
+    if (
+        isinstance(action, int | np.integer)
+        and not isinstance(action, bool)
+        and 0 <= action < config.n_actions
+    ):
+        return int(action)
+    a = np.asarray(action)
+    action_to_twist(a, config)  # raises for a non-integer or out-of-range action
+    if a.shape != ():
+        raise ValueError(f"an action is one integer, got shape {a.shape}")
+    return int(a)
+
+
+def _round2(value: float) -> float:
+    """np.round(value, 2) for one float, as numpy computes it: x 100, rint, / 100."""
+    scaled = value * 100.0
+    whole = float(round(scaled))  # round half to even, as rint
+    return (whole if whole else math.copysign(0.0, scaled)) / 100.0
+
+
+class OneWorld:
+    """The task on one `SingleWorld`: what `NavWorlds(1)` computes, bit for bit, in scalar math
+    (`build_states` and `TaskTracker.step` for one world, term by term), the single env's core.
+
+    At N = 1 numpy's per-call cost on 1-element arrays, not the arithmetic, is what `NavWorlds`
+    spends; tests/agent/test_env.py checks this twin against it on seeded rollouts.
+    """
+
+    def __init__(
+        self,
+        *,
+        stage: int | None = None,
+        world: str | World | None = None,
+        robot: str = "waffle_pi",
+        reward_stage: int | None = None,
+        task: TaskConfig | Mapping[str, Any] | None = None,
+        lidar_noise: float | None = None,
+        physics_dt: float | None = None,
+    ) -> None:
+        self.world, profile = _resolve(stage, world, reward_stage)
+        self.config = _task_config(task, profile, reward_stage)
+        """The task: reward profile, cleaning, timeout."""
+        self.lidar = _lidar_config(self.config, lidar_noise)
+        self.sim = SingleWorld(self.world, robot, seed=0, lidar=self.lidar, physics_dt=physics_dt)
+        c = self.config
+        v, omega = action_to_twist(np.arange(c.n_actions), c)
+        self._twists = list(zip(v.tolist(), omega.tolist(), strict=True))
+        scale = input_scale(c)
+        self._scale = None if (scale == 1.0).all() else scale
+        self._everyone = np.ones(1, dtype=bool)
+        self._ranges = np.zeros(c.beams)
+        self._range_max = np.array(c.range_max)
+        self._index = 0
+        """The beam of the smallest range in `state` (unrounded)."""
+        self.state: np.ndarray | None = None
+        """Raw state (float32[state_size]) the next step starts from (None before a reset)."""
+        self.d0 = 1.0
+        """Goal distance when the goal was set (the 2^(d/d0) denominator), as TaskTracker.d0."""
+        self.episode_steps = 0
+        self.goal_steps = 0
+        self.episode_return = 0.0
+        self.episode_goals = 0
+
+    def observation(self) -> np.ndarray:
+        """The policy input of the current state (`normalize_state`)."""
+        assert self.state is not None
+        return self.state.copy() if self._scale is None else self.state * self._scale
+
+    def _observe(self) -> np.ndarray:
+        """`build_states` of the simulator's latest scan, pose and goal."""
+        c, sim = self.config, self.sim
+        b = c.beams
+        # clean_ranges without np.clip's overhead: +inf -> range_max, -inf -> 0, NaN (which
+        # argmin finds first) -> nan_value.
+        ranges = np.maximum(sim.ranges, 0.0, out=self._ranges)
+        np.minimum(ranges, self._range_max, out=ranges)
+        index = int(ranges.argmin())
+        if math.isnan(ranges[index]):
+            ranges = clean_ranges(sim.ranges, c)
+            index = int(ranges.argmin())
+        x, y, yaw = sim.odom_pose.tolist()
+        gx, gy = sim.goal.tolist()
+        dx, dy = gx - x, gy - y
+        heading = float(np.arctan2(dy, dx)) - yaw
+        heading = (heading + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
+        distance = float(np.hypot(dx, dy))
+        nearest = float(ranges[index])
+        if c.round_state:
+            heading, distance, nearest = _round2(heading), _round2(distance), _round2(nearest)
+        state = np.empty(c.state_size, dtype=np.float32)
+        state[:b] = ranges
+        state[b:] = (heading, distance, nearest, index)
+        self._index = index
+        return state
+
+    def _restart_task(self, state: np.ndarray) -> None:
+        """`TaskTracker.reset` for the one world."""
+        self.state = state
+        self.d0 = max(float(state[self.config.beams + 1]), self.config.goal_distance)
+        self.episode_steps = self.goal_steps = self.episode_goals = 0
+        self.episode_return = 0.0
+
+    def reset(self, rng: np.random.Generator | None, new_goal: bool = False) -> np.ndarray:
+        """`NavWorlds.reset` for the one world; returns the raw state."""
+        everyone = self._everyone
+        if rng is not None or self.state is None:
+            if rng is None:
+                raise ValueError("the first reset needs a random generator")
+            self.sim.reset(int(rng.integers(0, 2**63)))
+            if new_goal:
+                self.sim.step(0.0, 0.0, new_goal=everyone)
+        else:
+            self.sim.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
+        self._restart_task(self._observe())
+        return self.state
+
+    def _potential(self, heading: float, distance: float) -> float:
+        c = self.config
+        return c.potential_angle_weight * (
+            1.0 - abs(heading) / math.pi
+        ) + c.potential_distance_weight * (2.0 - float(np.exp2(distance / self.d0)))
+
+    def step(self, action: int) -> tuple[float, bool, bool, bool]:
+        """One decision (`NavWorlds.step` with `TaskTracker.step` for the one world); returns
+        reward, terminated (collision), truncated and goal reached. `state` is the new one."""
+        if self.state is None:
+            raise gym.error.ResetNeeded("call reset() before step()")
+        c, sim = self.config, self.sim
+        b = c.beams
+        sim.advance(*self._twists[action])
+        prev, state = self.state, self._observe()
+        heading, distance, nearest = state[b : b + 3].tolist()
+        cut = sim.physics_reset
+        # A positive range below collision_distance (zeros are cleaned NaNs): the smallest
+        # range decides unless it is a zero.
+        smallest = float(state[self._index])
+        if smallest > 0.0:
+            too_close = smallest < c.collision_distance
+        else:
+            too_close = any(0.0 < r < c.collision_distance for r in state[:b].tolist())
+        collision = (sim.contact and c.contact_is_collision) or too_close
+        collision = collision and not cut
+        goal = not cut and not collision and distance < c.goal_distance
+        if c.reward == "robotis":
+            shifted = heading + (action - (c.n_actions - 1) // 2) * math.pi / 8
+            angle = 1.0 - 2.0 * abs((shifted + math.pi) % (2.0 * math.pi) - math.pi) / math.pi
+            shaped = _round2(c.angle_scale * angle) * float(np.exp2(distance / self.d0))
+        elif c.reward == "potential":
+            before = self._potential(float(prev[b]), float(prev[b + 1]))
+            shaped = c.gamma * self._potential(heading, distance) - before
+        else:
+            shaped = 0.0
+        if c.reward != "sparse":
+            shaped = shaped + (c.proximity_penalty if nearest < c.proximity_distance else 0.0)
+        reward = c.collision_value if collision else c.goal_value if goal else shaped
+        reward = 0.0 if cut else reward
+        self.episode_steps += 1
+        self.goal_steps += 1
+        self.episode_return += reward
+        self.episode_goals += goal
+        clock = self.goal_steps if c.timeout_resets_on_goal else self.episode_steps
+        truncated = not collision and (clock >= c.timeout or cut)
+        if goal:
+            # As NavWorlds: the goal changes in the same instant, so the scan and pose stay.
+            sim.draw_goals(self._everyone)
+            state[b:] = self._observe()[b:]
+            self.d0 = max(float(state[b + 1]), c.goal_distance)
+            self.goal_steps = 0
+        self.state = state
+        return reward, collision, truncated, goal
+
+
 class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
     """One TurtleBot3 navigating one world (stage 1-4 or any world `resolve_world` knows).
 
@@ -268,15 +444,15 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         `new_goal_on_reset` draws a fresh goal at every reset (default: only when asked)."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}: choose None or 'rgb_array'")
-        self._core = NavWorlds(
-            1, stage=stage, world=world, robot=robot, reward_stage=reward_stage, task=task,
-            lidar_noise=lidar_noise, physics_dt=physics_dt, threads=1,
+        self._core = OneWorld(
+            stage=stage, world=world, robot=robot, reward_stage=reward_stage, task=task,
+            lidar_noise=lidar_noise, physics_dt=physics_dt,
         )  # fmt: skip
         self.config = self._core.config
         """The task configuration in force."""
         self.world = self._core.world
         """The world the robot drives in."""
-        self.robot = self._core.batch.robot
+        self.robot = self._core.sim.robot
         """The robot's description."""
         self.observation_space = observation_space(self.config, self.world)
         self.action_space = gym.spaces.Discrete(self.config.n_actions)
@@ -288,13 +464,12 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         self._renderer: Any = None
 
     def _info(self) -> dict[str, Any]:
-        s = self._core.sensors
-        assert s is not None
+        sim = self._core.sim
         return {
-            "pose": s.odom_pose[0].copy(),
-            "true_pose": s.true_pose[0].copy(),
-            "goal": s.goal[0].copy(),
-            "sim_time": float(s.sim_time[0]),
+            "pose": sim.odom_pose.copy(),
+            "true_pose": np.array(sim.true_pose),
+            "goal": sim.goal.copy(),
+            "sim_time": sim.sim_time,
         }
 
     def reset(
@@ -304,13 +479,13 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         {"new_goal": True} (default: `new_goal_on_reset`); `seed` also restarts the random
         streams and the world's first goal (a fresh goal with new_goal)."""
         super().reset(seed=seed)
-        fresh = seed is not None or self._core.sensors is None
-        states = self._core.reset(
+        fresh = seed is not None or self._core.state is None
+        self._core.reset(
             self.np_random if fresh else None, _new_goal(options, self.new_goal_on_reset)
         )
         self._needs_reset = False
-        self._path = [self._core.sensors.true_pose[0, :2].copy()]
-        return normalize_state(states[0], self.config), self._info()
+        self._path = [self._core.sim.true_pose[:2]]
+        return self._core.observation(), self._info()
 
     def step(
         self, action: int | np.integer
@@ -318,28 +493,31 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         """One decision (0.2 s) at the action's fixed turn rate."""
         if self._needs_reset:
             raise gym.error.ResetNeeded("call reset() before step() (and after an episode ends)")
-        out = self._core.step(np.asarray([action]))
-        terminated, truncated = bool(out.terminated[0]), bool(out.truncated[0])
+        core = self._core
+        reward, terminated, truncated, goal = core.step(_action_index(action, self.config))
         info = {
-            "goal_reached": bool(out.goal_reached[0]),
+            "goal_reached": goal,
             "collision": terminated,
-            "physics_reset": bool(out.sensors.physics_reset[0]),
+            "physics_reset": core.sim.physics_reset,
             **self._info(),
         }
         if terminated or truncated:
-            info["episode"] = {k: v[0].item() for k, v in out.episode.items()}
+            info["episode"] = {
+                "r": core.episode_return,
+                "l": core.episode_steps,
+                "goals": core.episode_goals,
+            }
             self._needs_reset = True
-        self._path.append(out.sensors.true_pose[0, :2].copy())
-        obs = normalize_state(out.states[0], self.config)
-        return obs, float(out.reward[0]), terminated, truncated, info
+        self._path.append(core.sim.true_pose[:2])
+        return core.observation(), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:
         """A top-down RGB picture of the world, the robot, its scan, goal and path this episode."""
         if self.render_mode is None:
             return None
-        s = self._core.sensors
-        if s is None:
+        if self._core.state is None:
             raise gym.error.ResetNeeded("call reset() before render()")
+        sim = self._core.sim
         if self._renderer is None:
             from rnd3qn.simulator.render import (
                 TopdownRenderer,  # needs a GL context: only on demand
@@ -347,7 +525,7 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
 
             self._renderer = TopdownRenderer(self.world, self.robot, lidar=self._core.lidar)
         return self._renderer.render(
-            s.true_pose[0], s.ranges[0], s.goal[0], np.array(self._path), float(s.sim_time[0])
+            np.array(sim.true_pose), sim.ranges, sim.goal, np.array(self._path), sim.sim_time
         )
 
     def close(self) -> None:

@@ -412,6 +412,8 @@ class SingleWorld(BatchWorld):
         samples = set(self._odom_samples.tolist())
         self._sample_after = [k in samples for k in range(self.substeps)]
         self._contact_list = self._contact_adr.tolist()
+        self._left_adr, self._right_adr = self._wheel_adr.tolist()
+        self._site_xyz = tuple(self._site_local.tolist())
         self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
         beams = self.lidar.beams
         self._beam_cos_col = self._beam_cos[:, None].copy()
@@ -461,34 +463,35 @@ class SingleWorld(BatchWorld):
         if wheels is None:
             wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
             wheels = self._wheel_speeds[(v, omega)] = (float(wl), float(wr))
-        model, data = self.model, self._data
+        model, data, step = self.model, self._data, mujoco.mj_step
         data.ctrl[:] = wheels
         self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])
-        substeps = self.substeps
-        movers = self._mover_positions(np.arange(steps, steps + substeps)) if self._movers else None
-        sensordata, qpos = data.sensordata, data.qpos
-        left, right = self._wheel_adr.tolist()
-        warnings = int(data.warning.number.sum())
-        stopped = False
-        contact = False
+        sensordata, qpos, adrs = data.sensordata, data.qpos, self._contact_list
+        left, right = self._left_adr, self._right_adr
+        warnings = data.warning.number.tolist()
+        movers = None
+        if self._movers:
+            movers = self._mover_positions(np.arange(steps, steps + self.substeps))
+        contact = stopped = False
         samples = []
+        last = self.substeps - 1
         for k, sample in enumerate(self._sample_after):
-            if k == substeps - 1:
+            if k == last and last:
                 # The batch stops stepping a world whose warnings rose; only the last substep
                 # may raise one and still complete the decision.
-                stopped = int(data.warning.number.sum()) > warnings
+                stopped = data.warning.number.tolist() != warnings
             if movers is not None:
                 data.mocap_pos[:] = movers[k]
-            mujoco.mj_step(model, data)
+            step(model, data)
             if not contact:
-                for adr in self._contact_list:
+                for adr in adrs:
                     if sensordata[adr] > 0.0:
                         contact = True
             if sample:
-                samples.append((float(qpos[left]), float(qpos[right])))
+                samples.append((qpos[left], qpos[right]))
         self._update_odometry(samples)
-        steps += substeps
+        steps += self.substeps
         self._steps[0] = steps
         if stopped or round(data.time / self.physics_dt) != steps:
             log.warning("physics warning: worlds [0] reset")
@@ -498,7 +501,7 @@ class SingleWorld(BatchWorld):
             self.physics_resets += 1
             steps = 0
         self._contact[0] = self.contact = contact
-        if self._movers:
+        if movers is not None:
             self._mocap[0] = self._mover_positions(np.array([steps]))[0]
 
     def _update_odometry(self, samples: list[tuple[float, float]]) -> None:
@@ -510,34 +513,43 @@ class SingleWorld(BatchWorld):
         ds, dtheta, heading = [], [], []
         total = 0.0
         for k, (wl, wr) in enumerate(samples):
-            d_left, d_right = wl - last_left, wr - last_right
-            last_left, last_right = wl, wr
+            d_left, d_right = float(wl) - last_left, float(wr) - last_right
+            last_left, last_right = float(wl), float(wr)
             step = r * (d_right + d_left) / 2.0
             turn = r * (d_right - d_left) / separation
             total = turn if k == 0 else total + turn  # np.cumsum
             ds.append(step)
             dtheta.append(turn)
             heading.append((theta0 + total) - turn / 2.0)
+        # numpy's own cos and sin (they may differ from libm's in the last bit).
         angles = np.array(heading)
-        moves = np.array(ds)
-        x += float((moves * np.cos(angles)).sum())
-        y += float((moves * np.sin(angles)).sum())
+        if len(ds) < 8:  # numpy sums fewer than 8 terms in order (pairwise from 8 on)
+            x_moves = [a * b for a, b in zip(ds, np.cos(angles).tolist(), strict=True)]
+            y_moves = [a * b for a, b in zip(ds, np.sin(angles).tolist(), strict=True)]
+            dx, dy = x_moves[0], y_moves[0]
+            for k in range(1, len(ds)):
+                dx, dy = dx + x_moves[k], dy + y_moves[k]
+        else:
+            moves = np.array(ds)
+            dx = float((moves * np.cos(angles)).sum())
+            dy = float((moves * np.sin(angles)).sum())
         theta = theta0 + total
-        odom.pose[0] = (x, y, (theta + math.pi) % (2.0 * math.pi) - math.pi)  # wrap_angle
+        odom.pose[0] = (x + dx, y + dy, (theta + math.pi) % (2.0 * math.pi) - math.pi)
         odom.twist[0] = (ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt)
         odom._last_wheels[0] = (last_left, last_right)
 
     def _sense(self) -> None:
         """The scan and true pose from the current state: ``BatchWorld._observe`` for one world
-        (``Batch.ray`` runs mj_kinematics and casts each beam as mj_ray does)."""
-        model, data = self.model, self._data
+        (``Batch.ray`` runs mj_kinematics and casts each beam as mj_ray does), and
+        ``Lidar.measure`` for its one row."""
+        model, data, cfg = self.model, self._data, self.lidar
         mujoco.mj_kinematics(model, data)
         a = self._base_adr
         px, py, pz, w, x, y, z = data.qpos[a : a + 7].tolist()
         fx, fy, fz = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)
         lx, ly, lz = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)
         ux, uy, uz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
-        sx, sy, sz = self._site_local.tolist()
+        sx, sy, sz = self._site_xyz
         origin = self._origin
         origin[:] = (
             px + sx * fx + sy * lx + sz * ux,
@@ -546,14 +558,24 @@ class SingleWorld(BatchWorld):
         )
         self._forward[:] = (fx, fy, fz)
         self._left[:] = (lx, ly, lz)
+        directions, dist = self._directions, self._dist
         np.multiply(self._beam_cos_col, self._forward, out=self._along)
-        np.multiply(self._beam_sin_col, self._left, out=self._directions)
-        np.add(self._along, self._directions, out=self._directions)
+        np.multiply(self._beam_sin_col, self._left, out=directions)
+        np.add(self._along, directions, out=directions)
         mujoco.mj_multiRay(
             model, data, origin, self._flat_directions, self._lidar.geomgroup, 1, -1,
-            self._geomid, self._dist, None, self.lidar.beams, mujoco.mjMAXVAL,
+            self._geomid, dist, None, cfg.beams, mujoco.mjMAXVAL,
         )  # fmt: skip
-        self.ranges = self._lidar.measure(self._dist[None], self._lidar_rngs)[0]
+        ranges = self._lidar_rngs[0].standard_normal(cfg.beams)
+        if cfg.noise_rel > 0.0:
+            ranges *= np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
+        else:
+            ranges *= cfg.noise_std
+        ranges += dist
+        valid = dist >= 0.0
+        valid &= ranges >= cfg.range_min
+        valid &= ranges <= cfg.range_max
+        self.ranges = np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
         self.true_pose = (px, py, float(np.arctan2(fy, fx)))
 
     def _reset_worlds(self, mask: np.ndarray) -> None:
