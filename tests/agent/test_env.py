@@ -7,6 +7,7 @@ import math
 import subprocess
 import sys
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -273,3 +274,90 @@ def test_vector_of_one_matches_single_env() -> None:
         assert (r_v[0], term_v[0], trunc_v[0]) == (r_s, term_s, trunc_s)
         if term_s or trunc_s:
             break
+
+
+def seeking_action(obs: np.ndarray, config: TaskConfig, rng: np.random.Generator) -> int:
+    """Turn towards the goal (so that goals are reached too), with a random action now and then."""
+    if rng.random() < 0.6:
+        return int(rng.integers(5))
+    heading = float(obs[config.beams]) * (math.pi if config.normalize_inputs else 1.0)
+    return int(np.clip(round(2 - heading / 0.4), 0, 4))
+
+
+@pytest.mark.parametrize(
+    ("stage", "robot", "task"),
+    [
+        (1, "burger", {"timeout": 80}),
+        (2, "waffle_pi", {"reward": "potential", "normalize_inputs": True}),
+        (3, "burger", {"reward": "sparse", "round_state": False, "timeout": 40}),
+        (4, "waffle_pi", {"timeout_resets_on_goal": False, "timeout": 60}),
+    ],
+)
+def test_single_env_equals_the_batch_path_bit_for_bit(
+    stage: int, robot: str, task: dict[str, object]
+) -> None:
+    # The single env's scalar path (OneWorld on a SingleWorld) against the vector env of one
+    # world (NavWorlds on a BatchWorld): every observation, reward, flag and info array equal
+    # in every bit over a seeded rollout with collisions, goals, timeouts and reset options.
+    single = TurtleBot3NavEnv(stage=stage, robot=robot, task=task)
+    vector = TurtleBot3NavVectorEnv(1, stage=stage, robot=robot, task=task, threads=1)
+    obs_s, info_s = single.reset(seed=stage)
+    obs_v, info_v = vector.reset(seed=stage)
+    rng = np.random.default_rng(stage)
+    counts = {"goal": 0, "end": 0, "new_goal": 0}
+    ended = False
+    for _ in range(600):
+        if ended and counts["end"] % 2 == 0:  # every other end: a reset drawing a fresh goal
+            options = {"new_goal": True}
+            obs_s, info_s = single.reset(options=options)
+            obs_v, info_v = vector.reset(options=options)
+            reward_s, flags_s, reward_v, flags_v = 0.0, (False, False), 0.0, (False, False)
+            counts["new_goal"] += 1
+        elif ended:  # the vector env's autoreset is the single env's reset()
+            action = seeking_action(obs_s, single.config, rng)
+            obs_s, info_s = single.reset()
+            obs_v, reward, terminated, truncated, info_v = vector.step(np.array([action]))
+            assert not info_v["stepped"][0]
+            reward_s, flags_s = 0.0, (False, False)
+            reward_v, flags_v = float(reward[0]), (bool(terminated[0]), bool(truncated[0]))
+        else:
+            action = seeking_action(obs_s, single.config, rng)
+            obs_s, reward_s, *flags_s, info_s = single.step(action)
+            obs_v, reward, terminated, truncated, info_v = vector.step(np.array([action]))
+            reward_v, flags_v = float(reward[0]), (bool(terminated[0]), bool(truncated[0]))
+            assert info_s["goal_reached"] == info_v["goal_reached"][0]
+            assert info_s["collision"] == info_v["collision"][0]
+            assert info_s["physics_reset"] == info_v["physics_reset"][0]
+            counts["goal"] += info_s["goal_reached"]
+            if any(flags_s):
+                counts["end"] += 1
+                assert info_s["episode"] == {k: v[0].item() for k, v in info_v["episode"].items()}
+        ended = any(flags_s)
+        assert obs_s.dtype == obs_v.dtype and obs_s.tobytes() == obs_v[0].tobytes()
+        assert np.float64(reward_s).tobytes() == np.float64(reward_v).tobytes()
+        assert tuple(flags_s) == tuple(flags_v)
+        for key in ("pose", "true_pose", "goal"):
+            assert info_s[key].tobytes() == info_v[key][0].tobytes(), key
+        assert info_s["sim_time"] == info_v["sim_time"][0]
+    assert counts["goal"] >= 1 and counts["end"] >= 3 and counts["new_goal"] >= 1, counts
+
+
+def test_single_env_physics_reset_as_the_batch_path(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
+    single = TurtleBot3NavEnv(stage=3)
+    vector = TurtleBot3NavVectorEnv(1, stage=3, threads=1)
+    single.reset(seed=5)
+    vector.reset(seed=5)
+    for _ in range(3):
+        single.step(1)
+        vector.step(np.array([1]))
+    single._core.sim._data.qvel[:] = 1e30  # MuJoCo resets a world with a huge qvel
+    vector._core.batch._batch.bind("qvel")[0, :] = 1e30
+    obs_s, reward_s, terminated_s, truncated_s, info_s = single.step(1)
+    obs_v, reward_v, terminated_v, truncated_v, info_v = vector.step(np.array([1]))
+    assert info_s["physics_reset"] and info_v["physics_reset"][0]
+    assert (reward_s, terminated_s, truncated_s) == (0.0, False, True)
+    assert (reward_v[0], terminated_v[0], truncated_v[0]) == (0.0, False, True)
+    assert obs_s.tobytes() == obs_v[0].tobytes() and info_s["sim_time"] == 0.0

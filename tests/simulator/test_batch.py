@@ -6,8 +6,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rnd3qn.simulator.batch import BatchWorld
-from rnd3qn.simulator.worlds import stage
+from rnd3qn.simulator.batch import BatchWorld, SingleWorld
+from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.worlds import Pose2D, stage
 from rnd3qn.wire.train import SensorBatch
 
 
@@ -196,3 +197,50 @@ def test_bad_arguments_fail_clearly() -> None:
         world.step(0.0, 0.0, reset=np.array([0, 1]))
     with pytest.raises(ValueError, match="out of range"):
         world.set_goal(2, (0.0, 0.0))
+
+
+@pytest.mark.parametrize("number", [2, 3])
+def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
+    # SingleWorld (a plain MjData, scalar odometry and pose) against BatchWorld with N = 1,
+    # through the common API: reset, step with every flag, a placed episode, the fast advance.
+    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5)
+    single = SingleWorld(stage(number), "waffle_pi", seed=5)
+    _assert_same(_run(batch, 40), _run(single, 40))
+    episode = Episode(start=Pose2D(0.5, -0.5, 1.0), goal=(-1.0, 1.0), seed=3)
+    for world in (batch, single):
+        world.place([0], [episode])
+    hold = np.ones(1, dtype=bool)
+    _assert_same([batch.step(0.0, 0.0, hold=hold)], [single.step(0.0, 0.0, hold=hold)])
+    for omega in (1.5, 0.75, 0.0, -0.75, -1.5, 0.0):
+        sensed = batch.step(0.15, omega)
+        single.advance(0.15, omega)
+        fast = SensorBatch(
+            ranges=single.ranges[None],
+            odom_pose=single.odom_pose[None],
+            odom_twist=single._odom.twist,
+            true_pose=np.array([single.true_pose]),
+            goal=single.goal[None],
+            contact=np.array([single.contact]),
+            sim_time=np.array([single.sim_time]),
+            mover_xy=single._mocap[:, single._mocap_ids, :2],
+            physics_reset=np.array([single.physics_reset]),
+        )
+        _assert_same([sensed], [fast])
+    _assert_same([batch.step(0.15, 0.3)], [single.step(0.15, 0.3)])
+    np.testing.assert_array_equal(batch.data(0).qpos, single.data(0).qpos)
+
+
+def test_single_world_resets_unstable_physics(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
+    single = SingleWorld(stage(3), "burger", seed=4)
+    single.reset()
+    single.advance(0.15, 0.75)
+    single._data.qvel[:] = 1e30
+    hit = single.step(0.15, 0.0)
+    assert hit.physics_reset[0] and single.physics_resets == 1 and hit.sim_time[0] == 0.0
+    spawn = stage(3).spawn
+    np.testing.assert_array_equal(hit.odom_pose[0], [spawn.x, spawn.y, spawn.yaw])
+    single.advance(0.15, 0.0)
+    assert not single.physics_reset and single.sim_time == pytest.approx(0.2)
