@@ -1,7 +1,9 @@
 """Gymnasium envs of the navigation task on the MuJoCo TurtleBot3 simulator.
 
-`TurtleBot3NavEnv` is one world, `TurtleBot3NavVectorEnv` N worlds stepped together through one
-`simulator.batch.BatchWorld` (next-step autoreset). Both put `core.task` on top of the
+`TurtleBot3NavEnv` is one world (`OneWorld` on a `simulator.batch.SingleWorld`: scalar math, at
+the physics' speed), `TurtleBot3NavVectorEnv` N worlds stepped together through one
+`simulator.batch.BatchWorld` (`NavWorlds`, next-step autoreset); the two give the same numbers
+bit for bit. Both put `core.task` on top of the
 simulator's raw sensors: the simulator knows physics, spawns and goals, the task computes state,
 reward and episode ends (docs/architecture.md, "One task module").
 
@@ -101,6 +103,20 @@ def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
     return lidar
 
 
+def _setup(
+    stage: int | None,
+    world: str | World | None,
+    reward_stage: int | None,
+    task: TaskConfig | Mapping[str, Any] | None,
+    lidar_noise: float | None,
+) -> tuple[World, TaskConfig, LidarConfig]:
+    """The world, the task (reward profile, cleaning, timeout) and the lidar of an env's
+    options."""
+    resolved, profile = _resolve(stage, world, reward_stage)
+    config = _task_config(task, profile, reward_stage)
+    return resolved, config, _lidar_config(config, lidar_noise)
+
+
 def observation_space(config: TaskConfig, world: World) -> gym.spaces.Box:
     """Box of one policy input: ranges [0, range_max], heading [-pi, pi], distance [0, twice the
     arena's diagonal], smallest range [0, range_max], index [0, beams - 1] (scaled when inputs
@@ -167,10 +183,8 @@ class NavWorlds:
         physics_dt: float | None = None,
         threads: int | None = None,
     ) -> None:
-        self.world, profile = _resolve(stage, world, reward_stage)
-        self.config = _task_config(task, profile, reward_stage)
-        """The task: reward profile, cleaning, timeout."""
-        self.lidar = _lidar_config(self.config, lidar_noise)
+        self.world, self.config, self.lidar = _setup(stage, world, reward_stage, task, lidar_noise)
+        """The world, the task (reward profile, cleaning, timeout) and the lidar."""
         self.batch = BatchWorld(
             self.world, robot, num_worlds, seed=0, lidar=self.lidar, physics_dt=physics_dt,
             threads=threads,
@@ -273,21 +287,16 @@ class OneWorld:
 
     def __init__(
         self,
-        *,
-        stage: int | None = None,
-        world: str | World | None = None,
-        robot: str = "waffle_pi",
-        reward_stage: int | None = None,
-        task: TaskConfig | Mapping[str, Any] | None = None,
-        lidar_noise: float | None = None,
+        world: World,
+        config: TaskConfig,
+        lidar: LidarConfig,
+        robot: str,
         physics_dt: float | None = None,
     ) -> None:
-        self.world, profile = _resolve(stage, world, reward_stage)
-        self.config = _task_config(task, profile, reward_stage)
-        """The task: reward profile, cleaning, timeout."""
-        self.lidar = _lidar_config(self.config, lidar_noise)
-        self.sim = SingleWorld(self.world, robot, seed=0, lidar=self.lidar, physics_dt=physics_dt)
-        c = self.config
+        """The pieces as `_setup` resolves them."""
+        self.world, self.config, self.lidar = world, config, lidar
+        self.sim = SingleWorld(world, robot, seed=0, lidar=lidar, physics_dt=physics_dt)
+        c = config
         v, omega = action_to_twist(np.arange(c.n_actions), c)
         self._twists = list(zip(v.tolist(), omega.tolist(), strict=True))
         scale = input_scale(c)
@@ -445,9 +454,8 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}: choose None or 'rgb_array'")
         self._core = OneWorld(
-            stage=stage, world=world, robot=robot, reward_stage=reward_stage, task=task,
-            lidar_noise=lidar_noise, physics_dt=physics_dt,
-        )  # fmt: skip
+            *_setup(stage, world, reward_stage, task, lidar_noise), robot, physics_dt
+        )
         self.config = self._core.config
         """The task configuration in force."""
         self.world = self._core.world

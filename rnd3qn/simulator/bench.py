@@ -6,13 +6,17 @@
 - vector env: the same through the Gymnasium vector env (state, reward, autoreset included);
 - ratio: batch cost per world-decision over the raw physics cost of its substeps;
 - one env: `TurtleBot3NavEnv` steps per second (what SB3 and CleanRL users run: random actions,
-  `reset()` at every episode end), and that rate over the raw physics' decisions per second.
+  `reset()` at every episode end), and that rate over the raw physics' decisions per second;
+  the raw physics and the one env take turns, repeat by repeat, so load from other jobs slows
+  both alike.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -21,6 +25,9 @@ from rnd3qn.bench import emit, machine, print_table
 from rnd3qn.config import parse
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.worlds import stage
+
+if TYPE_CHECKING:
+    from rnd3qn.agent.env import TurtleBot3NavEnv
 
 
 @dataclass
@@ -47,18 +54,26 @@ class SimBenchConfig:
             raise ValueError("--seconds must be > 0 and --repeats >= 1")
 
 
-def _median_rate(run, seconds: float, repeats: int) -> float:
-    """Median over `repeats` of (work units done / elapsed) for `run(budget) -> units`."""
-    rates = []
+def _rates(runs: list[Callable[[float], int]], seconds: float, repeats: int) -> list[list[float]]:
+    """(work units done / elapsed) of each `run(budget) -> units`, `repeats` times, the runs
+    taking turns, so that a machine whose speed drifts (shared with other jobs) slows them
+    alike."""
+    rates: list[list[float]] = [[] for _ in runs]
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        units = run(seconds)
-        rates.append(units / (time.perf_counter() - t0))
-    return float(np.median(rates))
+        for run, out in zip(runs, rates, strict=True):
+            t0 = time.perf_counter()
+            units = run(seconds)
+            out.append(units / (time.perf_counter() - t0))
+    return rates
 
 
-def raw_step_rate(model: mujoco.MjModel, seconds: float, repeats: int) -> float:
-    """mj_step calls per second on one core with the wheels turning."""
+def _median_rate(run: Callable[[float], int], seconds: float, repeats: int) -> float:
+    """Median over `repeats` of (work units done / elapsed) for `run(budget) -> units`."""
+    return float(np.median(_rates([run], seconds, repeats)[0]))
+
+
+def raw_steps(model: mujoco.MjModel) -> Callable[[float], int]:
+    """A run of mj_step calls on one core with the wheels turning."""
     data = mujoco.MjData(model)
     data.ctrl[:] = 5.0
 
@@ -70,7 +85,7 @@ def raw_step_rate(model: mujoco.MjModel, seconds: float, repeats: int) -> float:
             steps += 100
         return steps
 
-    return _median_rate(run, seconds, repeats)
+    return run
 
 
 def batch_rate(sim: BatchWorld, seconds: float, repeats: int, seed: int = 0) -> float:
@@ -113,13 +128,10 @@ def vector_env_rate(stage_number: int, robot: str, n: int, seconds: float, repea
         env.close()
 
 
-def one_env_rate(stage_number: int, robot: str, seconds: float, repeats: int) -> float:
-    """Env steps per second of one `TurtleBot3NavEnv` (a reset after every episode end)."""
-    from rnd3qn.agent.env import TurtleBot3NavEnv
-
-    env = TurtleBot3NavEnv(stage=stage_number, robot=robot)
+def one_env_steps(env: TurtleBot3NavEnv) -> Callable[[float], int]:
+    """A run of `TurtleBot3NavEnv` steps, random actions, a reset after every episode end."""
     env.reset(seed=0)
-    actions = np.random.default_rng(0).integers(0, 5, 1_000).tolist()
+    actions = np.random.default_rng(0).integers(0, 5, 100).tolist()
 
     def run(budget: float) -> int:
         steps, end = 0, time.perf_counter() + budget
@@ -131,19 +143,24 @@ def one_env_rate(stage_number: int, robot: str, seconds: float, repeats: int) ->
             steps += len(actions)
         return steps
 
-    try:
-        return _median_rate(run, seconds, repeats)
-    finally:
-        env.close()
+    return run
 
 
 def main(argv: list[str]) -> int:
     cfg = parse(SimBenchConfig, argv, "rnd3qn bench sim", SimBenchConfig.__doc__)
     world = stage(cfg.stage)
+    from rnd3qn.agent.env import TurtleBot3NavEnv
+
     probe = BatchWorld(world, cfg.robot, 1, seed=0)
-    raw = raw_step_rate(probe.model, cfg.seconds, cfg.repeats)
+    env = TurtleBot3NavEnv(stage=cfg.stage, robot=cfg.robot)
+    try:
+        raw_rates, env_rates = _rates(
+            [raw_steps(probe.model), one_env_steps(env)], cfg.seconds, cfg.repeats
+        )
+    finally:
+        env.close()
+    raw, one_env = float(np.median(raw_rates)), float(np.median(env_rates))
     substeps = probe.substeps
-    one_env = one_env_rate(cfg.stage, cfg.robot, cfg.seconds, cfg.repeats)
     rows, results = [], []
     for n in cfg.worlds:
         sim = BatchWorld(world, cfg.robot, n, seed=0)
@@ -174,6 +191,9 @@ def main(argv: list[str]) -> int:
         "raw_mj_step_per_s_one_core": raw,
         "one_env_steps_per_s": one_env,
         "one_env_over_raw_physics": one_env / (raw / substeps),
+        "one_env_over_raw_physics_per_repeat": [
+            e / (r / substeps) for r, e in zip(raw_rates, env_rates, strict=True)
+        ],
         "results": results,
         "machine": machine(),
     }
@@ -181,9 +201,10 @@ def main(argv: list[str]) -> int:
         f"raw mj_step: {raw:,.0f} steps/s on one core "
         f"({substeps} substeps of {probe.physics_dt} s per 0.2 s decision)"
     )
+    per_repeat = ", ".join(f"{r:.2f}" for r in result["one_env_over_raw_physics_per_repeat"])
     print(
         f"one env (TurtleBot3NavEnv): {one_env:,.0f} steps/s = {one_env / (raw / substeps):.2f} "
-        f"of the raw physics' {raw / substeps:,.0f} decisions/s"
+        f"of the raw physics' {raw / substeps:,.0f} decisions/s (per repeat: {per_repeat})"
     )
     print_table(
         f"stage {cfg.stage}, {cfg.robot}, {probe.lidar.beams} beams (median of {cfg.repeats} x "
