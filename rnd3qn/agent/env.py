@@ -1,7 +1,7 @@
 """Gymnasium envs of the navigation task on the MuJoCo TurtleBot3 simulator.
 
-`TurtleBot3NavEnv` is one world (`OneWorld` on a `simulator.batch.SingleWorld`: scalar math, at
-the physics' speed), `TurtleBot3NavVectorEnv` N worlds stepped together through one
+`TurtleBot3NavEnv` is one world (`SingleNavWorld` on a `simulator.batch.SingleWorld`, scalar
+math), `TurtleBot3NavVectorEnv` N worlds stepped together through one
 `simulator.batch.BatchWorld` (`NavWorlds`, next-step autoreset); the two give the same numbers
 bit for bit. Both put `core.task` on top of the
 simulator's raw sensors: the simulator knows physics, spawns and goals, the task computes state,
@@ -277,7 +277,7 @@ def _round2(value: float) -> float:
     return (whole if whole else math.copysign(0.0, scaled)) / 100.0
 
 
-class OneWorld:
+class SingleNavWorld:
     """The task on one `SingleWorld`: what `NavWorlds(1)` computes, bit for bit, in scalar math
     (`build_states` and `TaskTracker.step` for one world, term by term), the single env's core.
 
@@ -453,7 +453,7 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         `new_goal_on_reset` draws a fresh goal at every reset (default: only when asked)."""
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"unknown render_mode {render_mode!r}: choose None or 'rgb_array'")
-        self._core = OneWorld(
+        self._core = SingleNavWorld(
             *_setup(stage, world, reward_stage, task, lidar_noise), robot, physics_dt
         )
         self.config = self._core.config

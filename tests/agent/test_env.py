@@ -296,7 +296,7 @@ def seeking_action(obs: np.ndarray, config: TaskConfig, rng: np.random.Generator
 def test_single_env_equals_the_batch_path_bit_for_bit(
     stage: int, robot: str, task: dict[str, object]
 ) -> None:
-    # The single env's scalar path (OneWorld on a SingleWorld) against the vector env of one
+    # The single env's scalar path (SingleNavWorld on a SingleWorld) against the vector env of one
     # world (NavWorlds on a BatchWorld): every observation, reward, flag and info array equal
     # in every bit over a seeded rollout with collisions, goals, timeouts and reset options.
     single = TurtleBot3NavEnv(stage=stage, robot=robot, task=task)
