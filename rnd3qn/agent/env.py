@@ -273,6 +273,8 @@ def _action_index(action: Any, config: TaskConfig) -> int:
 def _round2(value: float) -> float:
     """np.round(value, 2) for one float, as numpy computes it: x 100, rint, / 100."""
     scaled = value * 100.0
+    if not math.isfinite(scaled):
+        return scaled / 100.0  # inf and NaN as numpy leaves them (round() would raise)
     whole = float(round(scaled))  # round half to even, as rint
     return (whole if whole else math.copysign(0.0, scaled)) / 100.0
 

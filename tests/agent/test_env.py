@@ -361,3 +361,18 @@ def test_single_env_physics_reset_as_the_batch_path(
     assert (reward_s, terminated_s, truncated_s) == (0.0, False, True)
     assert (reward_v[0], terminated_v[0], truncated_v[0]) == (0.0, False, True)
     assert obs_s.tobytes() == obs_v[0].tobytes() and info_s["sim_time"] == 0.0
+
+
+def test_single_env_actions_are_checked() -> None:
+    env = TurtleBot3NavEnv(stage=2)
+    env.reset(seed=0)
+    env.step(np.int64(1))
+    env.step(np.array(3))  # a 0-d array, as some wrappers pass one
+    with pytest.raises(ValueError, match=r"actions must be in 0\.\.4"):
+        env.step(5)
+    with pytest.raises(ValueError, match="actions must be integers"):
+        env.step(1.5)
+    with pytest.raises(ValueError, match="actions must be integers"):
+        env.step(True)
+    with pytest.raises(ValueError, match="one integer"):
+        env.step(np.array([1, 2]))
