@@ -416,12 +416,12 @@ class SingleWorld(BatchWorld):
         self._site_xyz = tuple(self._site_local.tolist())
         self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
         beams = self.lidar.beams
-        self._beam_cos_col = self._beam_cos[:, None].copy()
-        self._beam_sin_col = self._beam_sin[:, None].copy()
-        self._forward = np.zeros(3)
-        self._left = np.zeros(3)
+        # Beam i's direction is cos_i * forward + sin_i * left: both products in one call.
+        self._beam_trig = np.stack([self._beam_cos, self._beam_sin])[:, :, None]
+        self._axes = np.zeros((2, 1, 3))
+        self._flat_axes = self._axes.reshape(-1)
+        self._products = np.zeros((2, beams, 3))
         self._origin = np.zeros(3)
-        self._along = np.zeros((beams, 3))
         self._directions = np.zeros((beams, 3))
         self._flat_directions = self._directions.reshape(-1)
         self._dist = np.zeros(beams)
@@ -556,12 +556,10 @@ class SingleWorld(BatchWorld):
             py + sx * fy + sy * ly + sz * uy,
             pz + sx * fz + sy * lz + sz * uz,
         )
-        self._forward[:] = (fx, fy, fz)
-        self._left[:] = (lx, ly, lz)
-        directions, dist = self._directions, self._dist
-        np.multiply(self._beam_cos_col, self._forward, out=self._along)
-        np.multiply(self._beam_sin_col, self._left, out=directions)
-        np.add(self._along, directions, out=directions)
+        self._flat_axes[:] = (fx, fy, fz, lx, ly, lz)
+        products, dist = self._products, self._dist
+        np.multiply(self._beam_trig, self._axes, out=products)
+        np.add(products[0], products[1], out=self._directions)
         mujoco.mj_multiRay(
             model, data, origin, self._flat_directions, self._lidar.geomgroup, 1, -1,
             self._geomid, dist, None, cfg.beams, mujoco.mjMAXVAL,
