@@ -71,6 +71,11 @@ COMMANDS: dict[str, Command] = {
     ),
     "record": Command("rnd3qn.recordings.recorder", "write everything under a namespace to MCAP"),
     "view": Command("rnd3qn.recordings.view", "show an MCAP session in Rerun", "train"),
+    "replay": Command(
+        "rnd3qn.agent.session_replay",
+        "a recorded session through ONNX policies: agreement, what-if, --sensor-report",
+        "train",
+    ),
 }
 
 

@@ -61,7 +61,8 @@ from rnd3qn.core.task import (
 from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
-from rnd3qn.wire.codec import RejectedInput, encode, validate_point
+from rnd3qn.wire.codec import RejectedInput, decode, encode, validate_point
+from rnd3qn.wire.keys import Keys
 from rnd3qn.wire.ratelog import RateLimitedLog
 from rnd3qn.wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
 
@@ -307,6 +308,32 @@ class Driver:
         return Decision(v, omega, "driving", scan.stamp_ns, action, state)
 
 
+def input_types(keys: Keys) -> dict[str, str]:
+    """The keys a drive takes its inputs from, with their message types."""
+    return {
+        keys.scan: types.LASER_SCAN,
+        keys.odom: types.ODOMETRY,
+        keys.goal_pose: types.POSE_STAMPED,
+        keys.estop: types.BOOL,
+    }
+
+
+def apply_input(driver: Driver, keys: Keys, key: str, msg: Any) -> Decision | None:
+    """Hand one input message (on `key`, one of `input_types`) to the driver, as the drive does:
+    the decision on a scan, None for the other inputs. RejectedInput for an unusable message.
+    `DriveNode` and `rnd3qn replay` both feed the driver through here."""
+    if key == keys.scan:
+        driver.on_scan(msg)
+        return driver.decide(new_scan=True)
+    if key == keys.odom:
+        driver.on_odom(msg)
+    elif key == keys.goal_pose:
+        driver.set_goal(*robot_msgs.goal_values(msg))
+    elif key == keys.estop:
+        driver.set_estop(msg.data)
+    return None
+
+
 def command_payload(decision: Decision) -> bytes:
     """The CDR TwistStamped of a decision (header stamp = the scan's)."""
     return encode(robot_msgs.twist_stamped(decision.v, decision.omega, stamp_ns=decision.stamp_ns))
@@ -362,32 +389,34 @@ class DriveNode:
         self._scan_ready = threading.Event()
         self._publishing = threading.Lock()  # scans (Zenoh thread) and stops (loop) both publish
         self.status = ""
-        self._subs = [
-            # A RejectedInput raised by a handler is counted by the node under its reason.
-            node.subscribe(keys.scan, types.LASER_SCAN, lambda m, _: self._on_scan(m)),
-            node.subscribe(keys.odom, types.ODOMETRY, lambda m, _: self._on_odom(m)),
-            node.subscribe(keys.goal_pose, types.POSE_STAMPED, lambda m, _: self._on_goal(m)),
-            node.subscribe(keys.estop, types.BOOL, lambda m, _: driver.set_estop(m.data)),
-        ]
+        self._inputs = input_types(keys)
+        # One subscription for every input: Zenoh runs each subscriber's callbacks on a thread
+        # of its own, so with one per key a scan and the odometry sent with it would reach the
+        # driver in either order. One stream has one order, the one the session's recording
+        # (another namespace subscriber) holds, from which `rnd3qn replay` rebuilds each state.
+        # A DecodeError or RejectedInput is counted by the node under its reason.
+        self._subs = [node.subscribe_raw(keys.everything, self._on_sample)]
 
-    def _on_scan(self, msg: Any) -> None:
-        # Decide right here, on the Zenoh thread that delivered the scan: handing it to the loop
-        # thread would add a thread wake-up to every scan -> cmd_vel.
-        # The loop is told only after cmd_vel is out, so its wake-up does not compete for the GIL.
-        self.cadence.arrived(self.driver.clock())
-        self.driver.on_scan(msg)
-        decision = self.driver.decide(new_scan=True)
+    def _on_sample(self, sample: Any) -> None:
+        key = str(sample.key_expr)
+        typename = self._inputs.get(key)
+        if typename is None:
+            return  # not an input (the drive's own cmd_vel, the bridge's other topics)
+        msg = decode(sample.payload, typename)
+        if key == self.node.keys.scan:
+            self.cadence.arrived(self.driver.clock())
+        # A scan is decided right here, on the Zenoh thread that delivered it: handing it to the
+        # loop thread would add a thread wake-up to every scan -> cmd_vel.
+        decision = apply_input(self.driver, self.node.keys, key, msg)
         if decision is not None:
             self.publish(decision)
-        self._scan_ready.set()
-
-    def _on_odom(self, msg: Any) -> None:
-        self.driver.on_odom(msg)
-
-    def _on_goal(self, msg: Any) -> None:
-        x, y = robot_msgs.goal_values(msg)
-        self.driver.set_goal(x, y)
-        self._events("goal", f"goal ({x:.2f}, {y:.2f})")
+        if key == self.node.keys.scan:
+            # The loop is told only after cmd_vel is out, so its wake-up does not compete for
+            # the GIL.
+            self._scan_ready.set()
+        elif key == self.node.keys.goal_pose and self.driver.goal is not None:
+            x, y = self.driver.goal
+            self._events("goal", f"goal ({x:.2f}, {y:.2f})")
 
     def publish(self, decision: Decision) -> None:
         """Send one command (TwistStamped, header stamp = the scan's)."""
@@ -528,17 +557,20 @@ def main(argv: list[str]) -> int:
         driver.set_goal(*parse_goal(cfg.goal))
 
     def body(node: Node) -> int:
-        drive = DriveNode(node, driver, prewarm=cfg.prewarm)
-        drive.log(
-            f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
-            f"{policy.training_steps} updates), namespace {node.keys.ns}"
-        )
-        if cfg.resample != "nearest":
-            drive.log(
-                f"--resample {cfg.resample}: each state beam is its sector's minimum, shorter "
-                "than the single rays the model saw in training (those match --resample nearest)"
-            )
+        # Recording starts before the drive subscribes, so that the file holds every message the
+        # drive decided on: `rnd3qn replay` rebuilds its decisions from them.
         with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
+            drive = DriveNode(node, driver, prewarm=cfg.prewarm)
+            drive.log(
+                f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
+                f"{policy.training_steps} updates), namespace {node.keys.ns}"
+            )
+            if cfg.resample != "nearest":
+                drive.log(
+                    f"--resample {cfg.resample}: each state beam is its sector's minimum, "
+                    "shorter than the single rays the model saw in training (those match "
+                    "--resample nearest)"
+                )
             drive.run(node.stop)
         drive.log(f"{driver.decisions} decisions, {drive.warm_ups} warm-ups; {node.drops}")
         return 0

@@ -192,14 +192,16 @@ def rehearse(
     sim_id: str = "rehearsal",
     startup_timeout: float = 60.0,
     log: Callable[[str], None] | None = None,
+    drive_run_dir: Path | None = None,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
     """Run the fixed set of `episodes` episodes that `agent.evaluate.evaluate` runs for the same
     (world or stage, seed, first_goal); returns what it returns.
 
     Starts `rnd3qn sim --realtime` (the world, robot, `pace` sim seconds per wall second) and
     `rnd3qn drive` as child processes reaching the router of `session_cfg` (which must be
-    running), in its namespace; stops them at the end. RuntimeError if one of them dies, the sim
-    goes silent or runs another world; PolicyError for a model the drive would refuse.
+    running), in its namespace; stops them at the end. With `drive_run_dir` the drive records
+    its session there (`recording.mcap`, for `rnd3qn replay`). RuntimeError if one of them dies,
+    the sim goes silent or runs another world; PolicyError for a model the drive would refuse.
     """
     from rnd3qn.simulator.episodes import draw_episodes
 
@@ -218,7 +220,9 @@ def rehearse(
     task = policy_task(policy, profile)
     zenoh_args = _zenoh_args(session_cfg)
     where = ["--world", world] if world is not None else ["--stage", str(stage)]
-    # Scored into the eval's files: the children do not each leave a recorded run folder.
+    # Scored into the eval's files: the children do not each leave a recorded run folder,
+    # unless the drive's recording is asked for.
+    drive_record = ["--no-record"] if drive_run_dir is None else ["--run-dir", str(drive_run_dir)]
     sim = _Child(
         "sim",
         ["sim", "--realtime", *where, "--robot", robot, "--seed", str(seed),
@@ -227,7 +231,7 @@ def rehearse(
     drive = _Child(
         "drive",
         ["drive", "--model", str(model), "--robot", robot,
-         "--stop-distance", repr(task.collision_distance), "--no-record", *zenoh_args],
+         "--stop-distance", repr(task.collision_distance), *drive_record, *zenoh_args],
     )  # fmt: skip
     with _children([sim, drive]), open_node(session_cfg, "rehearsal", sim_id) as node:
         plane = _Plane(node, task)

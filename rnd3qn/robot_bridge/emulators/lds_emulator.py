@@ -11,6 +11,8 @@ profile is given the way a driver publishes it: ``profile[i]`` is the range in m
   and end angle exactly as the driver does, and each raw distance is chosen so that, after the
   driver's clockwise -> counter-clockwise flip and parallax correction, the point lands on the
   profile (linear interpolation between whole degrees; nearest degree next to a 0 = no return).
+  Like the sensor (range 160-8000 mm, EM-L2) it measures nothing closer than
+  `LD08_MIN_RANGE_MM`: such a point is sent as distance 0, which the driver drops.
 
 Fault knobs (:class:`LdsFaults`) corrupt, break or truncate packets; :meth:`unplug` closes the pty.
 """
@@ -44,6 +46,8 @@ from rnd3qn.robot_bridge.lidar_lds import (
 )
 
 _MAX_MM = 0xFFFF
+LD08_MIN_RANGE_MM = 160
+"""The LD08's shortest measured distance (EM-L2: 160-8000 mm); closer targets read 0."""
 
 
 def profile_mm(profile: np.ndarray | list[float]) -> np.ndarray:
@@ -150,7 +154,8 @@ class Lds02Stream:
         ccw = 360.0 - raw_deg
         raw = zeros
         for _ in range(4):
-            raw = ld08_raw_distance(np.rint(_profile_at(self.p_mm, ccw)).astype(np.int64))
+            true_mm = np.rint(_profile_at(self.p_mm, ccw)).astype(np.int64)
+            raw = ld08_raw_distance(np.where(true_mm < LD08_MIN_RANGE_MM, 0, true_mm))
             valid = raw > 0
             if valid.any():
                 ccw = ccw.copy()
