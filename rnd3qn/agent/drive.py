@@ -2,8 +2,10 @@
 
     rnd3qn drive --model policy.onnx --goal 1.0,0.5 [--robot waffle_pi] [--namespace tb3]
 
-It subscribes `<ns>/scan` and `<ns>/odom`, takes goals from `--goal` and `<ns>/goal_pose`
-(a point in the odometry frame; a new one replaces the old), and on every scan builds the state
+It takes `<ns>/scan` and `<ns>/odom`, goals from `--goal` and `<ns>/goal_pose` (a point in the
+odometry frame; a new one replaces the old) and `<ns>/estop` through one subscription on the
+namespace, so that it sees them in one order, the order its recording holds (`rnd3qn replay`
+rebuilds every decision from it). On every scan it builds the state
 with the training task module (`core.task`: the dense scan resampled to the training beam
 directions, cleaned with the range handling the model's metadata names), runs the network and
 publishes the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header

@@ -616,7 +616,12 @@ def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.nd
     data = _sensor_data(recording)
     if not data.ranges:
         raise RecordingError(f"{recording.path}: holds no usable LaserScan to report on")
-    source, reference = _reference_lidar(recording)
+    source, lidar_fields = _reference_lidar(recording)
+    # JSON has no infinity (LidarConfig's noise_rel_from is inf when the noise is absolute).
+    reference = {
+        k: None if isinstance(v, float) and not math.isfinite(v) else v
+        for k, v in lidar_fields.items()
+    }
     every = np.concatenate(data.ranges)
     lows = np.concatenate(
         [np.full(len(r), m) for r, m in zip(data.ranges, data.range_min, strict=True)]

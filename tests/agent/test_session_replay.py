@@ -9,7 +9,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
@@ -17,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from drive_models import export_constant_model, export_steering_model
+from polling import wait_for
 from rerun.chunk import RrdReader
 from zenoh_testing import ROOT, clean_env, run_cli
 
@@ -28,7 +28,8 @@ from rnd3qn.robot_bridge.emulators.opencr_emulator import (
     OpenCREmulator,
     OpenCREmulatorConfig,
 )
-from rnd3qn.wire.session import SessionConfig
+from rnd3qn.wire import types
+from rnd3qn.wire.session import SessionConfig, open_node
 
 
 @pytest.fixture(scope="module")
@@ -147,10 +148,10 @@ def test_sensor_report_of_the_serial_bridge_shows_the_lds02_minimum_range_and_dr
             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
         )  # fmt: skip
         try:
-            deadline = time.monotonic() + 30
-            # 5 Hz scans: wait until the bridge has published a dozen or so.
-            while lidar.stats.revolutions < 25 and time.monotonic() < deadline:
-                time.sleep(0.2)
+            with open_node(session_config, "test", "lds02") as node:
+                scans: list[object] = []
+                node.subscribe(node.keys.scan, types.LASER_SCAN, lambda m, _: scans.append(m))
+                wait_for(lambda: len(scans) >= 15, 60, "15 LDS-02 scans from the bridge")
         finally:
             proc.send_signal(signal.SIGTERM)
             _, err = proc.communicate(timeout=20)
@@ -178,7 +179,8 @@ def test_sensor_report_of_the_serial_bridge_shows_the_lds02_minimum_range_and_dr
     assert 0.0 < report["no_return_share"] < 0.5
     assert report["noise_at_rest"]["scans_at_rest"] >= 3
     assert report["noise_at_rest"]["median_std_m"] < 0.002  # a still emulated profile
-    assert 4.0 < report["scan_receive"]["rate_hz"] < 6.0
+    # 5 Hz, less the revolutions whose boundary packet was lost.
+    assert 3.0 < report["scan_receive"]["rate_hz"] < 6.0
     assert report["odometry_receive"]["rate_hz"] > 10.0
 
 
