@@ -44,7 +44,7 @@ from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -310,6 +310,40 @@ class Driver:
         return Decision(v, omega, "driving", scan.stamp_ns, action, state)
 
 
+class DriverSettings(Protocol):
+    """What sets up a Driver: `DriveConfig`, or the drive settings a replay read from a
+    recording."""
+
+    robot: str
+    stop_distance: float
+    scan_timeout: float
+    odom_timeout: float
+    resample: ResampleMode
+    goal: str | None
+
+
+def configured_driver(
+    policy: OnnxPolicy,
+    task: TaskConfig,
+    settings: DriverSettings,
+    clock: Callable[[], float] = time.monotonic,
+) -> Driver:
+    """The Driver `rnd3qn drive` runs with these settings, its goal (if any) set."""
+    driver = Driver(
+        policy,
+        task,
+        settings.robot,
+        stop_distance=settings.stop_distance,
+        scan_timeout=settings.scan_timeout,
+        odom_timeout=settings.odom_timeout,
+        resample=settings.resample,
+        clock=clock,
+    )
+    if settings.goal is not None:
+        driver.set_goal(*parse_goal(settings.goal))
+    return driver
+
+
 def input_types(keys: Keys) -> dict[str, str]:
     """The keys a drive takes its inputs from, with their message types."""
     return {
@@ -546,17 +580,7 @@ def main(argv: list[str]) -> int:
     except PolicyError as exc:
         print(f"rnd3qn drive: error: {exc}", file=sys.stderr)
         return 2
-    driver = Driver(
-        policy,
-        task,
-        cfg.robot,
-        stop_distance=cfg.stop_distance,
-        scan_timeout=cfg.scan_timeout,
-        odom_timeout=cfg.odom_timeout,
-        resample=cfg.resample,
-    )
-    if cfg.goal is not None:
-        driver.set_goal(*parse_goal(cfg.goal))
+    driver = configured_driver(policy, task, cfg)
 
     def body(node: Node) -> int:
         # Recording starts before the drive subscribes, so that the file holds every message the

@@ -49,6 +49,7 @@ from rnd3qn.agent.drive import (
     DriveConfig,
     Driver,
     apply_input,
+    configured_driver,
     input_types,
     load_policy,
     parse_goal,
@@ -84,8 +85,8 @@ class DriveSettings:
     scan_timeout: float = DriveConfig.scan_timeout
     odom_timeout: float = DriveConfig.odom_timeout
     resample: ResampleMode = "nearest"
-    goal: tuple[float, float] | None = None
-    """The drive's `--goal` (goals published later arrive on goal_pose, in the recording)."""
+    goal: str | None = None
+    """The drive's `--goal` X,Y (goals published later arrive on goal_pose, in the recording)."""
     model_sha256: str | None = None
     """SHA-256 of the model that drove the session (None: not a drive's recording)."""
 
@@ -105,11 +106,10 @@ def drive_settings(recording: Recording, fallback: DriveSettings) -> DriveSettin
     config = session_config(recording)
     if "model" not in config or "stop_distance" not in config:
         return fallback
-    goal = parse_goal(config["goal"]) if config.get("goal") else None
     values = {name: config[name] for name in _DRIVE_SETTINGS if name in config}
     return DriveSettings(
         **values,
-        goal=goal,
+        goal=config.get("goal"),
         model_sha256=recording.metadata["session"].get("model_sha256"),
     )
 
@@ -259,18 +259,7 @@ def replay(
     clock = RecordedClock()
     replays = []
     for path, policy, task in models:
-        driver = Driver(
-            policy,
-            task,
-            settings.robot,
-            stop_distance=settings.stop_distance,
-            scan_timeout=settings.scan_timeout,
-            odom_timeout=settings.odom_timeout,
-            resample=settings.resample,
-            clock=clock,
-        )
-        if settings.goal is not None:
-            driver.set_goal(*settings.goal)
+        driver = configured_driver(policy, task, settings, clock)
         replays.append(ModelReplay(path, policy, task, driver))
     inputs = input_types(keys)
     scans: list[ScanDecision] = []
@@ -778,7 +767,7 @@ def run(cfg: ReplayConfig, limits: ReadLimits | None = None) -> dict[str, Any]:
             robot=cfg.robot,
             stop_distance=cfg.stop_distance,
             resample=cfg.resample,
-            goal=None if cfg.goal is None else parse_goal(cfg.goal),
+            goal=cfg.goal,
         )
         settings = drive_settings(recording, fallback)
         models = []
