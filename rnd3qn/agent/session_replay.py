@@ -57,7 +57,7 @@ from rnd3qn.agent.drive import (
 from rnd3qn.agent.policy import OnnxPolicy, PolicyError
 from rnd3qn.config import parse
 from rnd3qn.core.robots import robot_spec
-from rnd3qn.core.task import ResampleMode, TaskConfig
+from rnd3qn.core.task import ResampleMode, TaskConfig, resample_scan
 from rnd3qn.recordings.reader import (
     ReadLimits,
     RecordedMessage,
@@ -510,7 +510,7 @@ def _recorded_lidar(recording: Recording) -> str | None:
     return None
 
 
-def _reference_lidar(recording: Recording) -> tuple[str, dict[str, Any]]:
+def _reference_lidar(recording: Recording) -> tuple[str, Any]:
     """The lidar to compare with: the sim's own (its WorldInfo) for a sim's recording, else the
     one the policy was trained on."""
     from rnd3qn.simulator.lidar import LidarConfig
@@ -525,10 +525,8 @@ def _reference_lidar(recording: Recording) -> tuple[str, dict[str, Any]]:
         if isinstance(with_lidar, dict):
             fields = {f.name for f in dataclasses.fields(LidarConfig)}
             cfg = LidarConfig(**{k: v for k, v in with_lidar.items() if k in fields})
-            return "the simulator of this recording", dataclasses.asdict(cfg)
-    return "the training lidar (simulator.lidar.LidarConfig.training)", dataclasses.asdict(
-        LidarConfig.training()
-    )
+            return "the simulator of this recording", cfg
+    return "the training lidar (simulator.lidar.LidarConfig.training)", LidarConfig.training()
 
 
 def _rate(times_ns: list[int]) -> dict[str, float | None]:
@@ -546,6 +544,8 @@ def _rate(times_ns: list[int]) -> dict[str, float | None]:
 @dataclass
 class _SensorData:
     ranges: list[np.ndarray] = field(default_factory=list)
+    angle_min: list[float] = field(default_factory=list)
+    angle_increment: list[float] = field(default_factory=list)
     range_min: list[float] = field(default_factory=list)
     range_max: list[float] = field(default_factory=list)
     scan_log_ns: list[int] = field(default_factory=list)
@@ -568,10 +568,12 @@ def _sensor_data(recording: Recording) -> _SensorData:
                 resting = abs(v) < REST_SPEED and abs(omega) < REST_SPEED
                 data.odom_log_ns.append(message.log_time_ns)
                 continue
-            robot_msgs.scan_geometry(msg)
+            angle_min, angle_increment = robot_msgs.scan_geometry(msg)
         except RejectedInput:
             continue
         data.ranges.append(np.asarray(msg.ranges, dtype=np.float64))
+        data.angle_min.append(angle_min)
+        data.angle_increment.append(angle_increment)
         data.range_min.append(float(msg.range_min))
         data.range_max.append(float(msg.range_max))
         data.scan_log_ns.append(message.log_time_ns)
@@ -599,18 +601,50 @@ def _rest_noise(data: _SensorData) -> dict[str, Any]:
     }
 
 
+SENSOR_REPORT_SEED = 0
+"""Seed of the reference lidar's noise in the sensor report (the report is reproducible)."""
+
+
+def _seen_by(lidar: Any, data: _SensorData) -> np.ndarray:
+    """What the reference `lidar` (a LidarConfig) would report on the recorded scenes: each
+    scan resampled to its beam directions as the drive resamples (nearest reading with data),
+    taken as the true distance, then its noise, limits and no-return code; a direction without
+    a recorded return is a miss. float32[scans, lidar.beams]."""
+    # A cap far beyond any lidar marks the directions without data, to become misses.
+    unseen = 1e6
+    config = TaskConfig(range_max=unseen, below_range_min="discard")
+    distances = np.stack(
+        [
+            resample_scan(r, a, i, lo, hi, beams=lidar.beams, config=config)
+            for r, a, i, lo, hi in zip(
+                data.ranges,
+                data.angle_min,
+                data.angle_increment,
+                data.range_min,
+                data.range_max,
+                strict=True,
+            )
+        ]
+    ).astype(np.float64)
+    distances[distances >= unseen] = -1.0
+    rng = np.random.default_rng(SENSOR_REPORT_SEED)
+    return lidar.measure(distances, [rng] * len(distances))
+
+
 def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The sensor comparison of a recording (see the module docstring) and the arrays its
     picture draws."""
     data = _sensor_data(recording)
     if not data.ranges:
         raise RecordingError(f"{recording.path}: holds no usable LaserScan to report on")
-    source, lidar_fields = _reference_lidar(recording)
+    source, lidar = _reference_lidar(recording)
     # JSON has no infinity (LidarConfig's noise_rel_from is inf when the noise is absolute).
     reference = {
         k: None if isinstance(v, float) and not math.isfinite(v) else v
-        for k, v in lidar_fields.items()
+        for k, v in dataclasses.asdict(lidar).items()
     }
+    seen = _seen_by(lidar, data)
+    seen_valid = np.isfinite(seen) & (seen >= lidar.range_min) & (seen <= lidar.range_max)
     every = np.concatenate(data.ranges)
     lows = np.concatenate(
         [np.full(len(r), m) for r, m in zip(data.ranges, data.range_min, strict=True)]
@@ -622,7 +656,7 @@ def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.nd
     # readings outside the limits are no-returns (as core.task.resample_scan reads them).
     valid = np.isfinite(every) & (every > 0) & (every >= lows) & (every <= highs)
     returns = every[valid]
-    lidar = _recorded_lidar(recording)
+    lidar_name = _recorded_lidar(recording)
     beams = max({len(r) for r in data.ranges}, key=[len(r) for r in data.ranges].count)
     same = np.stack([r for r in data.ranges if len(r) == beams])
     same_valid = np.isfinite(same) & (same > 0)
@@ -632,27 +666,28 @@ def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.nd
         "recording": str(recording.path),
         "reference": source,
         "reference_lidar": reference,
-        "lidar": lidar,
+        "lidar": lidar_name,
         "scans": len(data.ranges),
         "beams": beams,
         "published_range_min": float(np.median(data.range_min)),
         "published_range_max": float(np.median(data.range_max)),
         "no_return_share": float(1.0 - valid.mean()),
+        "reference_no_return_share": float(1.0 - seen_valid.mean()),
         "dropout_share_per_beam_max": float(dropout.max()),
         "beams_with_dropouts": int((dropout > 0).sum()),
         "shortest_return_m": shortest,
-        "spec_range_min_m": SPEC_RANGE_MIN.get(lidar or ""),
+        "spec_range_min_m": SPEC_RANGE_MIN.get(lidar_name or ""),
         "returns_below_reference_range_min": int((returns < reference["range_min"]).sum()),
         "returns_beyond_reference_range_max": int((returns > reference["range_max"]).sum()),
         "returns_below_spec_range_min": (
-            None if lidar is None else int((returns < SPEC_RANGE_MIN[lidar]).sum())
+            None if lidar_name is None else int((returns < SPEC_RANGE_MIN[lidar_name]).sum())
         ),
         "noise_at_rest": {**_rest_noise(data), "reference_std_m": reference["noise_std"]},
         "scan_receive": _rate(data.scan_log_ns),
         "scan_stamps": _rate(sorted(data.scan_stamp_ns)),
         "odometry_receive": _rate(data.odom_log_ns),
     }
-    return out, {"returns": returns, "dropout": dropout}
+    return out, {"returns": returns, "reference_returns": seen[seen_valid], "dropout": dropout}
 
 
 def save_sensor_report(
@@ -668,11 +703,16 @@ def save_sensor_report(
     reference = report_json["reference_lidar"]
     fig, (hist, drop) = plt.subplots(1, 2, figsize=(12, 4.5))
     top = max(reference["range_max"], float(arrays["returns"].max(initial=0.0)))
+    bins = np.linspace(0.0, top, 80)
+    # Densities: the two lidars have different beam counts.
+    hist.hist(arrays["returns"], bins=bins, density=True, color="tab:blue", label="recorded")
     hist.hist(
-        arrays["returns"],
-        bins=np.linspace(0.0, top, 80),
-        color="tab:blue",
-        label="recorded returns",
+        arrays["reference_returns"],
+        bins=bins,
+        density=True,
+        histtype="step",
+        color="black",
+        label="the reference lidar on the same scenes",
     )
     for value, name in (
         (reference["range_min"], "reference range_min"),
@@ -687,8 +727,11 @@ def save_sensor_report(
         )
     hist.set(
         xlabel="range, m",
-        ylabel="returns",
-        title=f"Ranges (no return: {100 * report_json['no_return_share']:.1f} %)",
+        ylabel="share of returns per m",
+        title=(
+            f"Ranges (no return: recorded {100 * report_json['no_return_share']:.1f} %, "
+            f"reference {100 * report_json['reference_no_return_share']:.1f} %)"
+        ),
     )
     hist.legend(fontsize=8)
     drop.bar(np.arange(len(arrays["dropout"])), arrays["dropout"], width=1.0, color="tab:red")

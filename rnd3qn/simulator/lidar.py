@@ -95,6 +95,21 @@ class LidarConfig:
         """The float a no-return beam reports."""
         return _NO_RETURN_VALUES[self.no_return]
 
+    def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """What this lidar reports (float32[n, beams]) for exact hit distances ([n, beams], -1
+        for a miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return
+        code. Also used without MuJoCo, on distances measured by another sensor."""
+        dist = np.asarray(distances, dtype=np.float64)
+        hit = dist >= 0.0
+        noise = np.stack([rng.standard_normal(self.beams) for rng in rngs])
+        if self.noise_rel > 0.0:
+            sigma = np.where(dist < self.noise_rel_from, self.noise_std, self.noise_rel * dist)
+        else:
+            sigma = self.noise_std
+        ranges = dist + noise * sigma
+        valid = hit & (ranges >= self.range_min) & (ranges <= self.range_max)
+        return np.where(valid, ranges, self.no_return_value).astype(np.float32)
+
 
 class Lidar:
     """Casts a LidarConfig's beams from a model's ``lidar`` site and turns hits into ranges."""
@@ -141,14 +156,4 @@ class Lidar:
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
         miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code."""
-        cfg = self.config
-        dist = np.asarray(distances, dtype=np.float64)
-        hit = dist >= 0.0
-        noise = np.stack([rng.standard_normal(cfg.beams) for rng in rngs])
-        if cfg.noise_rel > 0.0:
-            sigma = np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
-        else:
-            sigma = cfg.noise_std
-        ranges = dist + noise * sigma
-        valid = hit & (ranges >= cfg.range_min) & (ranges <= cfg.range_max)
-        return np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
+        return self.config.measure(distances, rngs)

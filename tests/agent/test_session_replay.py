@@ -177,6 +177,9 @@ def test_sensor_report_of_the_serial_bridge_shows_the_lds02_minimum_range_and_dr
     assert report["dropout_share_per_beam_max"] == 1.0
     assert report["beams_with_dropouts"] > 12
     assert 0.0 < report["no_return_share"] < 0.5
+    # The training lidar's 24 beams on the same scenes (each the nearest recorded return in its
+    # sector) miss far less: a sector empty in a scan is rare.
+    assert report["reference_no_return_share"] < report["no_return_share"]
     assert report["noise_at_rest"]["scans_at_rest"] >= 3
     assert report["noise_at_rest"]["median_std_m"] < 0.002  # a still emulated profile
     # 5 Hz, less the revolutions whose boundary packet was lost.
