@@ -169,6 +169,26 @@ WAFFLE_PI = RobotSpec(
 ROBOTS: dict[str, RobotSpec] = {spec.name: spec for spec in (BURGER, WAFFLE_PI)}
 
 
+@dataclass(frozen=True)
+class TwistLimits:
+    """Velocity limits a node applies to incoming commands."""
+
+    max_linear: float = 0.26
+    """Largest |v| passed on, m/s (Waffle Pi; Burger firmware caps at 0.21); beyond: clamped."""
+    max_angular: float = 1.82
+    """Largest |omega| passed on, rad/s (Waffle Pi; Burger 2.84); beyond: clamped."""
+    reject_factor: float = 10.0
+    """A command beyond this multiple of a limit is garbage, rejected instead of clamped."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_linear", "max_angular", "reject_factor"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"TwistLimits.{name} must be a positive number, got {value!r}")
+        if self.reject_factor < 1:
+            raise ValueError(f"TwistLimits.reject_factor must be >= 1, got {self.reject_factor}")
+
+
 def robot_spec(name: str | RobotSpec) -> RobotSpec:
     """The RobotSpec for a model name ("burger" or "waffle_pi"); a RobotSpec passes through."""
     if isinstance(name, RobotSpec):

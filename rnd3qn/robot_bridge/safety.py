@@ -28,9 +28,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rnd3qn.core.robots import RobotSpec, robot_spec
+from rnd3qn.core.robots import RobotSpec, TwistLimits, robot_spec
 from rnd3qn.core.stop_box import DEFAULT_STOP_DISTANCE, obstacle_ahead
-from rnd3qn.wire.codec import TwistLimits, validate_twist
+from rnd3qn.wire.codec import validate_twist
 
 DEFAULT_CMD_TIMEOUT = 0.4
 """cmd_vel watchdog, s: with the bridge's 20 Hz control loop the robot gets zero velocity

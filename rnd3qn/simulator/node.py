@@ -19,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
+from rnd3qn.core.robots import TwistLimits
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.episodes import Episode
 from rnd3qn.simulator.worlds import Pose2D, World, world_to_dict
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
-from rnd3qn.wire.codec import DecodeError, RejectedInput, TwistLimits, validate_twist
+from rnd3qn.wire.codec import DecodeError, RejectedInput, validate_twist
 from rnd3qn.wire.session import Flow, Node
 from rnd3qn.wire.train import Placement, StepCommand, StepResult
 

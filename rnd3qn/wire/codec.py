@@ -12,11 +12,11 @@ from __future__ import annotations
 import logging
 import math
 import threading
-from dataclasses import dataclass
 from typing import Any
 
 import zenoh
 
+from rnd3qn.core.robots import TwistLimits
 from rnd3qn.wire.ratelog import RateLimitedLog
 from rnd3qn.wire.types import TYPESTORE, msg_class
 
@@ -157,26 +157,6 @@ class DropCounter:
         counts = self.counts
         inner = ", ".join(f"{k}={v}" for k, v in sorted(counts.items())) or "none"
         return f"{self._prefix()}dropped {sum(counts.values())} ({inner})"
-
-
-@dataclass(frozen=True)
-class TwistLimits:
-    """Velocity limits a node applies to incoming commands."""
-
-    max_linear: float = 0.26
-    """Largest |v| passed on, m/s (Waffle Pi; Burger firmware caps at 0.21); beyond: clamped."""
-    max_angular: float = 1.82
-    """Largest |omega| passed on, rad/s (Waffle Pi; Burger 2.84); beyond: clamped."""
-    reject_factor: float = 10.0
-    """A command beyond this multiple of a limit is garbage, rejected instead of clamped."""
-
-    def __post_init__(self) -> None:
-        for name in ("max_linear", "max_angular", "reject_factor"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"TwistLimits.{name} must be a positive number, got {value!r}")
-        if self.reject_factor < 1:
-            raise ValueError(f"TwistLimits.reject_factor must be >= 1, got {self.reject_factor}")
 
 
 def validate_twist(

@@ -13,12 +13,12 @@ from typing import Any
 
 import numpy as np
 
+from rnd3qn.core.robots import TwistLimits
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import (
     MAX_POSITION,
     DecodeError,
     RejectedInput,
-    TwistLimits,
     decode,
     validate_point,
     validate_twist,

@@ -6,7 +6,7 @@ import sys
 import numpy as np
 import pytest
 
-from rnd3qn.core.robots import BURGER, WAFFLE_PI, RobotSpec, robot_spec
+from rnd3qn.core.robots import BURGER, WAFFLE_PI, RobotSpec, TwistLimits, robot_spec
 
 
 def test_robot_spec_by_name_and_passthrough() -> None:
@@ -90,3 +90,10 @@ def test_robot_side_modules_do_not_import_mujoco() -> None:
         "sys.exit(1 if {'mujoco', 'torch'} & set(sys.modules) else 0)"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_twist_limits_must_be_positive_with_a_reject_factor_of_at_least_one() -> None:
+    with pytest.raises(ValueError, match="max_linear"):
+        TwistLimits(max_linear=float("nan"))
+    with pytest.raises(ValueError, match="reject_factor"):
+        TwistLimits(reject_factor=0.5)

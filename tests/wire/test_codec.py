@@ -17,6 +17,7 @@ import pytest
 from mcap_ros2._dynamic import generate_dynamic, serialize_dynamic
 from msgtools import assert_same, plain
 
+from rnd3qn.core.robots import TwistLimits
 from rnd3qn.wire import codec, robot, types
 from rnd3qn.wire.codec import (
     CDR_LE,
@@ -24,7 +25,6 @@ from rnd3qn.wire.codec import (
     DropCounter,
     EncodeError,
     RejectedInput,
-    TwistLimits,
     decode,
     encode,
     validate_point,
@@ -255,10 +255,6 @@ def test_validate_twist_clamps_and_rejects() -> None:
         with pytest.raises(RejectedInput) as info:
             validate_twist(v, omega, limits)
         assert info.value.reason == reason
-    with pytest.raises(ValueError, match="max_linear"):
-        TwistLimits(max_linear=float("nan"))
-    with pytest.raises(ValueError, match="reject_factor"):
-        TwistLimits(reject_factor=0.5)
     validate_point(1.0, -2.0)
     with pytest.raises(RejectedInput, match="beyond"):
         validate_point(1e6, 0.0)
