@@ -27,13 +27,14 @@ import time
 import tty
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import zenoh
 
 from rnd3qn.config import parse
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
+from rnd3qn.robot_bridge.backend import Backend
 from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options
 from rnd3qn.robot_bridge.safety import SafetyConfig, SafetyLayer, SafetyOutput
 from rnd3qn.robot_bridge.serial_backend import SerialBackend, SerialOptions
@@ -49,19 +50,6 @@ ESTOP_KEYS = b" s"
 """Keys that latch the e-stop on the bridge's terminal."""
 RELEASE_KEYS = b"r"
 """Keys that release it."""
-
-
-class Backend(Protocol):
-    """The robot side of a bridge."""
-
-    def start(self, bridge: Bridge) -> None:
-        """Connect to the robot; sensor data goes to `bridge.publish_scan/publish_odom`."""
-
-    def cycle(self, v: float, omega: float) -> None:
-        """One control period: send this velocity (already safe). Must never raise."""
-
-    def close(self) -> None:
-        """Stop the wheels if the robot can still be reached, release devices. Never raises."""
 
 
 class Bridge:
@@ -95,6 +83,11 @@ class Bridge:
             node.subscribe_raw(keys.cmd_vel, self._on_cmd_vel),
             node.subscribe(keys.estop, types.BOOL, self._on_estop),
         ]
+
+    @property
+    def stopping(self) -> threading.Event:
+        """Set when the bridge's node is stopping."""
+        return self.node.stop
 
     def _on_cmd_vel(self, sample: Any) -> None:
         who = sender(sample)

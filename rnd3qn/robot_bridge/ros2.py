@@ -30,59 +30,34 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import struct
 import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any, Literal
+from typing import Any, Literal
 
 import zenoh
 
+from rnd3qn.robot_bridge.backend import BridgeLink
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import DecodeError, decode, encode, payload_bytes
 from rnd3qn.wire.keys import (
+    GID_SIZE,
+    QOS_DEFAULT_10,
+    QOS_SENSOR_DATA,
     Distro,
     Keys,
-    dds_type_name,
-    rmw_zenoh_key,
-    ros2dds_key,
-    type_hash,
+    RmwEndpoint,
+    rmw_attachment,
+    rmw_liveliness_keys,
+    ros_topic_key,
     validate_namespace,
 )
 from rnd3qn.wire.session import Node
 
-if TYPE_CHECKING:
-    from rnd3qn.robot_bridge.bridge import Bridge
-
 NODE_NAME = "rnd3qn_bridge"
 """ROS node name the bridge announces to rmw_zenoh."""
-QOS_SENSOR_DATA = "2::,5:,:,:,,"
-"""rmw_zenoh QoS string of SensorDataQoS (best effort, keep last 5): the scan."""
-QOS_DEFAULT_10 = "::,10:,:,:,,"
-"""rmw_zenoh QoS string of KeepLast(10) reliable: odom and cmd_vel."""
-GID_SIZE = 16
-"""Bytes of an rmw_zenoh GID, on Jazzy and Humble alike (RMW_GID_STORAGE_SIZE since Iron; the
-Humble port hard-codes it instead of Humble's 24)."""
-
-
-def rmw_attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
-    """The 33-byte attachment rmw_zenoh requires on every sample: int64 sequence number, int64
-    source timestamp ns, the 16-byte GID as a LEB128-length-prefixed array."""
-    if len(gid) != GID_SIZE:
-        raise ValueError(f"an rmw_zenoh GID has {GID_SIZE} bytes, got {len(gid)}")
-    return struct.pack("<qqB", sequence, timestamp_ns, len(gid)) + gid
-
-
-def _mangle(name: str) -> str:
-    """rmw_zenoh's liveliness mangling: '/' -> '%', empty -> '%'."""
-    return name.replace("/", "%") if name else "%"
-
-
-def _ros_namespace(namespace: str) -> str:
-    stripped = namespace.strip("/")
-    return f"/{stripped}" if stripped else ""
 
 
 @dataclass
@@ -143,14 +118,16 @@ def robot_keys(options: Ros2Options) -> dict[str, str]:
         "odom": types.ODOMETRY,
         "cmd_vel": options.cmd_vel_typename,
     }
-    if options.transport == "ros2dds":
-        return {t: ros2dds_key(f"/{t}", options.robot_namespace) for t in typenames}
-    namespace = _ros_namespace(options.robot_namespace)
     return {
-        t: rmw_zenoh_key(
-            f"/{t}", typename, domain=options.domain, namespace=namespace, distro=options.distro
+        topic: ros_topic_key(
+            options.transport,
+            f"/{topic}",
+            typename,
+            namespace=options.robot_namespace,
+            domain=options.domain,
+            distro=options.distro,
         )
-        for t, typename in typenames.items()
+        for topic, typename in typenames.items()
     }
 
 
@@ -170,7 +147,7 @@ class Ros2Backend:
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self._tokens: list[Any] = []
-        self._bridge: Bridge | None = None
+        self._bridge: BridgeLink | None = None
         self._gid = b""
         self._cmd_pub = node.session.declare_publisher(
             self.keys["cmd_vel"],
@@ -186,22 +163,15 @@ class Ros2Backend:
     def liveliness_keys(self) -> list[str]:
         """The node token and the three endpoint tokens rmw_zenoh tools look for."""
         o = self.options
-        zid = str(self.node.session.info.zid())
-        namespace = _ros_namespace(o.robot_namespace)
-        head = f"@ros2_lv/{o.domain}/{zid}/0"
-        node_part = f"%/{_mangle(namespace)}/{NODE_NAME}"
-        keys = [f"{head}/0/NN/{node_part}"]
         endpoints = (
-            (1, "MS", "scan", types.LASER_SCAN, QOS_SENSOR_DATA),
-            (2, "MS", "odom", types.ODOMETRY, QOS_DEFAULT_10),
-            (3, "MP", "cmd_vel", o.cmd_vel_typename, QOS_DEFAULT_10),
+            RmwEndpoint("MS", "scan", types.LASER_SCAN, QOS_SENSOR_DATA),
+            RmwEndpoint("MS", "odom", types.ODOMETRY, QOS_DEFAULT_10),
+            RmwEndpoint("MP", "cmd_vel", o.cmd_vel_typename, QOS_DEFAULT_10),
         )
-        for entity, kind, topic, typename, qos in endpoints:
-            keys.append(
-                f"{head}/{entity}/{kind}/{node_part}/{_mangle(f'{namespace}/{topic}')}/"
-                f"{dds_type_name(typename)}/{type_hash(typename, o.distro)}/{qos}"
-            )
-        return keys
+        zid = str(self.node.session.info.zid())
+        return rmw_liveliness_keys(
+            zid, NODE_NAME, endpoints, namespace=o.robot_namespace, domain=o.domain, distro=o.distro
+        )
 
     def _declare_liveliness(self) -> None:
         tokens = self.liveliness_keys()
@@ -223,7 +193,7 @@ class Ros2Backend:
 
         return on_sample
 
-    def start(self, bridge: Bridge) -> None:
+    def start(self, bridge: BridgeLink) -> None:
         """Subscribe the robot's scan and odom (any type hash under rmw_zenoh)."""
         self._bridge = bridge
         for topic, typename, publish in (

@@ -22,20 +22,18 @@ import contextlib
 import math
 import time
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 
 from rnd3qn.core.odometry import WheelOdometry
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.task import wrap_angle
+from rnd3qn.robot_bridge.backend import BridgeLink
 from rnd3qn.robot_bridge.lidar_lds import LdsError, LdsReader, Scan
 from rnd3qn.robot_bridge.opencr import TICK_TO_RAD, OpenCR, OpenCRError, OpenCRState
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire.keys import Keys
-
-if TYPE_CHECKING:
-    from rnd3qn.robot_bridge.bridge import Bridge
 
 HEARTBEAT_PERIOD = 0.1
 """Seconds between heartbeat writes, as turtlebot3_node (the firmware times out at 0.5 s)."""
@@ -111,7 +109,7 @@ class SerialBackend:
         """Lidar (re)open failures and reader stops."""
         self.last_velocity = (0.0, 0.0)
         """The last velocity the board accepted."""
-        self._bridge: Bridge | None = None
+        self._bridge: BridgeLink | None = None
         self._calibrated = False
         self._next_heartbeat = 0.0
         self._next_opencr_try = 0.0
@@ -136,7 +134,7 @@ class SerialBackend:
                 self.opencr.open()
                 self.opencr.check_link()
             else:
-                stopping = self._bridge.node.stop if self._bridge is not None else None
+                stopping = self._bridge.stopping if self._bridge is not None else None
                 status = self.opencr.start(self.options.calibration_wait, cancel=stopping)
                 if status is None:  # the bridge is stopping: no need to sit out the wait
                     self.opencr.close()
@@ -247,7 +245,7 @@ class SerialBackend:
 
     # -- Backend ------------------------------------------------------------------------------
 
-    def start(self, bridge: Bridge) -> None:
+    def start(self, bridge: BridgeLink) -> None:
         """Open the devices (a missing one is retried from `cycle`)."""
         self._bridge = bridge
         now = time.monotonic()

@@ -14,12 +14,16 @@ Layout under a namespace `<ns>` (default `tb3`, one or more chunks such as `lab/
 The robot plane is exactly what zenoh-bridge-ros2dds with `namespace: "/<ns>"` produces for a
 ROS 2 TurtleBot3 (`/scan` -> `<ns>/scan`), so a real robot behind the bridge and the real-time
 sim are interchangeable. rmw_zenoh uses another key format (domain, type name and type hash in
-the key): `rmw_zenoh_key` builds it for a bridge that talks to rmw_zenoh directly.
+the key): `rmw_zenoh_key` builds it for a bridge that talks to rmw_zenoh directly, with the
+rest of what rmw_zenoh puts on the wire beside it (`rmw_liveliness_keys`, the QoS strings,
+`rmw_attachment`).
 """
 
 from __future__ import annotations
 
 import re
+import struct
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -326,3 +330,87 @@ def type_hash(typename: str, distro: Distro = "jazzy") -> str:
     """The type hash rmw_zenoh puts in keys and liveliness tokens: the RIHS01 hash since Iron,
     the placeholder `TypeHashNotSupported` on Humble (which has no type hashes)."""
     return HUMBLE_TYPE_HASH if distro == "humble" else types.rihs01(typename)
+
+
+def ros_namespace(namespace: str) -> str:
+    """A ROS node namespace as rmw_zenoh writes it: `tb3_0` or `/tb3_0/` -> `/tb3_0`, none -> ''."""
+    stripped = namespace.strip("/")
+    return f"/{stripped}" if stripped else ""
+
+
+def ros_topic_key(
+    transport: Literal["ros2dds", "rmw_zenoh"],
+    topic: str,
+    typename: str,
+    *,
+    namespace: str = "",
+    domain: int = 0,
+    distro: Distro = "jazzy",
+) -> str:
+    """Key of a robot's ROS topic under `transport`: `ros2dds_key(topic, namespace)`, or
+    `rmw_zenoh_key` with `namespace` as the node namespace."""
+    if transport == "ros2dds":
+        return ros2dds_key(topic, namespace)
+    return rmw_zenoh_key(
+        topic, typename, domain=domain, namespace=ros_namespace(namespace), distro=distro
+    )
+
+
+# What rmw_zenoh puts on the wire besides the data keys (robot-protocols.md, rmw_zenoh section).
+
+QOS_SENSOR_DATA = "2::,5:,:,:,,"
+"""rmw_zenoh QoS string of SensorDataQoS (best effort, keep last 5)."""
+QOS_DEFAULT_10 = "::,10:,:,:,,"
+"""rmw_zenoh QoS string of KeepLast(10) reliable."""
+GID_SIZE = 16
+"""Bytes of an rmw_zenoh GID, on Jazzy and Humble alike (RMW_GID_STORAGE_SIZE since Iron; the
+Humble port hard-codes it instead of Humble's 24)."""
+
+
+def rmw_attachment(sequence: int, timestamp_ns: int, gid: bytes) -> bytes:
+    """The 33-byte attachment rmw_zenoh requires on every sample: int64 sequence number, int64
+    source timestamp ns, the 16-byte GID as a LEB128-length-prefixed array."""
+    if len(gid) != GID_SIZE:
+        raise ValueError(f"an rmw_zenoh GID has {GID_SIZE} bytes, got {len(gid)}")
+    return struct.pack("<qqB", sequence, timestamp_ns, len(gid)) + gid
+
+
+def rmw_mangle(name: str) -> str:
+    """rmw_zenoh's liveliness mangling: '/' -> '%', empty -> '%' (`/scan` -> `%scan`)."""
+    return name.replace("/", "%") if name else "%"
+
+
+@dataclass(frozen=True)
+class RmwEndpoint:
+    """A publisher or subscription of a node, as its rmw_zenoh liveliness token names it."""
+
+    kind: Literal["MP", "MS"]
+    """MP: publisher, MS: subscription."""
+    topic: str
+    """Topic name relative to the node namespace, without '/' (`scan`)."""
+    typename: str
+    qos: str
+    """An rmw_zenoh QoS string (`QOS_SENSOR_DATA`)."""
+
+
+def rmw_liveliness_keys(
+    zid: str,
+    node: str,
+    endpoints: Sequence[RmwEndpoint],
+    *,
+    namespace: str = "",
+    domain: int = 0,
+    distro: Distro = "jazzy",
+) -> list[str]:
+    """The liveliness token keys of node `node` (node id 0, no enclave) of Zenoh session `zid`
+    and of its `endpoints` (entity ids 1, 2, ...): the node's token first."""
+    ns = ros_namespace(namespace)
+    head = f"@ros2_lv/{domain}/{zid}/0"
+    node_part = f"%/{rmw_mangle(ns)}/{node}"
+    keys = [f"{head}/0/NN/{node_part}"]
+    for entity, e in enumerate(endpoints, start=1):
+        keys.append(
+            f"{head}/{entity}/{e.kind}/{node_part}/{rmw_mangle(f'{ns}/{e.topic}')}/"
+            f"{dds_type_name(e.typename)}/{type_hash(e.typename, distro)}/{e.qos}"
+        )
+    return keys

@@ -20,7 +20,7 @@ import zenoh
 from polling import wait_for
 
 from rnd3qn.robot_bridge.bridge import Bridge
-from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options, rmw_attachment
+from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options
 from rnd3qn.robot_bridge.safety import SafetyLayer
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire.codec import decode
@@ -250,14 +250,6 @@ def test_ros2dds_forwards_sensor_bytes_and_sends_stamped_cmd_vel(
         last = robot.samples[-1][2]
         assert last - zero_at < 0.45, "zeros go on for idle_zeros only"
         assert all(twist_of(p, True) != (0.2, 0.0) for p, _, _ in robot.samples)
-
-
-def test_rmw_attachment_layout() -> None:
-    attachment = rmw_attachment(7, 1_700_000_000_123_456_789, bytes(range(16)))
-    assert len(attachment) == 33 and attachment[16] == 16 and attachment[17:] == bytes(range(16))
-    assert struct.unpack_from("<qq", attachment) == (7, 1_700_000_000_123_456_789)
-    with pytest.raises(ValueError, match="16 bytes"):
-        rmw_attachment(1, 0, bytes(24))  # Humble's RMW_GID_STORAGE_SIZE, which rmw_zenoh ignores
 
 
 @pytest.mark.parametrize(

@@ -2,16 +2,24 @@
 
 from __future__ import annotations
 
+import struct
+
 import pytest
 
 from rnd3qn.wire import types
 from rnd3qn.wire.keys import (
     DEFAULT_NAMESPACE,
     KEY_SPECS,
+    QOS_DEFAULT_10,
+    QOS_SENSOR_DATA,
     Keys,
+    RmwEndpoint,
     dds_type_name,
+    rmw_attachment,
+    rmw_liveliness_keys,
     rmw_zenoh_key,
     ros2dds_key,
+    ros_topic_key,
     validate_namespace,
 )
 
@@ -167,3 +175,40 @@ def test_bridge_keys_are_the_robot_plane() -> None:
     assert ros2dds_key("/odom") == "odom"
     with pytest.raises(ValueError, match="empty"):
         ros2dds_key("/", "/tb3")
+
+
+def test_ros_topic_key_per_transport() -> None:
+    assert ros_topic_key("ros2dds", "/scan", types.LASER_SCAN, namespace="robot") == "robot/scan"
+    assert ros_topic_key("rmw_zenoh", "/scan", types.LASER_SCAN, namespace="tb3_0", domain=3) == (
+        f"3/tb3_0/scan/sensor_msgs::msg::dds_::LaserScan_/RIHS01_{SPEC_HASHES[types.LASER_SCAN]}"
+    )
+
+
+def test_rmw_qos_strings_follow_the_spec_rules() -> None:
+    # robot-protocols.md: fields equal to rmw_zenoh's defaults are empty; 2 = best effort.
+    assert QOS_DEFAULT_10 == "::,10:,:,:,,"
+    assert QOS_SENSOR_DATA == "2::,5:,:,:,,"
+
+
+def test_rmw_liveliness_keys_mangle_namespace_and_topic() -> None:
+    endpoints = [
+        RmwEndpoint("MS", "scan", types.LASER_SCAN, QOS_SENSOR_DATA),
+        RmwEndpoint("MP", "cmd_vel", types.TWIST, QOS_DEFAULT_10),
+    ]
+    node, scan, cmd = rmw_liveliness_keys("ab12", "n", endpoints, domain=2, distro="humble")
+    assert node == "@ros2_lv/2/ab12/0/0/NN/%/%/n"
+    assert scan == (
+        "@ros2_lv/2/ab12/0/1/MS/%/%/n/%scan/sensor_msgs::msg::dds_::LaserScan_/"
+        "TypeHashNotSupported/2::,5:,:,:,,"
+    )
+    assert cmd.startswith("@ros2_lv/2/ab12/0/2/MP/%/%/n/%cmd_vel/geometry_msgs::msg::dds_::Twist_/")
+    [_, namespaced] = rmw_liveliness_keys("ab12", "n", endpoints[:1], namespace="/lab/tb3_0")
+    assert "/MS/%/%lab%tb3_0/n/%lab%tb3_0%scan/" in namespaced
+
+
+def test_rmw_attachment_layout() -> None:
+    attachment = rmw_attachment(7, 1_700_000_000_123_456_789, bytes(range(16)))
+    assert len(attachment) == 33 and attachment[16] == 16 and attachment[17:] == bytes(range(16))
+    assert struct.unpack_from("<qq", attachment) == (7, 1_700_000_000_123_456_789)
+    with pytest.raises(ValueError, match="16 bytes"):
+        rmw_attachment(1, 0, bytes(24))  # Humble's RMW_GID_STORAGE_SIZE, which rmw_zenoh ignores
