@@ -11,9 +11,6 @@ import contextlib
 import importlib
 import json
 import platform
-import select
-import signal
-import subprocess
 import sys
 import time
 from collections.abc import Iterator, Sequence
@@ -76,34 +73,6 @@ def emit(result: dict[str, Any], as_json: bool) -> None:
         print(json.dumps(result, sort_keys=True))
 
 
-def start_child(args: list[str], ready: str, timeout: float = 60.0) -> subprocess.Popen[str]:
-    """An `rnd3qn <args>` child process, returned once its first stdout line contains `ready`."""
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "rnd3qn.cli", *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    readable, _, _ = select.select([proc.stdout], [], [], timeout)
-    line = proc.stdout.readline() if readable else ""
-    if ready not in line:
-        proc.kill()
-        _, err = proc.communicate(timeout=10)
-        raise RuntimeError(f"`rnd3qn {' '.join(args[:2])}` did not start: {(line + err).strip()}")
-    return proc
-
-
-def stop_child(proc: subprocess.Popen[str], timeout: float = 30.0) -> str:
-    """SIGINT, wait (SIGKILL after `timeout` s), and return what it printed on stdout."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return out
-
-
 @contextlib.contextmanager
 def router_endpoint(connect: str | None) -> Iterator[str]:
     """`connect` itself, or the endpoint of an `rnd3qn router` started on a free loopback port
@@ -111,14 +80,12 @@ def router_endpoint(connect: str | None) -> Iterator[str]:
     if connect is not None:
         yield connect
         return
-    from rnd3qn.processes import free_endpoint
+    from rnd3qn.processes import Supervisor, free_endpoint
 
     endpoint = free_endpoint()
-    router = start_child(["router", "--listen", endpoint], "listening on")
-    try:
+    with Supervisor(None, "rnd3qn bench") as router:
+        router.start_router(endpoint)
         yield endpoint
-    finally:
-        stop_child(router)
 
 
 def main(argv: list[str]) -> int:

@@ -1,10 +1,11 @@
 """Child processes of a command: spawn, wait until ready, restart with back-off, stop in order.
 
-The one module for commands that run other `rnd3qn` commands as children (`train`, `ablate`).
-Every child is `python -m rnd3qn.cli <args>` with stdout and stderr appended to
-`<log dir>/<name>.log`, in its own process session (a terminal's Ctrl-C reaches only the
-parent, which stops the children in order) and with PDEATHSIG (a killed parent leaves no
-orphans).
+The one module for everything that runs other `rnd3qn` commands as children (`train`,
+`ablate`, `rehearse`, the benchmarks, the tests' routers). Every child is
+`python -m rnd3qn.cli <args>` with stdout and stderr appended to `<log dir>/<name>.log` (a
+temporary directory when the supervisor is given none), in its own process session (a
+terminal's Ctrl-C reaches only the parent, which stops the children in order) and with
+PDEATHSIG (a killed parent leaves no orphans).
 
 A child given a `RestartPolicy` is restarted when it dies (a signal or a non-zero exit; an exit
 with status 0 means it finished): after a back-off that doubles with each consecutive death
@@ -23,12 +24,16 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 _PR_SET_PDEATHSIG = 1
+
+ROUTER_READY = "listening on"
+"""What `rnd3qn router` prints once it listens."""
 
 
 def die_with_parent() -> None:
@@ -123,6 +128,7 @@ class Child:
         ready: str | None,
         ready_timeout: float,
         policy: RestartPolicy | None,
+        env: dict[str, str] | None = None,
     ) -> None:
         self.name = name
         self.argv = argv
@@ -130,6 +136,7 @@ class Child:
         self.ready = ready
         self.ready_timeout = ready_timeout
         self.policy = policy
+        self.env = env
         self.proc: subprocess.Popen[bytes] | None = None
         self.started = 0.0
         self.restarts = 0
@@ -150,6 +157,7 @@ class Child:
                 stdin=subprocess.DEVNULL,
                 start_new_session=True,
                 preexec_fn=die_with_parent,
+                env=self.env,
             )
         self.started = time.monotonic()
         if self.ready is None:
@@ -184,17 +192,54 @@ class Child:
         return self.due is None and self.proc is not None and self.proc.poll() == 0
 
 
+def stop_processes(
+    procs: Iterable[subprocess.Popen[bytes]], grace: float, sig: signal.Signals = signal.SIGINT
+) -> None:
+    """`sig` to every live one of `procs`, wait up to `grace` s in all, then SIGKILL the
+    stragglers; reap all."""
+    procs = list(procs)
+    for proc in procs:
+        if proc.poll() is None:
+            proc.send_signal(sig)
+    deadline = time.monotonic() + grace
+    for proc in procs:
+        try:
+            proc.wait(max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 class Supervisor:
     """The children of one command (`python -m rnd3qn.cli ...`), logs in `log_dir`.
 
     Call `check()` regularly: it restarts dead children whose back-off has passed and raises
-    `GaveUp` for one that will not be restarted.
+    `GaveUp` for one that will not be restarted. As a context manager it stops every child
+    on exit (`stop_order`, `grace`, `stop_signal` as in `stop_all`) and removes its temporary
+    log directory.
     """
 
-    def __init__(self, log_dir: Path, prog: str) -> None:
-        self.logs = log_dir
+    def __init__(
+        self,
+        log_dir: Path | None,
+        prog: str,
+        *,
+        env: dict[str, str] | None = None,
+        stop_order: Iterable[str] = (),
+        grace: float = 10.0,
+        stop_signal: signal.Signals = signal.SIGINT,
+    ) -> None:
+        """`log_dir` None: a temporary directory, removed by `close()`. `env`: the children's
+        environment (None: this process's)."""
+        self._tmp = tempfile.TemporaryDirectory(prefix="rnd3qn-") if log_dir is None else None
+        self.logs = Path(self._tmp.name) if self._tmp is not None else log_dir
+        assert self.logs is not None
         self.logs.mkdir(parents=True, exist_ok=True)
         self.prog = prog
+        self.env = env
+        self.stop_order = tuple(stop_order)
+        self.grace = grace
+        self.stop_signal = stop_signal
         self.children: dict[str, Child] = {}
         self.restarts: list[Restart] = []
         self._command = [sys.executable, "-m", "rnd3qn.cli"]
@@ -216,13 +261,42 @@ class Supervisor:
         restart it when it dies, with `restart_args()` if given (e.g. `--resume`), else `args`.
         """
         first = args if callable(args) else lambda: list(args)
-        child = Child(name, first, self.logs / f"{name}.log", ready, ready_timeout, restart)
+        log = self.logs / f"{name}.log"
+        child = Child(name, first, log, ready, ready_timeout, restart, self.env)
         self.children[name] = child
         child.spawn(self._command)
         if restart_args is not None:
             child.argv = restart_args
         assert child.proc is not None
         return child.proc
+
+    def start_router(
+        self,
+        endpoint: str,
+        *,
+        name: str = "router",
+        ready_timeout: float = 15.0,
+        restart: RestartPolicy | None = None,
+    ) -> subprocess.Popen[bytes]:
+        """Start `rnd3qn router --listen <endpoint>` as child `name`, returned once it listens."""
+        return self.start(
+            name,
+            ["router", "--listen", endpoint],
+            ready=ROUTER_READY,
+            ready_timeout=ready_timeout,
+            restart=restart,
+        )
+
+    def output(self, name: str) -> str:
+        """Everything child `name` printed so far (its log)."""
+        return self.children[name].log.read_text(errors="replace")
+
+    def require_running(self) -> None:
+        """GaveUp for the first child that is not running, whatever its exit status (for
+        commands whose children must stay up to the end)."""
+        for child in self.children.values():
+            if child.proc is not None and child.proc.poll() is not None:
+                raise GaveUp(child.name, describe_exit(child.proc.returncode), child.log, 0)
 
     def proc(self, name: str) -> subprocess.Popen[bytes]:
         """The current process of child `name`."""
@@ -284,8 +358,8 @@ class Supervisor:
         """Every restart as a JSON-ready dict."""
         return [dataclasses.asdict(r) for r in self.restarts]
 
-    def stop(self, names: Iterable[str], grace: float) -> None:
-        """SIGINT to `names`, wait up to `grace` s, then SIGKILL the stragglers; reap all.
+    def stop(self, names: Iterable[str], grace: float, sig: signal.Signals = signal.SIGINT) -> None:
+        """`sig` to `names`, wait up to `grace` s, then SIGKILL the stragglers; reap all.
         Pending restarts of these children are cancelled."""
         procs = []
         for name in names:
@@ -294,20 +368,26 @@ class Supervisor:
                 continue
             child.due = None
             procs.append(child.proc)
-        for proc in procs:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + grace
-        for proc in procs:
-            try:
-                proc.wait(max(0.0, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        stop_processes(procs, grace, sig)
 
-    def stop_all(self, order: Iterable[str] = (), grace: float = 10.0) -> None:
+    def stop_all(
+        self, order: Iterable[str] = (), grace: float = 10.0, sig: signal.Signals = signal.SIGINT
+    ) -> None:
         """Stop the children role by role in `order` (a child's role is its name up to the
         first '-': `sim-0` is a `sim`), then whatever is left."""
         for role in order:
-            self.stop([n for n in self.children if n.split("-")[0] == role], grace)
-        self.stop(list(self.children), grace)
+            self.stop([n for n in self.children if n.split("-")[0] == role], grace, sig)
+        self.stop(list(self.children), grace, sig)
+
+    def close(self) -> None:
+        """Stop every child (the constructor's order, grace and signal); remove a temporary
+        log directory."""
+        self.stop_all(self.stop_order, self.grace, self.stop_signal)
+        if self._tmp is not None:
+            self._tmp.cleanup()
+
+    def __enter__(self) -> Supervisor:
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()

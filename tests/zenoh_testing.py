@@ -9,20 +9,17 @@ ambiguous with several conftest.py files in the tree.
 from __future__ import annotations
 
 import os
-import re
-import select
-import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
+from signal import SIGTERM
 
-from rnd3qn.processes import free_port
+from rnd3qn.processes import Supervisor, free_port
 
 __all__ = ["ROOT", "RouterProcess", "clean_env", "free_port", "run_cli"]
 
 ROOT = Path(__file__).resolve().parent.parent
-_LISTENING = re.compile(r"listening on (\S+)")
 
 
 def clean_env() -> dict[str, str]:
@@ -45,11 +42,12 @@ def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[s
 
 
 class RouterProcess:
-    """A `python -m rnd3qn.cli router` child process on one loopback port."""
+    """A `python -m rnd3qn.cli router` child process on one loopback port (started, awaited and
+    stopped by `rnd3qn.processes`; output in a temporary log)."""
 
     def __init__(self, port: int | None = None) -> None:
         self.port = free_port() if port is None else port
-        self.proc: subprocess.Popen[str] | None = None
+        self._children: Supervisor | None = None
 
     @property
     def endpoint(self) -> str:
@@ -57,64 +55,53 @@ class RouterProcess:
         return f"tcp/127.0.0.1:{self.port}"
 
     @property
+    def proc(self) -> subprocess.Popen[bytes]:
+        """The running router's process."""
+        assert self._children is not None, "router not started"
+        return self._children.proc("router")
+
+    @property
     def pid(self) -> int:
         """Process id of the running router."""
-        assert self.proc is not None, "router not started"
         return self.proc.pid
 
     @property
     def running(self) -> bool:
         """Whether the child process is alive."""
-        return self.proc is not None and self.proc.poll() is None
+        return self._children is not None and self._children.children["router"].running
+
+    def output(self) -> str:
+        """Everything it printed, stdout and stderr."""
+        assert self._children is not None, "router not started"
+        return self._children.output("router")
 
     def start(self, timeout: float = 15.0) -> RouterProcess:
         """Start it and wait for its `listening on` line (retrying while the port is busy)."""
         deadline = time.monotonic() + timeout
         while True:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "rnd3qn.cli", "router", "--listen", self.endpoint],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-                env=clean_env(),
-                cwd=ROOT,
-            )
-            line = self._read_line(deadline)
-            if line is not None and _LISTENING.search(line):
+            self._children = Supervisor(None, "test router", env=clean_env(), stop_signal=SIGTERM)
+            try:
+                self._children.start_router(self.endpoint, ready_timeout=timeout)
                 return self
-            # A port just released by a killed router can take a moment to be bindable.
-            err = self.proc.communicate(timeout=5)[1] if self.proc.poll() is not None else ""
-            if time.monotonic() > deadline or "in use" not in err:
-                self.stop()
-                raise RuntimeError(f"router on {self.endpoint} did not start: {line!r} {err}")
+            except RuntimeError as exc:
+                self._children.close()
+                # A port just released by a killed router can take a moment to be bindable.
+                if time.monotonic() > deadline or "in use" not in str(exc):
+                    raise RuntimeError(f"router on {self.endpoint} did not start: {exc}") from None
             time.sleep(0.2)
-
-    def _read_line(self, deadline: float) -> str | None:
-        assert self.proc is not None and self.proc.stdout is not None
-        remaining = max(0.0, deadline - time.monotonic())
-        ready, _, _ = select.select([self.proc.stdout], [], [], remaining)
-        return self.proc.stdout.readline() if ready else None
 
     def stop(self, timeout: float = 10.0) -> int | None:
         """SIGTERM and wait; returns the exit status (None if it was not running)."""
-        if self.proc is None:
+        if self._children is None:
             return None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        for stream in (self.proc.stdout, self.proc.stderr):
-            if stream is not None:
-                stream.close()
-        return self.proc.returncode
+        proc = self.proc
+        self._children.grace = timeout
+        self._children.close()
+        return proc.returncode
 
     def kill(self) -> None:
         """SIGKILL (no clean shutdown) and reap it."""
         if self.running:
-            assert self.proc is not None
             self.proc.kill()
             self.proc.wait()
 

@@ -43,7 +43,7 @@ from typing import Annotated, Literal
 import numpy as np
 import tyro
 
-from rnd3qn.agent.evaluate import EVAL_SEED
+from rnd3qn.agent.scoring import EVAL_SEED
 from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
@@ -216,7 +216,7 @@ def summarize(
     results: Sequence[BarnResult], controller: str, robot: str, v_max: float, seed: int
 ) -> BarnSummary:
     """Rates, mean success time and the BARN score over `results`."""
-    from rnd3qn.agent.evaluate import outcome_rates
+    from rnd3qn.agent.scoring import outcome_rates
 
     rates = outcome_rates([r.outcome for r in results])
     reached = [r for r in results if r.outcome == "success"]
@@ -377,8 +377,8 @@ class BarnRun:
         planner."""
         if self.model is None:
             return TaskConfig.for_stage(4)
-        from rnd3qn.agent.evaluate import policy_task
         from rnd3qn.agent.policy import OnnxPolicy
+        from rnd3qn.agent.scoring import policy_task
 
         return policy_task(OnnxPolicy(self.model), 4)
 
@@ -526,7 +526,7 @@ def main(argv: list[str]) -> int:
     controller = "planner" if cfg.planner else str(cfg.model)
     summary = summarize(results, controller, robot, v_max, cfg.seed)
     if cfg.csv is not None:
-        from rnd3qn.agent.evaluate import write_csv
+        from rnd3qn.agent.scoring import write_csv
 
         write_csv(results, cfg.csv, BarnResult)
     if cfg.json:

@@ -29,12 +29,8 @@ an episode applies its first choice at once).
 
 from __future__ import annotations
 
-import csv
 import dataclasses
-import json
-import math
 import sys
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -42,120 +38,21 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy
+from rnd3qn.agent.scoring import (
+    EVAL_SEED,
+    EvalEpisode,
+    EvalSummary,
+    arena_of,
+    policy_task,
+    profile_stage,
+    summarize,
+    write_csv,
+)
 from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
 from rnd3qn.simulator.episodes import EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
 from rnd3qn.wire.session import SessionArgs, SessionConfig
-
-EVAL_SEED = 1_000
-"""The default seed of an evaluation set, for `rnd3qn eval` and `rnd3qn train`'s final eval alike
-(one set for every model, so their numbers compare)."""
-
-
-@dataclass(frozen=True)
-class EvalEpisode:
-    """One evaluation episode (one goal)."""
-
-    index: int
-    """Episode number in the set."""
-    world: int
-    """Parallel world that ran it."""
-    outcome: str
-    """'success', 'collision', 'timeout', or 'physics_reset' (cut by the simulator for unstable
-    physics: says nothing about the policy, and counts in none of the rates)."""
-    steps: int
-    """Decisions taken."""
-    path_length: float
-    """Distance the robot drove (ground truth), m."""
-    episode_return: float
-    """Sum of the task's rewards."""
-    start_distance: float
-    """Goal distance when the episode began, m."""
-    start_x: float = math.nan
-    """Start pose x, m (world frame)."""
-    start_y: float = math.nan
-    """Start pose y, m."""
-    start_yaw: float = math.nan
-    """Start heading, rad."""
-    goal_x: float = math.nan
-    """Goal x, m."""
-    goal_y: float = math.nan
-    """Goal y, m."""
-
-
-@dataclass(frozen=True)
-class EvalSummary:
-    """Rates and means over the evaluation episodes."""
-
-    episodes: int
-    """Number of episodes scored (those cut for unstable physics left out)."""
-    success_rate: float
-    """Share of episodes that reached the goal."""
-    collision_rate: float
-    """Share that ended in a collision."""
-    timeout_rate: float
-    """Share that timed out."""
-    mean_steps: float
-    """Mean decisions per reached goal (NaN if none was reached)."""
-    mean_path_length: float
-    """Mean path length per reached goal, m (NaN if none was reached)."""
-    mean_return: float
-    """Mean episode return."""
-    stage: int
-    """Stage evaluated."""
-    model: str
-    """The model file."""
-    world: str = ""
-    """The world's name."""
-    seed: int | None = None
-    """Seed of the episode set."""
-    physics_resets: int = 0
-    """Episodes of the set cut for unstable physics (not scored)."""
-
-    def to_json(self) -> str:
-        """One JSON object (NaN written as null)."""
-        data = {
-            k: (None if isinstance(v, float) and math.isnan(v) else v)
-            for k, v in dataclasses.asdict(self).items()
-        }
-        return json.dumps(data, sort_keys=True)
-
-
-def outcome_rates(outcomes: Sequence[str]) -> dict[str, float]:
-    """Share of each of 'success', 'collision' and 'timeout' among `outcomes` (non-empty)."""
-    if not outcomes:
-        raise ValueError("no evaluation episodes to summarise")
-    return {
-        f"{name}_rate": sum(o == name for o in outcomes) / len(outcomes)
-        for name in ("success", "collision", "timeout")
-    }
-
-
-def summarize(
-    episodes: list[EvalEpisode],
-    stage: int,
-    model: str,
-    world: str = "",
-    seed: int | None = None,
-) -> EvalSummary:
-    """The summary of a list of episodes (those cut for unstable physics are counted apart)."""
-    cut = sum(e.outcome == "physics_reset" for e in episodes)
-    episodes = [e for e in episodes if e.outcome != "physics_reset"]
-    rates = outcome_rates([e.outcome for e in episodes])
-    reached = [e for e in episodes if e.outcome == "success"]
-    return EvalSummary(
-        episodes=len(episodes),
-        **rates,
-        mean_steps=float(np.mean([e.steps for e in reached])) if reached else math.nan,
-        mean_path_length=float(np.mean([e.path_length for e in reached])) if reached else math.nan,
-        mean_return=float(np.mean([e.episode_return for e in episodes])),
-        stage=stage,
-        model=model,
-        world=world,
-        seed=seed,
-        physics_resets=cut,
-    )
 
 
 def run_episodes(
@@ -180,18 +77,6 @@ def run_episodes(
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     chosen = draw_episodes(arena_of(stage, world), episodes, seed, first_goal=first_goal)
     return run_episode_set(act, task, chosen, robot, worlds, **probes)
-
-
-def arena_of(stage: int | None, world: str | World | None) -> World:
-    """`world` (a World, or a name or file `resolve_world` knows), else stage `stage`'s."""
-    from rnd3qn.simulator.worlds import resolve_world
-    from rnd3qn.simulator.worlds import stage as stage_world
-
-    if world is None:
-        if stage is None:
-            raise ValueError("give a stage or a world to evaluate on")
-        return stage_world(stage)
-    return world if isinstance(world, World) else resolve_world(world)
 
 
 def run_episode_set(
@@ -335,41 +220,6 @@ def run_episode_set(
     raise RuntimeError("evaluation did not finish its episodes (no timeout in the task?)")
 
 
-def write_csv(rows: Sequence[Any], path: Path, row_type: type = EvalEpisode) -> None:
-    """One CSV row per dataclass in `rows` (episodes by default), a column per field."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    names = [f.name for f in dataclasses.fields(row_type)]
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=names)
-        writer.writeheader()
-        for row in rows:
-            writer.writerow(dataclasses.asdict(row))
-
-
-def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
-    """The task a model was trained with (from its metadata), on `stage`'s reward profile."""
-    config = json.loads(policy.metadata["config"])
-    fields = dict(config["task"])
-    fields.pop("stage", None)
-    profile = TaskConfig.for_stage(stage)
-    # The stage's terminal values, the model's cleaning, timeout and reward form.
-    for name in ("collision_value", "goal_value", "proximity_penalty"):
-        fields[name] = getattr(profile, name)
-    return TaskConfig(stage=stage, **fields)
-
-
-def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
-    """The stage whose reward profile scores an evaluation: `stage` if given, else the world's
-    own stage number, else the stage the model was trained on."""
-    if stage is not None:
-        return stage
-    if world is not None:
-        digits = world.name.removeprefix("stage")
-        if world.name.startswith("stage") and digits in ("1", "2", "3", "4"):
-            return int(digits)
-    return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
-
-
 def evaluate(
     model: Path,
     stage: int | None,
@@ -485,7 +335,7 @@ def main(argv: list[str]) -> int:
             OnnxPolicy(cfg.model, trust=cfg.trust)
         stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
         if cfg.realtime:
-            from rnd3qn.agent.rehearsal import rehearse  # imports this module: no top-level import
+            from rnd3qn.agent.rehearsal import rehearse
 
             summary, episodes = rehearse(
                 cfg.model, stage, cfg.episodes, cfg.zenoh, world=cfg.world, robot=cfg.robot,

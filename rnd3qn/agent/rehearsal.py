@@ -25,22 +25,18 @@ import contextlib
 import dataclasses
 import json
 import math
-import os
 import queue
 import signal
-import subprocess
-import sys
-import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 import numpy as np
 
 from rnd3qn.agent.drive import DECISION_PERIOD, load_policy
-from rnd3qn.agent.evaluate import (
+from rnd3qn.agent.scoring import (
     EVAL_SEED,
     EvalEpisode,
     EvalSummary,
@@ -52,6 +48,7 @@ from rnd3qn.agent.evaluate import (
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import obstacle_ahead
 from rnd3qn.core.task import TaskConfig, TaskTracker, build_state, resample_scan
+from rnd3qn.processes import Supervisor
 from rnd3qn.simulator.worlds import world_to_dict
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
@@ -63,48 +60,6 @@ SCAN_SILENCE = 5.0
 """Seconds without a scan after which the sim counts as gone (RuntimeError)."""
 
 
-class _Child:
-    """A `python -m rnd3qn.cli ...` child process with its output in a temporary file."""
-
-    def __init__(self, name: str, argv: list[str]) -> None:
-        self.name = name
-        # Closed in stop(); a file, not a pipe, so a chatty child can never block on it.
-        self.output: IO[str] = tempfile.TemporaryFile("w+")  # noqa: SIM115
-        root = Path(__file__).resolve().parent.parent
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (str(root), env.get("PYTHONPATH")) if p)
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "rnd3qn.cli", *argv],
-            stdout=self.output,
-            stderr=subprocess.STDOUT,
-            text=True,
-            env=env,
-            cwd=root,
-        )
-
-    def check(self) -> None:
-        """RuntimeError with the child's output if it has exited."""
-        if self.proc.poll() is not None:
-            raise RuntimeError(f"{self.name} exited ({self.proc.returncode}): {self.text()}")
-
-    def text(self) -> str:
-        """Everything it printed so far."""
-        self.output.flush()
-        self.output.seek(0)
-        return self.output.read()[-2000:]
-
-    def stop(self) -> None:
-        """SIGTERM, then SIGKILL after 10 s."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(10)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.output.close()
-
-
 def _zenoh_args(cfg: SessionConfig) -> list[str]:
     args = ["--namespace", cfg.namespace]
     for endpoint in cfg.connect:
@@ -114,15 +69,6 @@ def _zenoh_args(cfg: SessionConfig) -> list[str]:
     if cfg.zenoh_mode is not None:
         args += ["--zenoh-mode", cfg.zenoh_mode]
     return args
-
-
-@contextlib.contextmanager
-def _children(children: list[_Child]) -> Iterator[list[_Child]]:
-    try:
-        yield children
-    finally:
-        for child in children:
-            child.stop()
 
 
 class _Plane:
@@ -219,22 +165,22 @@ def rehearse(
     zenoh_args = _zenoh_args(session_cfg)
     where = ["--world", world] if world is not None else ["--stage", str(stage)]
     # Scored into the eval's files: the children do not each leave a recorded run folder.
-    sim = _Child(
-        "sim",
-        ["sim", "--realtime", *where, "--robot", robot, "--seed", str(seed),
-         "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args],
-    )  # fmt: skip
-    drive = _Child(
-        "drive",
-        ["drive", "--model", str(model), "--robot", robot,
-         "--stop-distance", repr(task.collision_distance), "--no-record", *zenoh_args],
-    )  # fmt: skip
-    with _children([sim, drive]), open_node(session_cfg, "rehearsal", sim_id) as node:
+    sim_args = ["sim", "--realtime", *where, "--robot", robot, "--seed", str(seed),
+                "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args]  # fmt: skip
+    drive_args = ["drive", "--model", str(model), "--robot", robot,
+                  "--stop-distance", repr(task.collision_distance), "--no-record",
+                  *zenoh_args]  # fmt: skip
+    # Logs in a temporary folder; stopped with SIGTERM, the sim before the drive.
+    children = Supervisor(None, "rnd3qn rehearse", stop_order=("sim", "drive"),
+                          stop_signal=signal.SIGTERM)  # fmt: skip
+    with children, open_node(session_cfg, "rehearsal", sim_id) as node:
+        children.start("sim", sim_args)
+        children.start("drive", drive_args)
         plane = _Plane(node, task)
         info_client = node.client(node.keys.sim_info(sim_id), types.WORLD_INFO, timeout=2.0)
         deadline = time.monotonic() + startup_timeout
         while True:
-            sim.check()
+            children.require_running()
             try:
                 info = world_info_dict(info_client.call())
                 break
@@ -248,13 +194,13 @@ def rehearse(
         # A goal published before the drive subscribed would be lost (episode 0 would time out
         # with the robot parked): wait for its first command, a stop while it has no goal.
         while not plane.drive_heard.wait(0.5):
-            drive.check()
+            children.require_running()
             if time.monotonic() > deadline:
                 raise RuntimeError(f"the drive sent no cmd_vel within {startup_timeout} s")
         reset = node.client(node.keys.sim_reset(sim_id), types.RESET_REPLY, timeout=10.0)
         estop = node.publisher(node.keys.estop, Flow.CONTROL)
         goal_pub = node.publisher(node.keys.goal_pose, Flow.CONTROL)
-        runner = _Runner(plane, task, robot, (sim, drive))
+        runner = _Runner(plane, task, robot, children)
         done: list[EvalEpisode] = []
         for index, episode in enumerate(chosen.episodes):
             start = (episode.start.x, episode.start.y, episode.start.yaw)
@@ -287,9 +233,7 @@ def _model_robot(model: str | Path) -> str:
 class _Runner:
     """Scores one episode at a time from the plane's scans."""
 
-    def __init__(
-        self, plane: _Plane, task: TaskConfig, robot: str, children: tuple[_Child, ...]
-    ) -> None:
+    def __init__(self, plane: _Plane, task: TaskConfig, robot: str, children: Supervisor) -> None:
         self.plane, self.task, self.children = plane, task, children
         self.tracker = TaskTracker(task, 1)
         self.half_width = robot_spec(robot).footprint[1] / 2.0
@@ -297,8 +241,7 @@ class _Runner:
     def _next_scan(self) -> Any:
         deadline = time.monotonic() + SCAN_SILENCE
         while True:
-            for child in self.children:
-                child.check()
+            self.children.require_running()
             try:
                 return self.plane.scans.get(timeout=0.5)
             except queue.Empty:

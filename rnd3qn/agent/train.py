@@ -459,9 +459,7 @@ def _supervise(
     """Start the router (if embedded) and every child under the run's restart policy."""
     policy = RestartPolicy(max_restarts=cfg.max_restarts)
     if embedded:
-        supervisor.start(
-            "router", ["router", "--listen", endpoint], ready="listening on", restart=policy
-        )
+        supervisor.start_router(endpoint, restart=policy)
     for name, args in child_args(cfg, run_dir, endpoint).items():
         supervisor.start(
             name,

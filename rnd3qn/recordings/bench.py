@@ -30,8 +30,9 @@ from typing import Any
 
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
+from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
+from rnd3qn.processes import Supervisor
 from rnd3qn.recordings.mcap_writer import Schemas, SessionWriter
 from rnd3qn.recordings.reader import open_recording
 from rnd3qn.wire import codec, robot, train
@@ -95,7 +96,7 @@ def recorder_throughput(
     of `flow` to an `rnd3qn record` child; count what it wrote."""
     endpoint = session.connect[0]
     args = ["--connect", endpoint, "--namespace", session.namespace]
-    recorder = start_child(["record", "--out", str(out), *args], "recording")
+    children = Supervisor(None, "rnd3qn bench record", grace=30.0)
     ranges = np.linspace(0.2, 3.4, 360, dtype=np.float32)
     # Distinct payloads (the stamp changes), encoded up front: the publisher measures the
     # recorder, not the encoder.
@@ -103,6 +104,8 @@ def recorder_throughput(
         codec.encode(robot.laser_scan(ranges, stamp_ns=i)) for i in range(min(messages, 1000))
     ]
     try:
+        children.start("record", ["record", "--out", str(out), *args], ready="recording",
+                       ready_timeout=60.0)  # fmt: skip
         with open_node(session, "bench", "recordpub") as node:
             publisher = node.publisher(node.keys.scan, flow)
             deadline = time.monotonic() + 20.0
@@ -121,7 +124,7 @@ def recorder_throughput(
             sent_seconds = time.monotonic() - start
             time.sleep(1.0)  # the last samples cross the router
     finally:
-        stop_child(recorder)
+        children.close()
     written, written_per_s = _written(out, session.keys.scan)
     return {
         "qos": flow.value,

@@ -37,9 +37,10 @@ import numpy as np
 import zenoh
 
 from rnd3qn.agent.drive import DEFAULT_PREWARM, Driver, command_payload, load_policy
-from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
+from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
 from rnd3qn.core.task import TaskConfig
+from rnd3qn.processes import Supervisor
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import DecodeError, decode, encode, payload_bytes
@@ -206,16 +207,12 @@ def drive_child(
 ) -> Iterator[None]:
     """An `rnd3qn drive --prewarm PREWARM` child process (as on the robot: its own process,
     Zenoh runtime and GIL)."""
-    drive = start_child(
-        ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
-         "--connect", session.connect[0], "--namespace", session.namespace, "--no-record",
-         "--prewarm", str(prewarm)],
-        "drive: ",
-    )  # fmt: skip
-    try:
+    args = ["drive", "--model", str(model), "--robot", cfg.robot, "--goal", "5,1",
+            "--connect", session.connect[0], "--namespace", session.namespace, "--no-record",
+            "--prewarm", str(prewarm)]  # fmt: skip
+    with Supervisor(None, "rnd3qn bench drive", grace=30.0) as children:
+        children.start("drive", args, ready="drive: ", ready_timeout=60.0)
         yield
-    finally:
-        stop_child(drive)
 
 
 def loop_latency(

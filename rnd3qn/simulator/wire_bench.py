@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table, router_endpoint, start_child, stop_child
+from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
+from rnd3qn.processes import Supervisor
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.bench import batch_rate
 from rnd3qn.simulator.worlds import stage
@@ -93,9 +94,11 @@ def run_echo(endpoint: str) -> int:
 
 def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
     """p50/p99 of scan one-way and scan -> cmd_vel round trip through the router, µs."""
-    echo = start_child(["bench", "wire", "--echo", "--connect", endpoint], "echo ready")
+    children = Supervisor(None, "rnd3qn bench wire", grace=30.0)
+    echo = ["bench", "wire", "--echo", "--connect", endpoint]
     round_trip: list[float] = []
     try:
+        children.start("echo", echo, ready="echo ready", ready_timeout=60.0)
         with open_node(_session(endpoint), "bench", "pinger") as node:
             got = threading.Semaphore(0)
 
@@ -113,8 +116,11 @@ def latency(endpoint: str, messages: int, rate: float) -> dict[str, float]:
                 scan_pub.put(robot_msgs.laser_scan(ranges, stamp_ns=time.time_ns()))
                 got.acquire(timeout=1.0)
                 time.sleep(max(0.0, period - 1e-4) if i else 0.2)
+        children.stop(["echo"], children.grace)
+        # Its last line on stdout (the log also holds its stderr, which comes before).
+        one_way = json.loads(children.output("echo").strip().splitlines()[-1])
     finally:
-        one_way = json.loads(stop_child(echo).strip().splitlines()[-1])
+        children.close()
     warm = max(1, len(one_way) // 20)  # drop the first 5 %: connection warm-up
     ow, rt = np.array(one_way[warm:]), np.array(round_trip[warm:])
     return {
@@ -154,18 +160,19 @@ def lockstep_rates(
     """
     per_sim = n // sims
     ids = [f"b{n}x{sims}s{k}" for k in range(sims)]
-    children = [
-        start_child(
-            ["sim", "--lockstep", "--worlds", str(per_sim), "--stage", str(stage_number),
-             "--threads", "2", "--connect", endpoint, "--namespace", NAMESPACE,
-             "--sim-id", sim_id],
-            "sim ",
-        )
-        for sim_id in ids
-    ]  # fmt: skip
+    children = Supervisor(None, "rnd3qn bench wire", grace=30.0)
     local = BatchWorld(stage(stage_number), "waffle_pi", n, seed=0)
     pairs = []
     try:
+        for sim_id in ids:
+            children.start(
+                sim_id,
+                ["sim", "--lockstep", "--worlds", str(per_sim), "--stage", str(stage_number),
+                 "--threads", "2", "--connect", endpoint, "--namespace", NAMESPACE,
+                 "--sim-id", sim_id],
+                ready="sim ",
+                ready_timeout=60.0,
+            )  # fmt: skip
         with open_node(_session(endpoint), "bench", "stepper") as node:
             steps = [
                 node.client(node.keys.sim_step(i), types.STEP_REPLY, timeout=10.0) for i in ids
@@ -186,8 +193,7 @@ def lockstep_rates(
                     thread.join()
                 pairs.append((in_process, sum(counts) / (time.perf_counter() - t0)))
     finally:
-        for child in children:
-            stop_child(child)
+        children.close()
     in_process, over_zenoh = np.median(np.array(pairs), axis=0)
     return {
         "worlds": n,

@@ -14,12 +14,6 @@ from rnd3qn.processes import GaveUp, RestartPolicy, Supervisor, describe_exit, f
 QUICK = RestartPolicy(max_restarts=2, backoff=0.05)
 
 
-def _router(supervisor: Supervisor, endpoint: str, policy: RestartPolicy | None) -> None:
-    supervisor.start(
-        "router", ["router", "--listen", endpoint], ready="listening on", restart=policy
-    )
-
-
 def test_exits_are_described_by_signal_name_or_status() -> None:
     assert describe_exit(-signal.SIGKILL) == "killed by SIGKILL"
     assert describe_exit(-signal.SIGSEGV) == "killed by SIGSEGV"
@@ -30,7 +24,7 @@ def test_a_killed_router_is_restarted_on_its_port_and_counted(tmp_path: Path) ->
     supervisor = Supervisor(tmp_path, "test")
     endpoint = free_endpoint()
     try:
-        _router(supervisor, endpoint, QUICK)
+        supervisor.start_router(endpoint, restart=QUICK)
         first = supervisor.proc("router")
         first.send_signal(signal.SIGKILL)
         first.wait()
@@ -62,7 +56,7 @@ def test_it_gives_up_after_the_restarts_in_a_row_naming_the_death_and_the_log(
     supervisor = Supervisor(tmp_path, "test")
     endpoint = free_endpoint()
     try:
-        _router(supervisor, endpoint, None)
+        supervisor.start_router(endpoint)
         # A second router on the same port exits 2 (port in use) every time it is started.
         supervisor.start("twin", ["router", "--listen", endpoint], restart=QUICK)
         with pytest.raises(GaveUp) as caught:
@@ -80,7 +74,7 @@ def test_it_gives_up_after_the_restarts_in_a_row_naming_the_death_and_the_log(
 def test_a_child_without_a_policy_ends_the_run_at_its_first_death(tmp_path: Path) -> None:
     supervisor = Supervisor(tmp_path, "test")
     try:
-        _router(supervisor, free_endpoint(), None)
+        supervisor.start_router(free_endpoint())
         supervisor.proc("router").send_signal(signal.SIGKILL)
         supervisor.proc("router").wait()
         with pytest.raises(GaveUp, match=r"^router killed by SIGKILL; last lines of .*router.log"):

@@ -52,7 +52,8 @@ def test_signal_stops_it_cleanly(
     assert not port_is_free(router.port)
     router.proc.send_signal(sig)
     assert router.proc.wait(10) == 0
-    assert router.proc.stderr.read() == ""
+    # Its one line, nothing on stderr.
+    assert router.output() == f"rnd3qn router: listening on {router.endpoint}\n"
     # Nothing left behind holding the port.
     deadline = time.monotonic() + 5
     while not port_is_free(router.port):
