@@ -95,7 +95,7 @@ class RouterProcess:
         if self._children is None:
             return None
         proc = self.proc
-        self._children.grace = timeout
+        self._children.stop(["router"], timeout, SIGTERM)
         self._children.close()
         return proc.returncode
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import itertools
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -15,7 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 from sessiondata import transitions
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import clean_env
 
 from rnd3qn.agent.actor import Actor, LocalSim, task_for
 from rnd3qn.agent.checkpoint import read_checkpoint
@@ -24,6 +23,7 @@ from rnd3qn.agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
 from rnd3qn.agent.learn import AlgoOptions, Journal, LearnerService, checkpoint_path, open_learner
 from rnd3qn.agent.replay import ReplayMemory
 from rnd3qn.agent.train import TrainConfig, train_in_process
+from rnd3qn.processes import Supervisor
 from rnd3qn.wire import types
 from rnd3qn.wire.session import SessionConfig, open_node
 from rnd3qn.wire.train import Transitions
@@ -110,40 +110,32 @@ def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
 
 
 class Procs:
-    """Child `rnd3qn` processes of one test, logs in tmp_path; all stopped at teardown."""
+    """Child `rnd3qn` processes of one test (`rnd3qn.processes`), logs in tmp_path; all stopped
+    at teardown."""
 
     def __init__(self, logs: Path, zenoh: list[str]) -> None:
-        self.logs, self.zenoh = logs, zenoh
-        self.procs: dict[str, subprocess.Popen[bytes]] = {}
+        self.children = Supervisor(logs, "test", env=clean_env())
+        self.zenoh = zenoh
+
+    @property
+    def procs(self) -> dict[str, subprocess.Popen[bytes]]:
+        return {name: self.children.proc(name) for name in self.children.children}
 
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
-        with open(self.logs / f"{name}.log", "ab") as log:
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "rnd3qn.cli", *args, *self.zenoh],
-                stdout=log, stderr=log, env=clean_env(), cwd=ROOT,
-            )  # fmt: skip
-        self.procs[name] = proc
-        return proc
+        return self.children.start(name, [*args, *self.zenoh])
 
     def log(self, name: str) -> str:
-        return (self.logs / f"{name}.log").read_text(errors="replace")
+        return self.children.output(name)
 
     def stop(self, name: str, timeout: float = 20.0) -> int:
-        proc = self.procs[name]
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-        try:
-            return proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-            raise AssertionError(f"{name} did not stop on SIGINT:\n{self.log(name)}") from None
+        self.children.stop([name], timeout)
+        code = self.children.proc(name).returncode
+        if code == -signal.SIGKILL:
+            raise AssertionError(f"{name} did not stop on SIGINT:\n{self.log(name)}")
+        return code
 
     def close(self) -> None:
-        for proc in self.procs.values():
-            if proc.poll() is None:
-                proc.kill()
-                proc.wait()
+        self.children.stop_all(grace=0.0)
 
 
 @pytest.fixture
