@@ -22,8 +22,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import re
-import subprocess
-import sys
+import signal
 import tempfile
 import threading
 import time
@@ -37,6 +36,7 @@ import numpy as np
 from rnd3qn.agent.inbound import EpisodeLedger
 from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
+from rnd3qn.processes import Supervisor
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import CDR_LE, encode
 from rnd3qn.wire.keys import Keys
@@ -334,13 +334,13 @@ def run(cfg: FuzzConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
     replies = {"ok": 0, "error": 0}
     with router_endpoint(None) as endpoint:
         argv = [
-            sys.executable, "-m", "rnd3qn.cli", "train", "--stage", str(cfg.stage),
+            "train", "--stage", str(cfg.stage),
             "--steps", str(cfg.steps), "--worlds", str(cfg.worlds),
             "--eval-episodes", str(cfg.eval_episodes), "--run-dir", str(run_dir), "--quiet",
             "--algo.seed", str(cfg.seed), "--connect", endpoint, "--namespace", NAMESPACE,
         ]  # fmt: skip
-        with open(run_dir / "train.out", "wb") as out:
-            train = subprocess.Popen(argv, stdout=out, stderr=subprocess.STDOUT)
+        children = Supervisor(run_dir, PROG)  # its output in <run_dir>/train.log
+        train = children.start("train", argv)
         watch = ThreadWatch(train.pid)
         session = SessionConfig(connect=(endpoint,), namespace=NAMESPACE)
         started = time.monotonic()
@@ -356,9 +356,7 @@ def run(cfg: FuzzConfig, log: Callable[[str], None] = print) -> dict[str, Any]:
                     token.undeclare()
                 code = train.wait(timeout=1800)
         finally:
-            if train.poll() is None:
-                train.kill()
-                train.wait()
+            children.stop(["train"], 0.0, signal.SIGKILL)
             watch.stop()
     logs = run_dir / "logs"
     learner_total, learner_reasons = read_drops(logs / "learner.log")

@@ -42,7 +42,7 @@ def test_every_hostile_transition_or_impossible_episode_is_refused() -> None:
 def test_training_survives_hostile_peers_and_counts_every_drop(tmp_path: Path) -> None:
     cfg = FuzzConfig(count=160, rate=200.0, steps=12_000, eval_episodes=0, run_dir=tmp_path)
     result = run(cfg, log=lambda _text: None)
-    assert result["exit_code"] == 0, (tmp_path / "train.out").read_text()
+    assert result["exit_code"] == 0, (tmp_path / "train.log").read_text()
     sent = result["sent"]
     possible = result["possible_episode_reports"]
     # Every refused message is in its receiver's counters, and only those.
