@@ -4,12 +4,21 @@ from __future__ import annotations
 
 import signal
 import socket
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 from polling import wait_for
 
-from rnd3qn.processes import GaveUp, RestartPolicy, Supervisor, describe_exit, free_endpoint
+from rnd3qn.processes import (
+    GaveUp,
+    RestartPolicy,
+    Supervisor,
+    describe_exit,
+    free_endpoint,
+    stop_processes,
+)
 
 QUICK = RestartPolicy(max_restarts=2, backoff=0.05)
 
@@ -94,3 +103,43 @@ def test_a_child_that_finishes_is_not_restarted(tmp_path: Path) -> None:
 def test_back_off_doubles_up_to_its_cap() -> None:
     policy = RestartPolicy(backoff=1.0, backoff_max=3.0)
     assert [policy.delay(n) for n in (1, 2, 3, 4)] == [1.0, 2.0, 3.0, 3.0]
+
+
+def test_children_that_must_stay_up_fail_on_any_exit(tmp_path: Path) -> None:
+    supervisor = Supervisor(tmp_path, "test")
+    supervisor.start("help", ["--help"])
+    supervisor.proc("help").wait()
+    assert supervisor.check() == []  # finished, for a supervisor that lets children finish
+    with pytest.raises(GaveUp, match=r"^help exited with status 0; last lines of .*help.log:\n"):
+        supervisor.require_running()
+
+
+_ANSWER_SIGTERM = "import signal, sys, time\n" + (
+    "signal.signal(signal.SIGTERM, lambda *_: sys.exit(3))\nprint(flush=True)\ntime.sleep(60)"
+)
+_DEAF = "import signal, time\nsignal.signal(signal.SIGINT, signal.SIG_IGN)\nprint(flush=True)\n"
+_DEAF += "time.sleep(60)"
+
+
+def test_stop_sends_its_signal_then_kills_what_outlasts_the_grace() -> None:
+    def started(code: str) -> subprocess.Popen[bytes]:
+        proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE)
+        assert proc.stdout is not None and proc.stdout.readline() == b"\n"  # handler installed
+        proc.stdout.close()
+        return proc
+
+    polite = started(_ANSWER_SIGTERM)
+    stop_processes([polite], 10.0, signal.SIGTERM)
+    assert polite.returncode == 3
+    deaf = started(_DEAF)
+    stop_processes([deaf], 0.5)  # SIGINT, ignored
+    assert deaf.returncode == -signal.SIGKILL
+
+
+def test_a_supervisor_without_a_log_dir_cleans_up_on_exit() -> None:
+    with Supervisor(None, "test", stop_signal=signal.SIGTERM) as supervisor:
+        supervisor.start_router(free_endpoint())
+        router, logs = supervisor.proc("router"), supervisor.logs
+        assert "listening on" in supervisor.output("router")
+    assert router.returncode == 0  # stopped cleanly, by the SIGTERM its handler answers
+    assert not logs.exists()
