@@ -356,7 +356,7 @@ def ros_topic_key(
     )
 
 
-# What rmw_zenoh puts on the wire besides the data keys (robot-protocols.md, rmw_zenoh section).
+# What rmw_zenoh puts on the wire besides the data keys (docs/spec/robot-protocols.md §5b).
 
 QOS_SENSOR_DATA = "2::,5:,:,:,,"
 """rmw_zenoh QoS string of SensorDataQoS (best effort, keep last 5)."""

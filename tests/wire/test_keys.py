@@ -185,7 +185,7 @@ def test_ros_topic_key_per_transport() -> None:
 
 
 def test_rmw_qos_strings_follow_the_spec_rules() -> None:
-    # robot-protocols.md: fields equal to rmw_zenoh's defaults are empty; 2 = best effort.
+    # docs/spec/robot-protocols.md §5b: fields equal to the defaults are empty; 2 = best effort.
     assert QOS_DEFAULT_10 == "::,10:,:,:,,"
     assert QOS_SENSOR_DATA == "2::,5:,:,:,,"
 
