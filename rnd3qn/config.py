@@ -7,11 +7,14 @@ exit code 2, so a bad value fails at start with a message that says what to fix.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import enum
+import io
 import json
 import os
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -62,20 +65,38 @@ def check_folder(path: Path, flag: str) -> Path:
     return path
 
 
-def parse(cls: type[T], argv: list[str], prog: str, description: str | None = None) -> T:
+def parse(
+    cls: type[T],
+    argv: list[str],
+    prog: str,
+    description: str | None = None,
+    default: T | None = None,
+) -> T:
     """Parse `argv` into `cls` with tyro, then run its `validate()` if it has one.
 
-    `description` is the command's module docstring (or a line): see `command_help`.
+    `description` is the command's module docstring (or a line): see `command_help`. `default`
+    is the instance whose values the flags override (None: the class defaults). A value tyro
+    rejects (a choice not listed, a word for a number) is one line and exit 2, like a bad value
+    `validate` finds.
     """
-    config = tyro.cli(
-        cls,
-        args=argv,
-        prog=prog,
-        description=command_help(description),
-        # Optional fields default to None; typing "None" is never needed, and the help reads
-        # `--steps INT` instead of `--steps {None}|INT`.
-        config=(tyro.conf.DisallowNone,),
-    )
+    tyro_says = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(tyro_says):
+            config = tyro.cli(
+                cls,
+                args=argv,
+                prog=prog,
+                description=command_help(description),
+                default=default,
+                # Optional fields default to None; typing "None" is never needed, and the help
+                # reads `--steps INT` instead of `--steps {None}|INT`.
+                config=(tyro.conf.DisallowNone,),
+            )
+    except SystemExit as exc:
+        if exc.code not in (0, None):
+            raise ConfigError(prog, one_line(tyro_says.getvalue())) from None
+        raise
+    sys.stderr.write(tyro_says.getvalue())  # tyro's warnings, if it had any
     validate = getattr(config, "validate", None)
     if validate is not None:
         try:
@@ -83,6 +104,54 @@ def parse(cls: type[T], argv: list[str], prog: str, description: str | None = No
         except ValueError as exc:
             raise ConfigError(prog, str(exc)) from None
     return config
+
+
+_BOX = "\u2502\u256d\u256e\u2570\u256f\u2500 "
+
+
+def one_line(tyro_error: str) -> str:
+    """tyro's boxed error as one line: its message, without the frame, title and help hint."""
+    lines = [line.strip(_BOX) for line in tyro_error.strip().splitlines()]
+    body = lines[1:] if len(lines) > 1 else lines  # the first is the title in the frame
+    words = [line for line in body if line and not line.startswith("For full helptext")]
+    return " ".join(words) or tyro_error.strip()
+
+
+def flag_value(argv: Sequence[str], flag: str) -> str | None:
+    """The last value `argv` gives `flag` (`--flag VALUE` or `--flag=VALUE`), None if none."""
+    value = None
+    for i, arg in enumerate(argv):
+        if arg == flag and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif arg.startswith(flag + "="):
+            value = arg[len(flag) + 1 :]
+    return value
+
+
+def _cli_value(value: object) -> str:
+    # repr keeps every digit of a float; str is what tyro parses for ints and strings.
+    return repr(value) if isinstance(value, float) else str(value)
+
+
+def cli_args(config: Any, prefix: str) -> list[str]:
+    """The flags that make tyro parse every field of the dataclass `config` back to its value,
+    as a field `prefix` of a command's config (`cli_args(dqn, "--algo.")`); ValueError for a
+    None, which `parse` does not take on a command line."""
+    args: list[str] = []
+    for field in dataclasses.fields(config):
+        name = field.name.replace("_", "-")
+        value = getattr(config, field.name)
+        if dataclasses.is_dataclass(value):
+            args += cli_args(value, f"{prefix}{name}.")
+        elif isinstance(value, bool):
+            args.append(f"{prefix}{name}" if value else f"{prefix}no-{name}")
+        elif isinstance(value, tuple):
+            args += [f"{prefix}{name}", *map(_cli_value, value)]
+        elif value is None:
+            raise ValueError(f"{prefix}{name} cannot be None on a command line")
+        else:
+            args += [f"{prefix}{name}", _cli_value(value)]
+    return args
 
 
 def subcommand_args(argv: list[str], prog: str, name: str, usage: str) -> list[str] | int:

@@ -33,7 +33,8 @@ from typing import Any
 
 import numpy as np
 
-from rnd3qn.agent.dqn import PRESETS
+from rnd3qn.agent.dqn import PRESETS, TRAINING_HPARAMS, preset
+from rnd3qn.core.task import Stage
 
 PAPER: dict[int, dict[str, float]] = {
     2: dict(zip(PRESETS, (0.0, 1.1, 2.7, 3.3, 3.4, 7.8, 9.3), strict=True)),
@@ -102,7 +103,7 @@ class AblateConfig:
     """Training worlds per job."""
     eval_episodes: int = 100
     """Greedy evaluation episodes per job (epsilon 0)."""
-    robust_stage: int = 4
+    robust_stage: Stage = 4
     """Stage whose policies get the sim-to-real probes."""
     robust_variants: str = "rnd3qn,d3qn"
     """Presets whose `--robust-stage` policies get the probes ('all' for every one)."""
@@ -177,8 +178,6 @@ class AblateConfig:
         ):
             if value < 1:
                 raise ValueError(f"--{name} must be >= 1, got {value}")
-        if self.robust_stage not in (1, 2, 3, 4):
-            raise ValueError(f"--robust-stage must be 1-4, got {self.robust_stage}")
         _variants(self.robust_variants, "--robust-variants")
         for condition in _split(self.robust_conditions):
             probe(condition)
@@ -266,7 +265,6 @@ class JobSpec:
 def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
     """Train, evaluate and probe one job; write and return its result.json."""
     from rnd3qn.agent.evaluate import EVAL_SEED, evaluate
-    from rnd3qn.agent.learn import AlgoOptions
     from rnd3qn.agent.train import TrainConfig, read_jsonl, train_in_process
 
     started, clock = time.time(), time.monotonic()
@@ -275,7 +273,7 @@ def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
         shutil.rmtree(run_dir)  # what an interrupted attempt left
     cfg = TrainConfig(
         stage=spec.stage,
-        algo=AlgoOptions(preset=spec.variant, seed=spec.seed),
+        algo=preset(spec.variant, TRAINING_HPARAMS, seed=spec.seed),
         steps=spec.steps,
         worlds=spec.worlds,
         run_dir=run_dir,

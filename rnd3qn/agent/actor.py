@@ -31,9 +31,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from rnd3qn.agent.dqn import DQNConfig, build_network
+from rnd3qn.agent.dqn import PRESET_TABLE, DQNConfig, PresetName, build_network
 from rnd3qn.agent.network import epsilon_greedy, load_weights_bytes, read_weights
-from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import Stage, TaskConfig, TaskTracker, action_to_twist, build_states
 from rnd3qn.wire.codec import WireError
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 from rnd3qn.wire.train import SensorBatch, Transitions
@@ -43,8 +43,10 @@ BACKLOG_PATIENCE = 5.0
 
 
 def task_for(stage: int, dqn: DQNConfig) -> TaskConfig:
-    """The task of a stage as a preset learns it (its reward form, its discount)."""
-    return TaskConfig.for_stage(stage, reward=dqn.reward_form, gamma=dqn.gamma)
+    """The task of a stage as a preset learns it (its reward form, its discount, the preset's
+    task overrides)."""
+    overrides = PRESET_TABLE[dqn.preset].task
+    return TaskConfig.for_stage(stage, reward=dqn.reward_form, gamma=dqn.gamma, **overrides)
 
 
 class SimLink(Protocol):
@@ -415,9 +417,9 @@ class RemoteSim:
 class ActConfig:
     """`rnd3qn act`: drive one lockstep sim's worlds and feed a learner."""
 
-    stage: int = 1
-    """Training stage 1-4 (must be the learner's and the sim's)."""
-    preset: str = "rnd3qn"
+    stage: Stage = 1
+    """Training stage (must be the learner's and the sim's)."""
+    preset: PresetName = "rnd3qn"
     """Algorithm preset (must be the learner's: it fixes the network and the reward form)."""
     actor_id: str = "0"
     """This actor's id (distinct per actor sharing a namespace)."""
@@ -440,13 +442,8 @@ class ActConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-        from rnd3qn.agent.dqn import PRESETS
         from rnd3qn.wire.keys import validate_name
 
-        if self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
         for name in ("send_every", "weights_every"):
             if getattr(self, name) < 1:
                 raise ValueError(

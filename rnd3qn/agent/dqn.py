@@ -1,6 +1,9 @@
-"""The learner core: `DQNConfig`, the paper's ablation presets and the `Learner`.
+"""The learner core: `DQNConfig`, its one table of presets and hyper-parameter sets, the `Learner`.
 
-One implementation with switches covers the whole ablation ladder (task.md section 7):
+A DQNConfig is built from two names (`preset(name, hparams)`), each a key of one table:
+
+- **preset**: what algorithm learns, i.e. the rung of the paper's ablation ladder (task.md
+  section 7), as switches of one implementation (`PRESET_TABLE`):
 
 | preset      | dueling | double | n_step | reward-based epsilon | reward form |
 |-------------|---------|--------|--------|----------------------|-------------|
@@ -11,6 +14,26 @@ One implementation with switches covers the whole ablation ladder (task.md secti
 | d3qn        | yes     | yes    | 1      | no                   | robotis     |
 | nd3qn       | yes     | yes    | 3      | no                   | robotis     |
 | rnd3qn      | yes     | yes    | 3      | yes                  | robotis     |
+
+- **hparams**: how fast and how hard it learns (`HPARAMS`): "paper", the paper's table (and
+  where the paper is silent ROBOTIS's settings): the DQNConfig field defaults themselves;
+  "fast", the parallel, faster-than-real-time setup that `rnd3qn train`, `learn` and `ablate`
+  use (`TRAINING_HPARAMS`): Adam at 5e-4 and a target period of 500 updates learn a stage
+  within minutes, a replay of 200k frames with updates from 2,000 windows on, a replay ratio of
+  0.25 updates per transition lets one CPU-bound learner keep up with about 1,000 env steps/s,
+  epsilon decays 0.98 per qualifying episode down to 0.05.
+
+Why two names rather than one name per combination (`rnd3qn` vs `rnd3qn_paper`, **choice**):
+the two are independent (every rung runs under either set, `rnd3qn ablate` compares rungs under
+one set), so one flat list would hold 7 x 2 entries that repeat each other; a preset is a row of
+switches, a set is a row of values, and every value stands once. `DQNConfig.preset` records the
+rung (checkpoints, exports); the set is not recorded as a name, its values are (the config JSON
+and hash stay what they were before the sets had names). Further command-line overrides go on
+top (`rnd3qn train --algo.lr ...`: the commands nest a DQNConfig, see `training_config`).
+
+A preset beyond the paper's ladder is one `Preset` entry with `ladder=False` (`ablate` skips
+it) and, if it learns on another task, its TaskConfig overrides in `task` (`agent.actor.task_for`
+applies them); `PresetName` and `ALL_PRESETS` follow the table.
 
 "dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see task.md).
 
@@ -34,7 +57,7 @@ import copy
 import dataclasses
 import hashlib
 import json
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -55,10 +78,70 @@ TargetUnit = Literal["updates", "episodes"]
 
 
 @dataclass(frozen=True)
-class DQNConfig:
-    """Algorithm and training hyper-parameters; the defaults are RND3QN (paper table)."""
+class Preset:
+    """One algorithm of the table: the DQNConfig switches that make it."""
 
-    preset: str = "rnd3qn"
+    switches: dict[str, Any]
+    """DQNConfig fields this algorithm sets (everything else comes from the hparams set)."""
+    ladder: bool = True
+    """Part of the paper's ablation ladder (`PRESETS`, what `rnd3qn ablate` runs)."""
+    task: dict[str, Any] = dataclasses.field(default_factory=dict)
+    """TaskConfig overrides the algorithm learns with (`agent.actor.task_for`); none: the
+    paper's task."""
+
+
+PRESET_TABLE: dict[str, Preset] = {
+    "dqn_sparse": Preset(
+        {
+            "dueling": False,
+            "double": False,
+            "n_step": 1,
+            "reward_epsilon": False,
+            "reward_form": "sparse",
+        }
+    ),
+    "dqn": Preset({"dueling": False, "double": False, "n_step": 1, "reward_epsilon": False}),
+    "double_dqn": Preset({"dueling": False, "double": True, "n_step": 1, "reward_epsilon": False}),
+    "dueling_dqn": Preset({"dueling": True, "double": False, "n_step": 1, "reward_epsilon": False}),
+    "d3qn": Preset({"dueling": True, "double": True, "n_step": 1, "reward_epsilon": False}),
+    "nd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": False}),
+    "rnd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True}),
+}
+"""Every preset by name, the ladder from the weakest (DQN') to RND3QN first."""
+
+HPARAMS: dict[str, dict[str, Any]] = {
+    "paper": {},  # the DQNConfig defaults are the paper's values
+    "fast": {
+        "lr": 5e-4,
+        "optimizer": "adam",
+        "updates_per_step": 0.25,
+        "target_update_period": 500,
+        "replay_capacity": 200_000,
+        "train_start": 2_000,
+        "epsilon": EpsilonConfig(decay=0.98, minimum=0.05),
+    },
+}
+"""The named hyper-parameter sets: DQNConfig fields that differ from the paper's."""
+
+# Built from the tables, so a new entry is one line there; tyro lists them as choices.
+PresetName = Literal[tuple(PRESET_TABLE)]  # type: ignore[valid-type]
+HParams = Literal[tuple(HPARAMS)]  # type: ignore[valid-type]
+
+ALL_PRESETS: tuple[str, ...] = tuple(PRESET_TABLE)
+"""Every preset name."""
+PRESETS: tuple[str, ...] = tuple(name for name, p in PRESET_TABLE.items() if p.ladder)
+"""The paper's ablation ladder, from the weakest (DQN') to RND3QN."""
+TRAINING_HPARAMS: HParams = "fast"
+"""The set `rnd3qn train`, `learn` and `ablate` start from."""
+
+
+@dataclass(frozen=True)
+class DQNConfig:
+    """Algorithm and training hyper-parameters. The field defaults are RND3QN with the paper's
+    values; the training commands start from the preset's switches and the fast set
+    (agent.dqn.HPARAMS)."""
+
+    preset: PresetName = "rnd3qn"
     """Name of the preset this config was built from (recorded in checkpoints and exports)."""
     dueling: bool = True
     """Dueling network Q = V + A - mean(A) (paper figure 4) instead of a plain MLP."""
@@ -119,6 +202,10 @@ class DQNConfig:
     def validate(self) -> None:
         """Raise ValueError naming the first field out of range."""
         checks = [
+            (
+                self.preset in PRESET_TABLE,
+                f"unknown preset {self.preset!r}: choose one of {', '.join(ALL_PRESETS)}",
+            ),
             (self.n_step >= 1, f"n_step must be >= 1, got {self.n_step}"),
             (self.lr > 0, f"lr must be positive, got {self.lr}"),
             (0.0 <= self.gamma <= 1.0, f"gamma must be in [0, 1], got {self.gamma}"),
@@ -180,37 +267,33 @@ class DQNConfig:
             raise ValueError(f"not a DQNConfig: {exc}") from exc
 
 
-PRESET_SWITCHES: dict[str, dict[str, Any]] = {
-    "dqn_sparse": {
-        "dueling": False,
-        "double": False,
-        "n_step": 1,
-        "reward_epsilon": False,
-        "reward_form": "sparse",
-    },
-    "dqn": {"dueling": False, "double": False, "n_step": 1, "reward_epsilon": False},
-    "double_dqn": {"dueling": False, "double": True, "n_step": 1, "reward_epsilon": False},
-    "dueling_dqn": {"dueling": True, "double": False, "n_step": 1, "reward_epsilon": False},
-    "d3qn": {"dueling": True, "double": True, "n_step": 1, "reward_epsilon": False},
-    "nd3qn": {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": False},
-    "rnd3qn": {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
-}
-"""The switches of each preset of the paper's ablation; everything else is shared."""
-
-PRESETS: tuple[str, ...] = tuple(PRESET_SWITCHES)
-"""Preset names, from the weakest (DQN') to RND3QN."""
-
-
-def preset(name: str, **overrides: Any) -> DQNConfig:
-    """The DQNConfig of a preset, with field overrides; unknown name -> ValueError."""
-    if name not in PRESET_SWITCHES:
-        raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+def preset(name: str, hparams: str = "paper", **overrides: Any) -> DQNConfig:
+    """The DQNConfig of a preset under a hyper-parameter set, with field overrides on top;
+    an unknown name or field -> ValueError."""
+    if name not in PRESET_TABLE:
+        raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(ALL_PRESETS)}")
+    if hparams not in HPARAMS:
+        raise ValueError(f"unknown hparams {hparams!r}: choose one of {', '.join(HPARAMS)}")
+    fields = {**HPARAMS[hparams], **PRESET_TABLE[name].switches, **overrides}
     try:
-        config = DQNConfig(preset=name, **{**PRESET_SWITCHES[name], **overrides})
+        config = DQNConfig(preset=name, **fields)
     except TypeError as exc:
         raise ValueError(f"bad override for preset {name!r}: {exc}") from exc
     config.validate()
     return config
+
+
+def training_config(argv: Sequence[str] = ()) -> DQNConfig:
+    """The DQNConfig a training command's `--algo.*` flags start from: the preset `argv` names
+    with `--algo.preset` (rnd3qn if none) under `TRAINING_HPARAMS`.
+
+    The preset must be known before tyro parses, since it sets other fields' defaults; a name
+    that is no preset is left for tyro to reject (its choices and exit 2).
+    """
+    from rnd3qn.config import flag_value
+
+    name = flag_value(argv, "--algo.preset")
+    return preset(name if name in PRESET_TABLE else "rnd3qn", TRAINING_HPARAMS)
 
 
 def config_hash(config: DQNConfig, task: TaskConfig) -> str:

@@ -42,7 +42,8 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy
-from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.robots import RobotName
+from rnd3qn.core.task import Stage, TaskConfig, TaskTracker, action_to_twist, build_states
 from rnd3qn.simulator.episodes import EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
@@ -420,8 +421,8 @@ class EvalConfig:
 
     model: Path
     """The `.onnx` file written by `rnd3qn export` or `rnd3qn train`."""
-    stage: int | None = None
-    """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
+    stage: Stage | None = None
+    """Stage to evaluate on (default 1); with --world, only the reward profile (default: the
     world's stage, else the model's)."""
     world: str | None = None
     """A world instead of a stage: stage1..stage4, corridor, warehouse, random:SEED, or a world
@@ -434,7 +435,7 @@ class EvalConfig:
     """Seed of the episode set: starts, goals and lidar noise (`rnd3qn train` uses the same)."""
     first_goal: bool = False
     """Make the world's fixed first goal (ROBOTIS (0.6, 0), from the spawn) episode 0."""
-    robot: str | None = None
+    robot: RobotName | None = None
     """Robot to simulate (default: the one in the model's metadata)."""
     json: bool = False
     """Print the summary as one JSON object instead of a table."""
@@ -456,8 +457,6 @@ class EvalConfig:
         if not self.pace > 0:
             raise ValueError(f"--pace must be > 0, got {self.pace}")
         self.zenoh.validate()
-        if self.stage is not None and self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         if self.world is not None:
             if self.realtime:
                 raise ValueError("--realtime rehearses a stage: drop --world or --realtime")

@@ -37,6 +37,7 @@ import numpy as np
 from rnd3qn.agent.inbound import EpisodeLedger
 from rnd3qn.bench import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
+from rnd3qn.core.task import Stage
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import CDR_LE, encode
 from rnd3qn.wire.keys import Keys
@@ -57,7 +58,7 @@ class FuzzConfig:
     """Hostile payloads per key (transitions, episodes, weights, step queries, liveliness)."""
     rate: float = 400.0
     """Payloads per second and key."""
-    stage: int = 2
+    stage: Stage = 2
     """Training stage."""
     steps: int = 60_000
     """Env steps of the run (`train --steps`)."""
@@ -78,8 +79,6 @@ class FuzzConfig:
             raise ValueError(f"--count must be >= 8 (one of each kind), got {self.count}")
         if not self.rate > 0:
             raise ValueError(f"--rate must be > 0, got {self.rate}")
-        if self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
 
 
 # ----------------------------------------------------------------------------- payloads

@@ -33,8 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rnd3qn.agent.dqn import PRESETS, DQNConfig, Learner, preset
-from rnd3qn.agent.exploration import EpsilonConfig
+from rnd3qn.agent.dqn import DQNConfig, Learner, training_config
 from rnd3qn.agent.inbound import (
     EpisodeLedger,
     TaskBounds,
@@ -42,6 +41,7 @@ from rnd3qn.agent.inbound import (
     check_replay,
     check_transitions,
 )
+from rnd3qn.core.task import Stage
 from rnd3qn.wire.codec import DecodeError, RejectedInput
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 from rnd3qn.wire.train import Transitions
@@ -140,77 +140,6 @@ class Journal:
         if self._file is not None:
             self._file.close()
             self._file = None
-
-
-@dataclass
-class AlgoOptions:
-    """The algorithm preset and the hyper-parameters a training run usually tunes.
-
-    Defaults differ from the paper's table where the parallel, faster-than-real-time setup
-    needs it (**choice**): Adam at 5e-4 and a target period of 500 updates learn a stage within
-    minutes; a replay ratio of 0.25 updates per transition lets one CPU-bound learner keep up
-    with about 1,000 env steps/s; epsilon decays 0.98 per qualifying episode.
-    """
-
-    preset: str = "rnd3qn"
-    """Ablation preset: dqn_sparse, dqn, double_dqn, dueling_dqn, d3qn, nd3qn, rnd3qn."""
-    lr: float = 5e-4
-    """Learning rate."""
-    optimizer: str = "adam"
-    """'adam' or 'rmsprop' (ROBOTIS)."""
-    replay_ratio: float = 0.25
-    """Gradient updates per env step (transition), batch `batch_size` each."""
-    batch_size: int = 64
-    """Windows per gradient update."""
-    target_update_period: int = 500
-    """Gradient updates between target-net copies."""
-    replay_capacity: int = 200_000
-    """Replay memory size in frames."""
-    train_start: int = 2_000
-    """Updates start once the replay holds this many complete windows."""
-    epsilon_decay: float = 0.98
-    """Factor on epsilon per decay (paper: 0.99)."""
-    epsilon_min: float = 0.05
-    """Floor of epsilon (paper: 0.1)."""
-    reward_threshold: float = EpsilonConfig.threshold_start
-    """Reward-based epsilon only (rnd3qn): the first reward threshold an episode's return must
-    reach to decay epsilon, in goal rewards (x the stage's goal value; the paper prints none)."""
-    reward_increment: float = EpsilonConfig.threshold_increment
-    """Reward-based epsilon only: threshold rise per decay, in goal rewards."""
-    seed: int = 0
-    """Seed of the network initialisation, replay sampling and exploration."""
-
-    def validate(self) -> None:
-        """ValueError naming the first bad value (the full config is checked too)."""
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
-        if self.optimizer not in ("adam", "rmsprop"):
-            raise ValueError(f"unknown optimizer {self.optimizer!r}: choose 'adam' or 'rmsprop'")
-        if not self.replay_ratio > 0:
-            raise ValueError(f"--replay-ratio must be > 0, got {self.replay_ratio}")
-        self.dqn_config()
-
-    def dqn_config(self) -> DQNConfig:
-        """The full DQNConfig: the preset's switches with these values."""
-        base = EpsilonConfig()
-        return preset(
-            self.preset,
-            lr=self.lr,
-            optimizer=self.optimizer,
-            updates_per_step=self.replay_ratio,
-            batch_size=self.batch_size,
-            target_update_period=self.target_update_period,
-            replay_capacity=self.replay_capacity,
-            train_start=self.train_start,
-            epsilon=dataclasses.replace(
-                base,
-                decay=self.epsilon_decay,
-                minimum=self.epsilon_min,
-                threshold_start=self.reward_threshold,
-                threshold_increment=self.reward_increment,
-            ),
-            seed=self.seed,
-        )
 
 
 def stream_id(actor_id: str, world: np.ndarray) -> np.ndarray:
@@ -402,7 +331,7 @@ class LearnerService:
 
 
 def open_learner(
-    options: AlgoOptions, task_stage: int, run_dir: Path, resume: bool
+    dqn: DQNConfig, task_stage: int, run_dir: Path, resume: bool
 ) -> tuple[Learner, bool]:
     """A new Learner, or the run folder's checkpointed one with `resume` (True if resumed).
 
@@ -424,7 +353,6 @@ def open_learner(
         return learner, True
     if resume:
         print(f"learner: no checkpoint at {path} yet, starting fresh", file=sys.stderr)
-    dqn = options.dqn_config()
     return Learner(dqn, task_for(task_stage, dqn)), False
 
 
@@ -437,10 +365,11 @@ class LearnConfig:
 
     run_dir: Path = Path("runs/learn")
     """Run folder: checkpoints/ and learner.jsonl (learner statistics) go here."""
-    stage: int = 1
-    """Training stage 1-4 (fixes the reward profile; the actors must use the same)."""
-    algo: AlgoOptions = dataclasses.field(default_factory=AlgoOptions)
-    """Algorithm and hyper-parameters."""
+    stage: Stage = 1
+    """Training stage (fixes the reward profile; the actors must use the same)."""
+    algo: DQNConfig = dataclasses.field(default_factory=training_config)
+    """Algorithm and hyper-parameters: `--algo.preset`'s switches and the fast set's values
+    (agent.dqn), each flag overriding one."""
     resume: bool = False
     """Continue from the run folder's checkpoint (fresh if there is none)."""
     learner_id: str = "0"
@@ -458,8 +387,6 @@ class LearnConfig:
         from rnd3qn.config import check_folder
         from rnd3qn.wire.keys import validate_name
 
-        if self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         self.algo.validate()
         for name in ("weights_every", "checkpoint_every"):
             if getattr(self, name) < 1:
@@ -645,7 +572,7 @@ def main(argv: list[str]) -> int:
     from rnd3qn.config import parse
     from rnd3qn.wire.session import run_node
 
-    cfg = parse(LearnConfig, argv, "rnd3qn learn", __doc__)
+    cfg = parse(LearnConfig, argv, "rnd3qn learn", __doc__, LearnConfig(algo=training_config(argv)))
     torch.set_num_threads(1)
     try:
         learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)

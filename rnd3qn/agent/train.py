@@ -42,9 +42,12 @@ from typing import Any
 
 import numpy as np
 
+from rnd3qn.agent.dqn import DQNConfig, training_config
 from rnd3qn.agent.inbound import TaskBounds
-from rnd3qn.agent.learn import AlgoOptions, LearnerService, checkpoint_path, open_learner
-from rnd3qn.core.robots import robot_spec
+from rnd3qn.agent.learn import LearnerService, checkpoint_path, open_learner
+from rnd3qn.config import cli_args
+from rnd3qn.core.robots import RobotName
+from rnd3qn.core.task import Stage
 from rnd3qn.processes import GaveUp, RestartPolicy, Supervisor, free_endpoint
 from rnd3qn.recordings.recorder import parse_samples
 from rnd3qn.recordings.session import record_command
@@ -55,12 +58,13 @@ from rnd3qn.wire.session import SessionArgs, SessionConfig
 class TrainConfig:
     """`rnd3qn train`: sims, actors, learner and recorder as one run, then export and eval."""
 
-    stage: int = 1
-    """Training stage 1-4."""
-    robot: str = "waffle_pi"
-    """burger or waffle_pi."""
-    algo: AlgoOptions = dataclasses.field(default_factory=AlgoOptions)
-    """Algorithm and hyper-parameters."""
+    stage: Stage = 1
+    """Training stage."""
+    robot: RobotName = "waffle_pi"
+    """TurtleBot3 model."""
+    algo: DQNConfig = dataclasses.field(default_factory=training_config)
+    """Algorithm and hyper-parameters: `--algo.preset`'s switches and the fast set's values
+    (agent.dqn), each flag overriding one."""
     steps: int | None = 60_000
     """Stop after this many env steps (transitions); None: only --minutes."""
     minutes: float | None = None
@@ -99,10 +103,6 @@ class TrainConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-
-        if self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        robot_spec(self.robot)  # ValueError naming the robots
         self.algo.validate()
         if self.steps is None and self.minutes is None:
             raise ValueError("give --steps or --minutes (or both): training needs a budget")
@@ -356,20 +356,11 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
 # ------------------------------------------------------------------------------ over Zenoh
 
 
-def _cli_value(value: object) -> str:
-    # repr keeps every digit of a float; str is what tyro parses for ints and strings.
-    return repr(value) if isinstance(value, float) else str(value)
-
-
 def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list[str]]:
     """The command line of every child but the router."""
     zenoh = ["--connect", endpoint, "--namespace", cfg.zenoh.namespace]
     a = cfg.algo
-    algo = [  # every AlgoOptions field, so the learner runs exactly this run's options
-        arg
-        for f in dataclasses.fields(a)
-        for arg in (f"--algo.{f.name.replace('_', '-')}", _cli_value(getattr(a, f.name)))
-    ]
+    algo = cli_args(a, "--algo.")  # every field, so the learner runs exactly this run's config
     children = {
         "learner": [
             "learn", "--run-dir", str(run_dir), "--stage", str(cfg.stage), *algo,
@@ -487,7 +478,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     save_config(cfg, run_dir / "config.json")
     from rnd3qn.agent.actor import task_for
 
-    bounds = TaskBounds.for_task(task_for(cfg.stage, cfg.algo.dqn_config()))
+    bounds = TaskBounds.for_task(task_for(cfg.stage, cfg.algo))
     supervisor = Supervisor(run_dir / "logs", "rnd3qn train")
     stop = threading.Event()
     progress = Progress(run_dir)
@@ -574,7 +565,7 @@ def main(argv: list[str]) -> int:
     """`rnd3qn train`."""
     from rnd3qn.config import parse
 
-    cfg = parse(TrainConfig, argv, "rnd3qn train", __doc__)
+    cfg = parse(TrainConfig, argv, "rnd3qn train", __doc__, TrainConfig(algo=training_config(argv)))
     run_dir = cfg.resolved_run_dir()
     try:
         if cfg.in_process:

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -166,6 +167,9 @@ WAFFLE_PI = RobotSpec(
 )
 
 ROBOTS: dict[str, RobotSpec] = {spec.name: spec for spec in (BURGER, WAFFLE_PI)}
+
+RobotName = Literal["burger", "waffle_pi"]
+"""A key of ROBOTS (a command's `--robot`: tyro lists and enforces the choices)."""
 
 
 def robot_spec(name: str | RobotSpec) -> RobotSpec:

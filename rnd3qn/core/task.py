@@ -19,7 +19,7 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import numpy as np
 
@@ -44,7 +44,9 @@ def state_layout(beams: int = 24) -> tuple[str, ...]:
 STATE_LAYOUT = state_layout()
 """The 28 state entries' names, in order; quoted verbatim in exported model metadata."""
 
-STAGES = (1, 2, 3, 4)
+Stage = Literal[1, 2, 3, 4]
+"""A stage number (a command's `--stage`: tyro lists and enforces the choices)."""
+STAGES: tuple[Stage, ...] = get_args(Stage)
 """The paper's stages, each with its own reward profile."""
 
 RewardForm = Literal["robotis", "potential", "sparse"]

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from rnd3qn.config import parse
-from rnd3qn.core.robots import robot_spec
+from rnd3qn.core.robots import RobotName
+from rnd3qn.core.task import Stage
 from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.wire.keys import validate_name
 from rnd3qn.wire.session import SessionArgs, SessionConfig, run_node
@@ -24,13 +25,13 @@ from rnd3qn.wire.session import SessionArgs, SessionConfig, run_node
 class SimConfig:
     """MuJoCo TurtleBot3 worlds: render one, or serve them over Zenoh."""
 
-    stage: int = 1
-    """Training stage 1-4 (ignored when --world is given)."""
+    stage: Stage = 1
+    """Training stage (ignored when --world is given)."""
     world: str | None = None
     """A world instead of a stage: stage1..stage4, a bundled name (corridor, warehouse), a
     YAML file, or random:SEED."""
-    robot: str = "waffle_pi"
-    """burger or waffle_pi."""
+    robot: RobotName = "waffle_pi"
+    """TurtleBot3 model."""
     render: Path | None = None
     """Write a top-view PNG of the world (robot at the spawn, lidar rays, goal) and exit."""
     realtime: bool = False
@@ -61,9 +62,6 @@ class SimConfig:
         modes = [m for m in ("render", "realtime", "lockstep") if getattr(self, m)]
         if len(modes) != 1:
             raise ValueError("choose exactly one of --render FILE.png, --realtime, --lockstep")
-        if self.world is None and self.stage not in (1, 2, 3, 4):
-            raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        robot_spec(self.robot)  # ValueError naming the robots
         if self.world is not None:
             self.resolved_world()  # a bad name or file fails here, listing the choices
         if self.worlds < 1:

@@ -21,7 +21,7 @@ from rnd3qn.agent.actor import Actor, LocalSim, task_for
 from rnd3qn.agent.checkpoint import read_checkpoint
 from rnd3qn.agent.dqn import preset
 from rnd3qn.agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
-from rnd3qn.agent.learn import AlgoOptions, Journal, LearnerService, checkpoint_path, open_learner
+from rnd3qn.agent.learn import Journal, LearnerService, checkpoint_path, open_learner
 from rnd3qn.agent.replay import ReplayMemory
 from rnd3qn.agent.train import TrainConfig, train_in_process
 from rnd3qn.wire import types
@@ -84,7 +84,7 @@ def test_a_step_cut_by_unstable_physics_is_not_learned(
 def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
     cfg = TrainConfig(
         stage=1, steps=24_000, worlds=32, in_process=True, eval_episodes=40, quiet=True,
-        algo=AlgoOptions(seed=1),
+        algo=preset("rnd3qn", "fast", seed=1),
     )  # fmt: skip
     summary = train_in_process(cfg, tmp_path / "run")
     assert summary["env_steps"] >= 24_000 and summary["updates"] > 5_000
@@ -232,7 +232,7 @@ def test_learn_and_act_over_zenoh_survive_a_killed_learner(
 
 
 def _journaled_service(run: Path, resume: bool) -> LearnerService:
-    learner, _ = open_learner(AlgoOptions(train_start=10_000), 1, run, resume)
+    learner, _ = open_learner(preset("rnd3qn", "fast", train_start=10_000), 1, run, resume)
     ckpt = checkpoint_path(run)
     return LearnerService(learner, ckpt, journal=Journal(ckpt.with_name("j")), resume=resume)
 

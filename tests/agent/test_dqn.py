@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 from collections.abc import Iterator
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -12,14 +13,22 @@ import torch
 from torch import nn
 
 from rnd3qn.agent.dqn import (
+    ALL_PRESETS,
+    HPARAMS,
+    PRESET_TABLE,
     PRESETS,
+    TRAINING_HPARAMS,
     DQNConfig,
+    HParams,
+    PresetName,
     Learner,
     bootstrap_targets,
     combined_config_json,
     config_hash,
     preset,
+    training_config,
 )
+from rnd3qn.agent.exploration import EpsilonConfig
 from rnd3qn.agent.network import QNetwork, load_weights_bytes
 from rnd3qn.agent.replay import ReplayBatch
 from rnd3qn.core.task import TaskConfig
@@ -61,6 +70,83 @@ def test_presets_are_the_paper_ladder_with_distinct_switches() -> None:
     assert (paper.train_start, paper.epsilon.decay, paper.epsilon.minimum) == (64, 0.99, 0.1)
 
 
+LADDER = {
+    "dqn_sparse": (False, False, 1, False, "sparse"),
+    "dqn": (False, False, 1, False, "robotis"),
+    "double_dqn": (False, True, 1, False, "robotis"),
+    "dueling_dqn": (True, False, 1, False, "robotis"),
+    "d3qn": (True, True, 1, False, "robotis"),
+    "nd3qn": (True, True, 3, False, "robotis"),
+    "rnd3qn": (True, True, 3, True, "robotis"),
+}
+"""The paper's ablation table (task.md section 7), written out."""
+
+PAPER_VALUES = {
+    "lr": 0.00025, "gamma": 0.99, "batch_size": 64, "replay_capacity": 1_000_000,
+    "train_start": 64, "sampling": "uniform", "optimizer": "rmsprop", "rmsprop_alpha": 0.9,
+    "optimizer_eps": 1e-6, "loss": "mse", "huber_delta": 1.0, "target_update_unit": "updates",
+    "target_update_period": 1000, "grad_clip_norm": 10.0, "updates_per_step": 1.0,
+    "reward_scale": 1.0, "trunk": (64,), "advantage_hidden": (64,), "value_hidden": (32,),
+    "epsilon": EpsilonConfig(initial=1.0, decay=0.99, minimum=0.1, threshold_start=0.0,
+                             threshold_increment=0.01),
+    "seed": 0, "device": "cpu",
+}  # fmt: skip
+"""Every non-switch field under the paper's set, written out."""
+
+FAST_VALUES = {
+    **PAPER_VALUES,
+    "lr": 5e-4, "optimizer": "adam", "target_update_period": 500, "replay_capacity": 200_000,
+    "train_start": 2_000, "updates_per_step": 0.25,
+    "epsilon": EpsilonConfig(initial=1.0, decay=0.98, minimum=0.05, threshold_start=0.0,
+                             threshold_increment=0.01),
+}  # fmt: skip
+"""Every non-switch field under the fast set: what `rnd3qn train` used before the sets had
+names (its AlgoOptions defaults), written out."""
+
+TRAIN_CONFIG_SHA256 = "4fd39f7119b94d444cc711332c7be0ab133135d97ff9c93a118a1d287c3007f4"
+"""sha256 of the learner config JSON in the checkpoint of `rnd3qn train --stage 2 --steps 6000
+--in-process` before the table (run 2026-12-16, main 683eb53): checkpoints, config hashes and
+exports of the defaults are what they were."""
+
+
+@pytest.mark.parametrize("hparams", ["paper", "fast"])
+@pytest.mark.parametrize("name", list(LADDER))
+def test_each_preset_has_its_switches_and_the_sets_values(name: str, hparams: str) -> None:
+    config = preset(name, hparams)
+    assert config.preset == name
+    assert tuple(getattr(config, s) for s in SWITCHES) == LADDER[name]
+    values = PAPER_VALUES if hparams == "paper" else FAST_VALUES
+    assert {f: getattr(config, f) for f in values} == values
+    assert {f.name for f in dataclasses.fields(DQNConfig)} == {*SWITCHES, *values, "preset"}
+
+
+def test_the_training_commands_start_from_rnd3qn_fast_unchanged() -> None:
+    assert TRAINING_HPARAMS == "fast"
+    assert training_config() == preset("rnd3qn", "fast") != preset("rnd3qn")
+    assert hashlib.sha256(training_config().to_json().encode()).hexdigest() == TRAIN_CONFIG_SHA256
+    assert DQNConfig() == preset("rnd3qn", "paper")
+
+
+def test_the_literal_types_follow_the_tables() -> None:
+    assert get_args(PresetName) == ALL_PRESETS == tuple(PRESET_TABLE)
+    assert get_args(HParams) == tuple(HPARAMS) == ("paper", "fast")
+    assert PRESETS == tuple(LADDER)  # every entry today is on the ladder
+
+
+@pytest.mark.parametrize(
+    ("argv", "name"),
+    [
+        ([], "rnd3qn"),
+        (["--stage", "2", "--algo.preset", "dqn"], "dqn"),
+        (["--algo.preset=d3qn", "--algo.lr", "0.1"], "d3qn"),
+        (["--algo.preset", "dqn", "--algo.preset", "nd3qn"], "nd3qn"),
+        (["--algo.preset", "rainbow"], "rnd3qn"),  # tyro rejects the name afterwards
+    ],
+)
+def test_training_config_reads_the_preset_flag(argv: list[str], name: str) -> None:
+    assert training_config(argv) == preset(name, "fast")
+
+
 def test_unknown_preset_and_bad_values_are_refused() -> None:
     with pytest.raises(ValueError, match=r"dqn_sparse, dqn, double_dqn.*rnd3qn"):
         preset("rainbow")
@@ -68,6 +154,10 @@ def test_unknown_preset_and_bad_values_are_refused() -> None:
         preset("rnd3qn", n_step=0)
     with pytest.raises(ValueError, match="bad override"):
         preset("rnd3qn", learning_rate=1.0)
+    with pytest.raises(ValueError, match="unknown hparams 'slow': choose one of paper, fast"):
+        preset("rnd3qn", "slow")
+    with pytest.raises(ValueError, match="unknown preset 'rainbow'"):
+        DQNConfig(preset="rainbow").validate()  # a library caller's config
     assert preset("d3qn", lr=0.001).lr == 0.001
 
 

@@ -19,7 +19,7 @@ from rnd3qn.agent.checkpoint import load_learner
 from rnd3qn.agent.dqn import Learner, config_hash, preset
 from rnd3qn.agent.export import ExportReport, ParityError, export_onnx, random_states
 from rnd3qn.agent.export_cli import recorded_states
-from rnd3qn.agent.learn import AlgoOptions, checkpoint_path
+from rnd3qn.agent.learn import checkpoint_path
 from rnd3qn.agent.network import QNetwork
 from rnd3qn.agent.policy import METADATA_KEYS, OnnxPolicy, PolicyError
 from rnd3qn.agent.train import TrainConfig, train_in_process
@@ -91,7 +91,7 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, np.ndarr
         record=False,
         quiet=True,
         eval_episodes=0,
-        algo=AlgoOptions(train_start=200, replay_capacity=5_000),
+        algo=preset("rnd3qn", "fast", train_start=200, replay_capacity=5_000),
     )
     train_in_process(cfg, run_dir)
     learner = load_learner(checkpoint_path(run_dir), device="cpu")

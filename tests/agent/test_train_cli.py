@@ -17,7 +17,9 @@ from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
 from rnd3qn.agent.checkpoint import read_checkpoint
-from rnd3qn.agent.learn import AlgoOptions, LearnConfig, checkpoint_path
+from rnd3qn.agent.dqn import preset, training_config
+from rnd3qn.agent.exploration import EpsilonConfig
+from rnd3qn.agent.learn import LearnConfig, checkpoint_path
 from rnd3qn.agent.policy import OnnxPolicy
 from rnd3qn.agent.train import TrainConfig, child_args, resume_command
 from rnd3qn.config import parse
@@ -37,13 +39,16 @@ def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--stage", "7"], "unknown stage 7: choose 1, 2, 3 or 4"),
-        (["--algo.preset", "foo"], "unknown preset 'foo'"),
+        (["--stage", "7"], "invalid choice '7' for argument '--stage'. Expected one of ('1', "),
+        (["--algo.preset", "foo"], "invalid choice 'foo' for argument '--algo.preset'"),
+        (["--algo.optimizer", "sgd"], "invalid choice 'sgd' for argument '--algo.optimizer'"),
+        (["--steps", "many"], "Error parsing --steps: invalid literal for int()"),
         (["--worlds", "0"], "--worlds must be >= 1, got 0"),
         (["--sims", "0"], "--sims must be >= 1"),
         (["--steps", "0"], "--steps must be >= 1"),
-        (["--algo.replay-ratio", "0"], "--replay-ratio must be > 0"),
-        (["--robot", "tank"], "unknown robot 'tank'"),
+        (["--algo.updates-per-step", "0"], "updates_per_step must be positive"),
+        (["--algo.epsilon.decay", "1.5"], "epsilon decay must be in (0, 1], got 1.5"),
+        (["--robot", "tank"], "invalid choice 'tank' for argument '--robot'. Expected one of ("),
         (["--resume"], "--resume needs --run-dir"),
         (["--connect", "localhost"], "is not of the form <protocol>/<address>"),
     ],
@@ -100,27 +105,54 @@ def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
     assert os.path.getsize(run / "recording.mcap") > 0
 
 
-def test_the_learner_child_gets_every_algorithm_option(tmp_path: Path) -> None:
-    algo = AlgoOptions(
-        preset="nd3qn",
+def _leaves(config: object) -> dict[str, object]:
+    return dict(_flatten(dataclasses.asdict(config)))  # type: ignore[call-overload]
+
+
+def _flatten(data: dict[str, object], prefix: str = "") -> list[tuple[str, object]]:
+    out: list[tuple[str, object]] = []
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out += _flatten(value, f"{prefix}{key}.")
+        else:
+            out.append((prefix + key, value))
+    return out
+
+
+def test_the_learner_child_gets_every_algorithm_field(tmp_path: Path) -> None:
+    algo = preset(
+        "nd3qn",
+        "paper",
+        dueling=False,
+        reward_form="potential",
         lr=3.3e-4,
-        optimizer="rmsprop",
-        replay_ratio=0.5,
+        gamma=0.95,
         batch_size=32,
-        target_update_period=250,
         replay_capacity=50_000,
         train_start=500,
-        epsilon_decay=0.97,
-        epsilon_min=0.1,
-        reward_threshold=0.2,
-        reward_increment=0.05,
+        sampling="window_end",
+        rmsprop_alpha=0.95,
+        optimizer_eps=1e-5,
+        loss="huber",
+        huber_delta=2.0,
+        target_update_unit="episodes",
+        target_update_period=250,
+        grad_clip_norm=5.0,
+        updates_per_step=0.5,
+        reward_scale=0.01,
+        trunk=(32, 16),
+        advantage_hidden=(),
+        value_hidden=(8,),
+        epsilon=EpsilonConfig(0.9, 0.97, 0.2, 0.2, 0.05),
         seed=7,
+        device="cuda:1",
     )
-    assert all(getattr(algo, f.name) != f.default for f in dataclasses.fields(AlgoOptions))
-    cfg = TrainConfig(stage=4, algo=algo)
+    defaults = _leaves(training_config())
+    assert [k for k, v in _leaves(algo).items() if v == defaults[k]] == ["double", "n_step"]
+    cfg = TrainConfig(stage=4, algo=dataclasses.replace(algo, double=False, n_step=2))
     args = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")["learner"]
     assert args[0] == "learn"
-    assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == algo
+    assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == cfg.algo
 
 
 KILL_STEPS, KILL_WORLDS, SEND_EVERY = 6_000, 8, 4
