@@ -20,8 +20,8 @@ from rnd3qn.agent.dqn import (
     TRAINING_HPARAMS,
     DQNConfig,
     HParams,
-    PresetName,
     Learner,
+    PresetName,
     bootstrap_targets,
     combined_config_json,
     config_hash,
@@ -130,7 +130,7 @@ def test_the_training_commands_start_from_rnd3qn_fast_unchanged() -> None:
 def test_the_literal_types_follow_the_tables() -> None:
     assert get_args(PresetName) == ALL_PRESETS == tuple(PRESET_TABLE)
     assert get_args(HParams) == tuple(HPARAMS) == ("paper", "fast")
-    assert PRESETS == tuple(LADDER)  # every entry today is on the ladder
+    assert tuple(LADDER) == PRESETS  # every entry today is on the ladder
 
 
 @pytest.mark.parametrize(

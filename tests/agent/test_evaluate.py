@@ -155,7 +155,7 @@ def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--stage", "7"], "unknown stage 7"),
+        (["--stage", "7"], "invalid choice '7' for argument '--stage'"),
         (["--episodes", "0"], "--episodes must be >= 1"),
         (["--worlds", "0"], "--worlds must be >= 1"),
     ],

@@ -41,9 +41,9 @@ def test_unknown_command_fails_with_usage(capsys: pytest.CaptureFixture[str]) ->
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["sim", "--stage", "9", "--render", "x.png"], "unknown stage 9"),
+        (["sim", "--stage", "9", "--render", "x.png"], "invalid choice '9' for argument '--stage'"),
         (["sim", "--realtime", "--lockstep"], "choose exactly one of"),
-        (["sim", "--robot", "roomba", "--render", "x.png"], "unknown robot 'roomba'"),
+        (["sim", "--robot", "roomba", "--render", "x.png"], "invalid choice 'roomba'"),
         (["sim", "--world", "nowhere", "--render", "x.png"], "unknown world 'nowhere'"),
         (["demo", "--steps", "0"], "--steps must be >= 1"),
         (["bench", "teleport"], "unknown suite 'teleport'"),

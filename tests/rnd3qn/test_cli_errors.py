@@ -21,3 +21,57 @@ def test_one_line_and_exit_2(argv: list[str]) -> None:
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], done.stderr
+
+
+STAGES = "1 2 3 4"
+ROBOTS = "burger waffle_pi"
+PRESETS = "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn"
+
+
+@pytest.mark.parametrize(
+    ("argv", "flag", "choices"),
+    [
+        (["train", "--stage", "5"], "--stage", STAGES),
+        (["train", "--robot", "roomba"], "--robot", ROBOTS),
+        (["train", "--algo.preset", "rainbow"], "--algo.preset", PRESETS),
+        (["learn", "--stage", "0"], "--stage", STAGES),
+        (["learn", "--algo.preset", "rainbow"], "--algo.preset", PRESETS),
+        (["act", "--preset", "rainbow"], "--preset", PRESETS),
+        (["act", "--stage", "9"], "--stage", STAGES),
+        (["sim", "--stage", "9", "--render", "x.png"], "--stage", STAGES),
+        (["sim", "--robot", "roomba", "--render", "x.png"], "--robot", ROBOTS),
+        (["eval", "--model", "m.onnx", "--stage", "7"], "--stage", STAGES),
+        (["eval", "--model", "m.onnx", "--robot", "tank"], "--robot", ROBOTS),
+        (["ablate", "--robust-stage", "5"], "--robust-stage", STAGES),
+    ],
+)
+def test_a_choice_not_listed_is_one_line_naming_the_choices(
+    argv: list[str], flag: str, choices: str
+) -> None:
+    done = run_cli(*argv)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1, done.stderr
+    assert lines[0].startswith(
+        f"rnd3qn {argv[0]}: error: invalid choice '{argv[argv.index(flag) + 1]}' "
+    )
+    assert f"for argument '{flag}'. Expected one of " in lines[0]
+    # (an optional field's choices come unordered, with 'None': tyro's wording)
+    assert all(f"'{choice}'" in lines[0] for choice in choices.split())
+
+
+@pytest.mark.parametrize(
+    ("command", "flag", "choices"),
+    [
+        ("train", "--stage", STAGES),
+        ("train", "--robot", ROBOTS),
+        ("train", "--algo.preset", PRESETS),
+        ("act", "--preset", PRESETS),
+        ("eval", "--stage", STAGES),
+        ("eval", "--robot", ROBOTS),
+    ],
+)
+def test_help_lists_the_choices(command: str, flag: str, choices: str) -> None:
+    done = run_cli(command, "--help")
+    assert done.returncode == 0, done.stderr
+    assert f"{flag} {{{','.join(choices.split())}}}" in done.stdout
