@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import json
 import signal
 import subprocess
 import sys
@@ -19,11 +21,12 @@ from zenoh_testing import ROOT, clean_env
 
 from rnd3qn.agent.actor import Actor, LocalSim, task_for
 from rnd3qn.agent.checkpoint import read_checkpoint
-from rnd3qn.agent.dqn import preset
+from rnd3qn.agent.dqn import PRESET_TABLE, preset
 from rnd3qn.agent.evaluate import EVAL_SEED, evaluate, run_episodes, summarize
 from rnd3qn.agent.learn import Journal, LearnerService, checkpoint_path, open_learner
 from rnd3qn.agent.replay import ReplayMemory
 from rnd3qn.agent.train import TrainConfig, train_in_process
+from rnd3qn.core.task import TaskConfig
 from rnd3qn.wire import types
 from rnd3qn.wire.session import SessionConfig, open_node
 from rnd3qn.wire.train import Transitions
@@ -49,6 +52,16 @@ def test_actor_streams_are_continuous_across_goals() -> None:
         for a, b in itertools.pairwise(rows):
             if not (batch.terminated[a] or batch.truncated[a]):
                 assert np.array_equal(batch.next_obs[a], batch.obs[b])
+
+
+def test_task_for_applies_the_presets_task_overrides(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert task_for(3, preset("nd3qn")) == TaskConfig.for_stage(3)  # the paper's task
+    sparse = task_for(2, preset("dqn_sparse"))
+    assert sparse == TaskConfig.for_stage(2, reward="sparse")
+    # A preset beyond the paper (as rnd3qn_deploy) learns on its own task: one table entry.
+    richer = dataclasses.replace(PRESET_TABLE["rnd3qn"], ladder=False, task={"timeout": 700})
+    monkeypatch.setitem(PRESET_TABLE, "rnd3qn", richer)
+    assert task_for(4, preset("rnd3qn")) == TaskConfig.for_stage(4, timeout=700)
 
 
 def test_a_step_cut_by_unstable_physics_is_not_learned(
@@ -88,6 +101,9 @@ def test_in_process_training_beats_a_random_policy(tmp_path: Path) -> None:
     )  # fmt: skip
     summary = train_in_process(cfg, tmp_path / "run")
     assert summary["env_steps"] >= 24_000 and summary["updates"] > 5_000
+    # The run's config.json holds the whole learner config the checkpoint was trained with.
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())["algo"]
+    assert saved == json.loads(read_checkpoint(checkpoint_path(tmp_path / "run"))["config"])
     task = task_for(1, preset("rnd3qn"))
     rng = np.random.default_rng(0)
     random_policy = run_episodes(
