@@ -42,7 +42,7 @@ def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
         (["--stage", "7"], "invalid choice '7' for argument '--stage'. Expected one of ('1', "),
         (["--algo.preset", "foo"], "invalid choice 'foo' for argument '--algo.preset'"),
         (["--algo.optimizer", "sgd"], "invalid choice 'sgd' for argument '--algo.optimizer'"),
-        (["--steps", "many"], "Error parsing --steps: invalid literal for int()"),
+        (["--steps", "many"], "invalid literal for int() with base 10: 'many'"),
         (["--worlds", "0"], "--worlds must be >= 1, got 0"),
         (["--sims", "0"], "--sims must be >= 1"),
         (["--steps", "0"], "--steps must be >= 1"),
