@@ -2,8 +2,8 @@
 
 A DQNConfig is built from two names (`preset(name, hparams)`), each a key of one table:
 
-- **preset**: what algorithm learns, i.e. the rung of the paper's ablation ladder (task.md
-  section 7), as switches of one implementation (`PRESET_TABLE`):
+- **preset**: what algorithm learns, i.e. the rung of the paper's ablation ladder
+  (docs/spec/task.md §7), as switches of one implementation (`PRESET_TABLE`):
 
 | preset      | dueling | double | n_step | reward-based epsilon | reward form |
 |-------------|---------|--------|--------|----------------------|-------------|
@@ -35,7 +35,8 @@ A preset beyond the paper's ladder is one `Preset` entry with `ladder=False` (`a
 it) and, if it learns on another task, its TaskConfig overrides in `task` (`agent.actor.task_for`
 applies them); `PresetName` and `ALL_PRESETS` follow the table.
 
-"dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see task.md).
+"dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see
+docs/spec/task.md).
 
 Targets: y = reward_scale * R_n + discount * Q_target(s_boot, a*), with R_n and discount
 (gamma^k, 0 after a terminal) from the replay's n-step windows and a* = argmax_a Q_online(s_boot,
