@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
@@ -167,6 +168,9 @@ WAFFLE_PI = RobotSpec(
 )
 
 ROBOTS: dict[str, RobotSpec] = {spec.name: spec for spec in (BURGER, WAFFLE_PI)}
+
+RobotName = Literal["burger", "waffle_pi"]
+"""A key of ROBOTS (a command's `--robot`: tyro lists and enforces the choices)."""
 
 
 @dataclass(frozen=True)
