@@ -978,7 +978,7 @@ def save_world(world: World, path: str | Path) -> None:
 _PLACEMENT_TRIES = 200  # positions tried per obstacle before the layout is started over
 
 
-def _scatter(
+def scatter_obstacles(
     rng: np.random.Generator,
     inner: np.ndarray,
     shapes: list[tuple[str, float, tuple[float, ...]]],
@@ -1060,7 +1060,7 @@ def random_world(
             sx, sy = (round(float(v), 4) for v in rng.uniform(b_lo, b_hi, size=2))
             yaw = round(float(rng.uniform(0.0, math.pi)), 4)
             shapes.append(("box", math.hypot(sx, sy) / 2, (sx, sy, yaw)))
-        obstacles = _scatter(rng, inner, shapes, min_gap, spawn_clearance)
+        obstacles = scatter_obstacles(rng, inner, shapes, min_gap, spawn_clearance)
         if obstacles is not None:
             break
     else:
