@@ -26,7 +26,7 @@ import sys
 import threading
 import time
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import torch
@@ -37,6 +37,9 @@ from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_sta
 from rnd3qn.wire.codec import WireError
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 from rnd3qn.wire.train import SensorBatch, Transitions
+
+if TYPE_CHECKING:
+    from rnd3qn.simulator.faults import SensorFaults
 
 BACKLOG_PATIENCE = 5.0
 """Seconds an actor waits on one learner backlog reading before stepping again."""
@@ -70,12 +73,31 @@ class LocalSim:
     """
 
     def __init__(
-        self, stage: int, robot: str, num_worlds: int, seed: int, threads: int | None = 1
+        self,
+        stage: int,
+        robot: str,
+        num_worlds: int,
+        seed: int,
+        threads: int | None = 1,
+        *,
+        world: str | None = None,
+        faults: SensorFaults | None = None,
+        layout_every: int = 0,
+        layout_stride: int = 1,
     ) -> None:
-        from rnd3qn.simulator.batch import BatchWorld
-        from rnd3qn.simulator.worlds import stage as stage_world
+        from rnd3qn.simulator.batch import lockstep_batch
 
-        self.batch = BatchWorld(stage_world(stage), robot, num_worlds, seed=seed, threads=threads)
+        self.batch = lockstep_batch(
+            world,
+            stage,
+            robot,
+            num_worlds,
+            seed=seed,
+            threads=threads,
+            faults=faults,
+            layout_every=layout_every,
+            layout_stride=layout_stride,
+        )
         self.num_worlds = num_worlds
         self._started = False
 

@@ -32,6 +32,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import shlex
 import sys
 import threading
@@ -48,15 +49,37 @@ from rnd3qn.core.robots import robot_spec
 from rnd3qn.processes import GaveUp, RestartPolicy, Supervisor, free_endpoint
 from rnd3qn.recordings.recorder import parse_samples
 from rnd3qn.recordings.session import record_command
+from rnd3qn.simulator.faults import SensorFaults
 from rnd3qn.wire.session import SessionArgs, SessionConfig
+
+GENERATED_PROFILE_STAGE = 4
+"""**choice**: the reward profile of a run on a world that is not a stage (collision -500, goal
++1000, proximity penalty -5 under 0.5 m): stage 4's, the one made for clutter and movers."""
+
+
+@dataclass
+class SimOptions:
+    """The simulated worlds' layouts and faults (`--sim.*`)."""
+
+    layout_every: int = 500
+    """With a generated --world: every sim moves on to its next generated layout every this
+    many decisions (0: keep one layout per sim); the episodes running then are cut."""
+    faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
+    """Lidar faults and action latency the policy trains under (default: none)."""
 
 
 @dataclass
 class TrainConfig:
     """`rnd3qn train`: sims, actors, learner and recorder as one run, then export and eval."""
 
-    stage: int = 1
-    """Training stage 1-4."""
+    stage: int | None = None
+    """Training stage 1-4 (default 1). With --world: only the reward profile (default: the
+    world's own stage, else stage 4's)."""
+    world: str | None = None
+    """Train on a world instead of a stage: generated (layouts drawn from --algo.seed),
+    generated:SEED, generated:FAMILY:SEED (docs/worlds.md), a stage name, or a world file.
+    Worlds evaluation holds out (corridor, warehouse, random:SEED, BARN) are refused."""
+    sim: SimOptions = dataclasses.field(default_factory=SimOptions)
     robot: str = "waffle_pi"
     """burger or waffle_pi."""
     algo: AlgoOptions = dataclasses.field(default_factory=AlgoOptions)
@@ -100,9 +123,16 @@ class TrainConfig:
     def validate(self) -> None:
         """ValueError naming the first bad value."""
 
-        if self.stage not in (1, 2, 3, 4):
+        if self.stage not in (None, 1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
         robot_spec(self.robot)  # ValueError naming the robots
+        if self.world is not None:
+            from rnd3qn.simulator.world_generator import training_world
+
+            training_world(self.world, self.robot)  # ValueError: unknown or held out
+        if self.sim.layout_every < 0:
+            raise ValueError(f"--sim.layout-every must be >= 0, got {self.sim.layout_every}")
+        self.sim.faults.validate()
         self.algo.validate()
         if self.steps is None and self.minutes is None:
             raise ValueError("give --steps or --minutes (or both): training needs a budget")
@@ -133,7 +163,56 @@ class TrainConfig:
         if self.run_dir is not None:
             return self.run_dir
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-        return Path("runs") / f"stage{self.stage}-{stamp}"
+        what = f"stage{self.profile_stage}" if self.world is None else _slug(self.world)
+        return Path("runs") / f"{what}-{stamp}"
+
+    @property
+    def profile_stage(self) -> int:
+        """The stage whose reward profile the run learns (and the actors and learner use)."""
+        if self.stage is not None:
+            return self.stage
+        if self.world is None:
+            return 1
+        from rnd3qn.simulator.world_generator import training_world
+
+        own = re.fullmatch(r"stage([1-4])(_ros1)?", training_world(self.world, self.robot).name)
+        return int(own.group(1)) if own else GENERATED_PROFILE_STAGE
+
+    @property
+    def generated(self) -> bool:
+        """Whether the run trains on generated worlds."""
+        from rnd3qn.simulator.world_generator import parse_generated
+
+        return self.world is not None and parse_generated(self.world) is not None
+
+    def sim_world(self, index: int) -> str | None:
+        """The --world of sim `index`: a generated run gives each sim its own first layout
+        (seed + index; plain "generated" starts at --algo.seed * 100,000)."""
+        from rnd3qn.simulator.world_generator import PREFIX, parse_generated
+
+        if not self.generated:
+            return self.world
+        seed, family = parse_generated(self.world)  # type: ignore[arg-type, misc]
+        base = self.algo.seed * 100_000 if seed is None else seed
+        return ":".join([PREFIX, *([family] if family else []), str(base + index)])
+
+    def sim_options(self, index: int) -> dict[str, Any]:
+        """`LocalSim` keywords of sim `index` (the same world `child_args` gives its process)."""
+        return {
+            "world": self.sim_world(index),
+            "faults": self.sim.faults,
+            "layout_every": self.sim.layout_every if self.generated else 0,
+            "layout_stride": self.sims,
+        }
+
+    def eval_world(self) -> str | None:
+        """Where the final evaluation runs: a world file or stage trained on (its own world, as
+        a stage run); after generated worlds, the profile stage's world, never trained on."""
+        return None if self.world is None or self.generated else self.world
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(text).stem if text.endswith(".yaml") else text)
 
 
 # ------------------------------------------------------------------------------ run metrics
@@ -244,10 +323,11 @@ def finish(cfg: TrainConfig, run_dir: Path, summary: dict[str, Any]) -> dict[str
     summary["parity_error"] = report.max_abs_error
     result, _ = evaluate(
         report.path,
-        cfg.stage,
+        cfg.profile_stage,
         cfg.eval_episodes,
         seed=EVAL_SEED,  # the same episode set as `rnd3qn eval`'s, for every training seed
         csv_path=run_dir / "eval.csv",
+        world=cfg.eval_world(),
     )
     (run_dir / "eval.json").write_text(result.to_json() + "\n")
     summary["eval"] = json.loads(result.to_json())
@@ -272,14 +352,20 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
     torch.set_num_threads(1)
     run_dir = cfg.resolved_run_dir() if run_dir is None else run_dir
     save_config(cfg, run_dir / "config.json")
-    learner, _ = open_learner(cfg.algo, cfg.stage, run_dir, cfg.resume)
+    learner, _ = open_learner(cfg.algo, cfg.profile_stage, run_dir, cfg.resume)
     service = LearnerService(
         learner, checkpoint_path(run_dir), cfg.weights_every, cfg.checkpoint_every, chunk=1 << 30
     )
     dqn = learner.config
-    task = task_for(cfg.stage, dqn)
+    task = task_for(cfg.profile_stage, dqn)
     sims = [
-        LocalSim(cfg.stage, cfg.robot, cfg.worlds, seed=cfg.algo.seed * 1_000 + i)
+        LocalSim(
+            cfg.profile_stage,
+            cfg.robot,
+            cfg.worlds,
+            seed=cfg.algo.seed * 1_000 + i,
+            **cfg.sim_options(i),
+        )
         for i in range(cfg.sims)
     ]
     actors = [
@@ -349,8 +435,21 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
         "env_steps_per_s": steps_done / max(elapsed, 1e-9),
         "train_success_rate_100": progress.success_rate,
         "epsilon": learner.epsilon,
+        **sim_summary(cfg),
+        "layouts_seen": sum(sim.batch.layout_switches + 1 for sim in sims),
     }
     return finish(cfg, run_dir, summary)
+
+
+def sim_summary(cfg: TrainConfig) -> dict[str, Any]:
+    """What the run trained on: the worlds, their layout rotation, the faults."""
+    return {
+        "world": cfg.world,
+        "profile_stage": cfg.profile_stage,
+        "sim_worlds": [cfg.sim_world(i) for i in range(cfg.sims)],
+        "layout_every": cfg.sim.layout_every if cfg.generated else 0,
+        "faults": dataclasses.asdict(cfg.sim.faults),
+    }
 
 
 # ------------------------------------------------------------------------------ over Zenoh
@@ -372,21 +471,33 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
     ]
     children = {
         "learner": [
-            "learn", "--run-dir", str(run_dir), "--stage", str(cfg.stage), *algo,
+            "learn", "--run-dir", str(run_dir), "--stage", str(cfg.profile_stage), *algo,
             "--weights-every", str(cfg.weights_every),
             "--checkpoint-every", str(cfg.checkpoint_every),
             *(["--resume"] if cfg.resume else []), *zenoh,
         ],
     }  # fmt: skip
     per_actor = None if cfg.steps is None else -(-cfg.steps // cfg.sims)
+    faults = [  # every fault set, as flags of `rnd3qn sim`
+        arg
+        for name, value in dataclasses.asdict(cfg.sim.faults).items()
+        if value is not None
+        for arg in (f"--faults.{name}", _cli_value(value))
+    ]
     for i in range(cfg.sims):
+        options = cfg.sim_options(i)
+        where = ["--stage", str(cfg.profile_stage)]
+        if options["world"] is not None:
+            where += ["--world", options["world"]]
         children[f"sim-{i}"] = [
-            "sim", "--lockstep", "--stage", str(cfg.stage), "--robot", cfg.robot,
+            "sim", "--lockstep", *where, "--robot", cfg.robot,
             "--worlds", str(cfg.worlds), "--sim-id", str(i), "--threads", "1",
-            "--seed", str(a.seed * 1_000 + i), *zenoh,
+            "--seed", str(a.seed * 1_000 + i),
+            "--layout-every", str(options["layout_every"]),
+            "--layout-stride", str(options["layout_stride"]), *faults, *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [
-            "act", "--stage", str(cfg.stage), "--preset", a.preset, "--actor-id", str(i),
+            "act", "--stage", str(cfg.profile_stage), "--preset", a.preset, "--actor-id", str(i),
             "--sim-id", str(i), "--seed", str(a.seed * 1_000 + i),
             "--send-every", str(cfg.send_every),
             *(["--max-steps", str(per_actor)] if per_actor is not None else []), *zenoh,
@@ -487,7 +598,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
     save_config(cfg, run_dir / "config.json")
     from rnd3qn.agent.actor import task_for
 
-    bounds = TaskBounds.for_task(task_for(cfg.stage, cfg.algo.dqn_config()))
+    bounds = TaskBounds.for_task(task_for(cfg.profile_stage, cfg.algo.dqn_config()))
     supervisor = Supervisor(run_dir / "logs", "rnd3qn train")
     stop = threading.Event()
     progress = Progress(run_dir)
@@ -552,6 +663,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
         "interrupted": stop.is_set(),
         "restarts": supervisor.restart_counts(),
         "restart_log": supervisor.restart_log(),
+        **sim_summary(cfg),
     }
     return finish(cfg, run_dir, summary)
 

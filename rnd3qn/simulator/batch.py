@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 
 import mujoco
 import mujoco.batch
@@ -25,6 +25,7 @@ import numpy as np
 from rnd3qn.core.odometry import WheelOdometry
 from rnd3qn.core.robots import RobotSpec, robot_spec
 from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.faults import SensorFaults
 from rnd3qn.simulator.lidar import Lidar, LidarConfig
 from rnd3qn.simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
 from rnd3qn.simulator.worlds import World
@@ -55,7 +56,9 @@ class BatchWorld:
     copies; ``seed`` for the random streams; ``lidar`` the sensor (default
     ``LidarConfig.training()``); ``physics_dt`` the MuJoCo timestep (default
     ``DEFAULT_PHYSICS_DT``, 0.01 s); ``decision_dt`` the time one step covers, a whole multiple of
-    ``physics_dt``; ``threads`` for the physics (default: one per CPU, at most one per world).
+    ``physics_dt``; ``threads`` for the physics (default: one per CPU, at most one per world);
+    ``latency`` decisions between a command and its application (a world starts at rest);
+    ``layouts`` worlds to move on to, one every ``layout_every`` steps (`step` explains how).
     """
 
     def __init__(
@@ -69,6 +72,9 @@ class BatchWorld:
         physics_dt: float | None = None,
         decision_dt: float = 0.2,
         threads: int | None = None,
+        latency: int = 0,
+        layouts: Iterator[World] | None = None,
+        layout_every: int = 0,
     ) -> None:
         if (
             isinstance(num_worlds, bool)
@@ -92,16 +98,44 @@ class BatchWorld:
         if threads < 1:
             raise ValueError(f"threads must be at least 1, got {threads}")
 
+        if isinstance(latency, bool) or not isinstance(latency, int) or latency < 0:
+            raise ValueError(f"latency must be an integer >= 0 decisions, got {latency!r}")
+        if layouts is not None and layout_every < 1:
+            raise ValueError(f"layout_every must be >= 1 decision, got {layout_every}")
+
         self.num_worlds = int(num_worlds)
-        self.world = world
         self.robot = robot_spec(robot)
         self.lidar = LidarConfig.training() if lidar is None else lidar
         self.physics_dt = physics_dt
         self.decision_dt = float(decision_dt)
         self.substeps = substeps
         self.threads = threads
-        self.model = build_model(world, self.robot, physics_dt)
-        self._batch = mujoco.batch.Batch(self.model, self.num_worlds, nthread=threads)
+        self.latency = latency
+        """Decisions between choosing a command and applying it."""
+        self._layouts = layouts
+        self.layout_every = layout_every
+        self.layout_switches = 0
+        """Times the worlds moved to the next layout of ``layouts``."""
+        self._decisions = 0
+        self._odom = WheelOdometry(
+            self.num_worlds, self.robot.wheel_radius, self.robot.wheel_separation
+        )
+        self._steps = np.zeros(self.num_worlds, dtype=np.int64)
+        self._goal = np.zeros((self.num_worlds, 2))
+        self._contact = np.zeros(self.num_worlds, dtype=bool)
+        self._physics_reset = np.zeros(self.num_worlds, dtype=bool)
+        self.physics_resets = 0
+        """Worlds MuJoCo has reset for unstable physics since construction."""
+        # Commands chosen but not applied yet, oldest first: (v, omega) per world.
+        self._queue = np.zeros((latency, self.num_worlds, 2))
+        self._load(world)
+        self._seed(seed)
+
+    def _load(self, world: World) -> None:
+        """Build the model and the batch of ``world`` (every world at the spawn, t = 0)."""
+        self.world = world
+        self.model = build_model(world, self.robot, self.physics_dt)
+        self._batch = mujoco.batch.Batch(self.model, self.num_worlds, nthread=self.threads)
         self._lidar = Lidar(self.lidar, self.model)
 
         model = self.model
@@ -128,6 +162,7 @@ class BatchWorld:
         self._beam_sin = np.sin(self.lidar.angles)
 
         # Odometry at 20 Hz when the decision splits into whole odometry periods, else per step.
+        substeps = self.substeps
         updates = round(self.decision_dt / ODOM_PERIOD)
         if (
             updates < 1
@@ -137,9 +172,6 @@ class BatchWorld:
             updates = 1
         self._odom_samples = np.arange(1, updates + 1) * (substeps // updates) - 1
         self._odom_dt = self.decision_dt / updates
-        self._odom = WheelOdometry(
-            self.num_worlds, self.robot.wheel_radius, self.robot.wheel_separation
-        )
 
         # Movers: positions on the substep grid, shared by all worlds and extended on demand to
         # the longest time since a reset (16 bytes per mover per substep).
@@ -155,14 +187,11 @@ class BatchWorld:
         self._qpos = self._batch.bind("qpos")
         self._time = self._batch.bind("time")
         self._mocap = self._batch.bind("mocap_pos")
-        self._steps = np.zeros(self.num_worlds, dtype=np.int64)
-        self._goal = np.zeros((self.num_worlds, 2))
-        self._contact = np.zeros(self.num_worlds, dtype=bool)
-        self._physics_reset = np.zeros(self.num_worlds, dtype=bool)
-        self.physics_resets = 0
-        """Worlds MuJoCo has reset for unstable physics since construction."""
         self._spawn = np.array([world.spawn.x, world.spawn.y, world.spawn.yaw], dtype=np.float64)
-        self._seed(seed)
+        everyone = np.ones(self.num_worlds, dtype=bool)
+        self._steps[:] = 0
+        self._odom.reset(everyone, self._spawn, 0.0)
+        self._queue[:] = 0.0
 
     # ----------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> SensorBatch:
@@ -186,7 +215,15 @@ class BatchWorld:
     ) -> SensorBatch:
         """Advance the unflagged worlds by one decision at (v, omega) each (m/s, rad/s; arrays
         of N or scalars), reset the ``reset`` worlds, redraw goals of the ``new_goal`` worlds;
-        ``hold`` worlds stay as they are (a world just `place`d, or one with nothing to do)."""
+        ``hold`` worlds stay as they are (a world just `place`d, or one with nothing to do).
+
+        With ``latency``, a stepped world applies the command given ``latency`` steps before
+        and queues this one. With ``layouts``, every ``layout_every``-th step moves all worlds
+        to the next layout instead of stepping: each starts at its spawn at t = 0 with a goal
+        drawn from its own stream, and every world not flagged ``reset`` is reported as
+        ``physics_reset`` (its episode cut by the simulator, as for unstable physics), so an
+        actor ends those episodes without learning from the jump.
+        """
         v = self._per_world(v, "v")
         omega = self._per_world(omega, "omega")
         reset = self._flags(reset, "reset")
@@ -194,6 +231,13 @@ class BatchWorld:
         run = ~(reset | new_goal | self._flags(hold, "hold"))
         self._contact[:] = False
         self._physics_reset[:] = False
+        self._decisions += 1
+        if self._layouts is not None and self._decisions % self.layout_every == 0:
+            return self._next_layout(~reset)
+        if self.latency:
+            queued = np.concatenate([self._queue, np.stack([v, omega], axis=1)[None]])
+            v, omega = np.where(run, queued[0, :, 0], v), np.where(run, queued[0, :, 1], omega)
+            self._queue[:, run] = queued[1:, run]
         if run.all():
             self._advance(slice(None), None, v, omega)
         elif run.any():
@@ -202,6 +246,16 @@ class BatchWorld:
         if reset.any():
             self._reset_worlds(reset)
         self.draw_goals(new_goal)
+        return self._observe()
+
+    def _next_layout(self, cut: np.ndarray) -> SensorBatch:
+        assert self._layouts is not None
+        self._load(next(self._layouts))
+        self.layout_switches += 1
+        spawn = (self.world.spawn.x, self.world.spawn.y)
+        for i in range(self.num_worlds):
+            self._goal[i] = self.world.goals.sample(self._goal_rngs[i], spawn)
+        self._physics_reset[:] = cut
         return self._observe()
 
     def draw_goals(self, mask: np.ndarray) -> np.ndarray:
@@ -351,6 +405,7 @@ class BatchWorld:
         self._batch.reset(mask, stage=mujoco.mjtStage.mjSTAGE_NONE)
         self._steps[mask] = 0
         self._odom.reset(mask, self._spawn, 0.0)
+        self._queue[:, mask] = 0.0  # at rest: nothing queued
 
     def _observe(self) -> SensorBatch:
         a = self._base_adr
@@ -378,3 +433,45 @@ class BatchWorld:
             sim_time=self._steps * self.physics_dt,
             mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
         )
+
+
+def lockstep_batch(
+    world: str | None,
+    stage: int,
+    robot: str,
+    num_worlds: int,
+    *,
+    seed: int,
+    threads: int | None,
+    faults: SensorFaults | None = None,
+    layout_every: int = 0,
+    layout_stride: int = 1,
+    lidar: LidarConfig | None = None,
+) -> BatchWorld:
+    """The worlds `rnd3qn sim --lockstep` serves and the in-process `LocalSim` steps: `world`
+    (a name `world_generator.world_by_name` knows; None: stage `stage`) with `faults`. A
+    generated world moves on to the next layout of its sequence (seed + stride, + 2 * stride,
+    ...) every `layout_every` decisions (0: never)."""
+    from rnd3qn.simulator.world_generator import layout_sequence, parse_generated, world_by_name
+    from rnd3qn.simulator.worlds import stage as stage_world
+
+    faults = SensorFaults() if faults is None else faults
+    generated = None if world is None else parse_generated(world)
+    layouts = None
+    if generated is not None:
+        first_seed, family = generated
+        layouts = layout_sequence(first_seed or 0, robot, family, stride=layout_stride)
+        first = next(layouts)
+    else:
+        first = stage_world(stage) if world is None else world_by_name(world, robot)
+    return BatchWorld(
+        first,
+        robot,
+        num_worlds,
+        seed=seed,
+        lidar=faults.lidar_config(LidarConfig.training() if lidar is None else lidar),
+        threads=threads,
+        latency=faults.latency,
+        layouts=layouts if layout_every else None,
+        layout_every=layout_every,
+    )

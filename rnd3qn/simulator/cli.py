@@ -16,6 +16,7 @@ from pathlib import Path
 from rnd3qn.config import parse
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
+from rnd3qn.simulator.faults import SensorFaults
 from rnd3qn.wire.keys import validate_name
 from rnd3qn.wire.session import SessionArgs, SessionConfig, run_node
 
@@ -28,7 +29,7 @@ class SimConfig:
     """Training stage 1-4 (ignored when --world is given)."""
     world: str | None = None
     """A world instead of a stage: stage1..stage4, a bundled name (corridor, warehouse), a
-    YAML file, or random:SEED."""
+    YAML file, random:SEED, or a generated training world (generated[:FAMILY]:SEED)."""
     robot: str = "waffle_pi"
     """burger or waffle_pi."""
     render: Path | None = None
@@ -45,6 +46,14 @@ class SimConfig:
     """Seed of goals and lidar noise."""
     threads: int | None = None
     """Physics threads in lockstep mode (default: one per core, at most one per world)."""
+    layout_every: int = 0
+    """Lockstep mode, generated world: move to the next generated layout every this many
+    decisions (0: keep the first)."""
+    layout_stride: int = 1
+    """Lockstep mode: the next layout's seed is this much higher (the number of sims, so
+    parallel sims never share a layout)."""
+    faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
+    """Lockstep mode: lidar faults and action latency (default: none)."""
     pace: float = 1.0
     """Real-time mode: sim seconds per wall second."""
     cmd_timeout: float = 0.5
@@ -76,14 +85,22 @@ class SimConfig:
             raise ValueError(f"--cmd-timeout must be > 0 s, got {self.cmd_timeout}")
         validate_name(self.sim_id, "--sim-id")
         self.resolved_world()  # ValueError naming what --world accepts
+        if self.layout_every < 0 or self.layout_stride < 1:
+            raise ValueError("--layout-every must be >= 0 and --layout-stride >= 1")
+        self.faults.validate()
+        if self.realtime and self.faults.active:
+            raise ValueError("--faults.* apply to --lockstep only: drop them")
         self.zenoh.validate()
         if not self.render:  # a picture writes no run folder
             self.rec.validate()
 
     def resolved_world(self):
-        from rnd3qn.simulator.worlds import resolve_world, stage
+        from rnd3qn.simulator.world_generator import world_by_name
+        from rnd3qn.simulator.worlds import stage
 
-        return resolve_world(self.world) if self.world is not None else stage(self.stage)
+        return (
+            world_by_name(self.world, self.robot) if self.world is not None else stage(self.stage)
+        )
 
 
 def render(cfg: SimConfig) -> int:
@@ -104,7 +121,7 @@ def render(cfg: SimConfig) -> int:
 
 
 def serve(cfg: SimConfig) -> int:
-    from rnd3qn.simulator.batch import BatchWorld
+    from rnd3qn.simulator.batch import BatchWorld, lockstep_batch
     from rnd3qn.simulator.lidar import LidarConfig
     from rnd3qn.simulator.node import LockstepSim, RealtimeSim, describe
 
@@ -142,7 +159,17 @@ def serve(cfg: SimConfig) -> int:
             with recording(node, cfg.rec.recording_dir("sim"), cfg):
                 server.run(node.stop)
         else:
-            sim = BatchWorld(world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads)
+            sim = lockstep_batch(
+                cfg.world,
+                cfg.stage,
+                cfg.robot,
+                cfg.worlds,
+                seed=cfg.seed,
+                threads=cfg.threads,
+                faults=cfg.faults,
+                layout_every=cfg.layout_every,
+                layout_stride=cfg.layout_stride,
+            )
             LockstepSim(node, sim, cfg.sim_id, info)
             print(
                 f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "

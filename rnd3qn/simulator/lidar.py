@@ -45,6 +45,8 @@ class LidarConfig:
     no_return: NoReturn = "inf"
     """What a beam with no valid return reports: "inf" (Gazebo, REP 117), "zero" (the hls
     driver) or "nan"."""
+    dropout: float = 0.0
+    """Probability that a beam returns nothing (reports ``no_return``), per beam and scan."""
 
     def __post_init__(self) -> None:
         if self.beams < 1:
@@ -55,6 +57,8 @@ class LidarConfig:
             )
         if self.noise_std < 0 or self.noise_rel < 0:
             raise ValueError("lidar noise_std and noise_rel must be non-negative")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"lidar dropout must be in [0, 1), got {self.dropout}")
         if self.no_return not in _NO_RETURN_VALUES:
             raise ValueError(
                 f"lidar no_return must be one of inf, zero, nan; got {self.no_return!r}"
@@ -140,7 +144,8 @@ class Lidar:
 
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
-        miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code."""
+        miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code,
+        then dropout (drawn from the same streams after the noise, only when it is on)."""
         cfg = self.config
         dist = np.asarray(distances, dtype=np.float64)
         hit = dist >= 0.0
@@ -151,4 +156,6 @@ class Lidar:
             sigma = cfg.noise_std
         ranges = dist + noise * sigma
         valid = hit & (ranges >= cfg.range_min) & (ranges <= cfg.range_max)
+        if cfg.dropout > 0.0:
+            valid &= np.stack([rng.random(cfg.beams) for rng in rngs]) >= cfg.dropout
         return np.where(valid, ranges, cfg.no_return_value).astype(np.float32)

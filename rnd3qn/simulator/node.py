@@ -66,7 +66,7 @@ class LockstepSim:
     def __init__(self, node: Node, sim: BatchWorld, sim_id: str, info: dict[str, Any]):
         self.node, self.sim, self.sim_id = node, sim, sim_id
         self._lock = threading.Lock()  # one step at a time, whoever asks
-        self._info = world_info(sim, sim_id, info)
+        self._extra = info
         keys = node.keys
         self.steps = 0
         sim.reset()
@@ -75,6 +75,11 @@ class LockstepSim:
             node.serve(keys.sim_reset(sim_id), types.RESET_REQUEST, self.reset),
             node.serve(keys.sim_info(sim_id), None, lambda _: self._info),
         ]
+
+    def info(self, _request: Any) -> Any:
+        """The WorldInfo reply, of the layout in force (a generated world's changes)."""
+        with self._lock:
+            return world_info(self.sim, self.sim_id, self._extra)
 
     def step(self, request: Any) -> Any:
         command = StepCommand.from_msg(request)

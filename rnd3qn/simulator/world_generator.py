@@ -23,9 +23,10 @@ prefix no evaluation world uses, their random streams are keyed apart from `rand
 
 from __future__ import annotations
 
+import itertools
 import math
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,7 +65,7 @@ STILL_SPEED = 0.005
 
 _STREAM_KEY = 0x6E17  # keys the generator's rng apart from random_world's default_rng(seed)
 _LAYOUT_TRIES = 50
-_REACH_CELL = 0.05  # occupancy-grid cell of the reachability check, m
+_REACH_CELL = 0.1  # occupancy-grid cell of the reachability check, m (the goal grid's step)
 _STAGE_NAMES = re.compile(r"(stage)?[1-4]|stage3_ros1")
 _EVALUATION_PATTERNS = (
     _STAGE_NAMES,
@@ -495,11 +496,7 @@ def training_world(name_or_path: str, robot: str = "waffle_pi") -> World:
     """The world `train --world` trains on: a generated one ("generated" is seed 0), a stage
     (stage3_ros1 included), or a world file whose world is not held out; ValueError for a
     world evaluation holds out (corridor, warehouse, random:SEED, BARN)."""
-    generated = parse_generated(name_or_path)
-    if generated is not None:
-        seed, family = generated
-        return generated_world(0 if seed is None else seed, robot, family)
-    world = resolve_world(name_or_path)
+    world = world_by_name(name_or_path, robot)
     # A stage's own evaluation is on the stage it trained on, as with --stage.
     if is_evaluation_world(world.name) and not _STAGE_NAMES.fullmatch(world.name):
         raise ValueError(
@@ -507,3 +504,25 @@ def training_world(name_or_path: str, robot: str = "waffle_pi") -> World:
             "generated[:SEED], a stage, or a world file of your own"
         )
     return world
+
+
+def layout_sequence(
+    base_seed: int,
+    robot: str = "waffle_pi",
+    family: str | None = None,
+    offset: int = 0,
+    stride: int = 1,
+) -> Iterator[World]:
+    """Generated worlds of seeds base_seed + offset, + offset + stride, ... without end: sim i
+    of n takes offset i and stride n, so parallel sims never share a layout."""
+    for k in itertools.count():
+        yield generated_world(base_seed + offset + k * stride, robot, family)
+
+
+def world_by_name(name_or_path: str, robot: str = "waffle_pi") -> World:
+    """A generated world by its name ("generated" is seed 0), else what `resolve_world` knows."""
+    generated = parse_generated(name_or_path)
+    if generated is None:
+        return resolve_world(name_or_path)
+    seed, family = generated
+    return generated_world(0 if seed is None else seed, robot, family)
