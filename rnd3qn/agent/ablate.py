@@ -100,6 +100,10 @@ class AblateConfig:
     """Jobs in parallel (default: the profile's)."""
     worlds: int = 32
     """Training worlds per job."""
+    world: str | None = None
+    """Train every job on this world instead of its stage (`rnd3qn train --world`: e.g.
+    stage3_ros1, generated); the stage then gives the reward profile and the evaluation world
+    after generated ones. Such jobs live under <runs>/<world>/."""
     eval_episodes: int = 100
     """Greedy evaluation episodes per job (epsilon 0)."""
     robust_stage: int = 4
@@ -179,6 +183,10 @@ class AblateConfig:
                 raise ValueError(f"--{name} must be >= 1, got {value}")
         if self.robust_stage not in (1, 2, 3, 4):
             raise ValueError(f"--robust-stage must be 1-4, got {self.robust_stage}")
+        if self.world is not None:
+            from rnd3qn.simulator.world_generator import training_world
+
+            training_world(self.world)  # ValueError: unknown or held out for evaluation
         _variants(self.robust_variants, "--robust-variants")
         for condition in _split(self.robust_conditions):
             probe(condition)
@@ -257,9 +265,15 @@ class JobSpec:
     """Probes to run on the policy."""
     robust_episodes: int = 100
     """Episodes per probe."""
+    world: str | None = None
+    """Training world instead of the stage (`rnd3qn train --world`)."""
 
     def folder(self, runs: Path) -> Path:
         """This job's folder under the runs folder."""
+        if self.world is not None:
+            from rnd3qn.agent.train import world_slug
+
+            runs = runs / world_slug(self.world)
         return runs / f"stage{self.stage}" / self.variant / f"seed{self.seed}"
 
 
@@ -275,6 +289,7 @@ def run_job(spec: JobSpec, job_dir: Path) -> dict[str, Any]:
         shutil.rmtree(run_dir)  # what an interrupted attempt left
     cfg = TrainConfig(
         stage=spec.stage,
+        world=spec.world,
         algo=AlgoOptions(preset=spec.variant, seed=spec.seed),
         steps=spec.steps,
         worlds=spec.worlds,
@@ -336,6 +351,7 @@ def plan(cfg: AblateConfig) -> tuple[list[JobSpec], Profile, Path, Path]:
             eval_episodes=cfg.eval_episodes,
             robust=conditions if stage == cfg.robust_stage and variant in robust_variants else (),
             robust_episodes=cfg.robust_episodes,
+            world=cfg.world,
         )
         for seed in range(profile.seeds)
         for stage in stages

@@ -163,7 +163,7 @@ class TrainConfig:
         if self.run_dir is not None:
             return self.run_dir
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-        what = f"stage{self.profile_stage}" if self.world is None else _slug(self.world)
+        what = f"stage{self.profile_stage}" if self.world is None else world_slug(self.world)
         return Path("runs") / f"{what}-{stamp}"
 
     @property
@@ -211,7 +211,8 @@ class TrainConfig:
         return None if self.world is None or self.generated else self.world
 
 
-def _slug(text: str) -> str:
+def world_slug(text: str) -> str:
+    """A world name or file as a folder name ("generated:3" -> "generated-3")."""
     return re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(text).stem if text.endswith(".yaml") else text)
 
 

@@ -122,11 +122,13 @@ def _scatter_shapes(
 def _scattered(
     rng: np.random.Generator, size: tuple[float, float], shapes: list, min_gap: float
 ) -> list[Box | Cylinder]:
-    for _ in range(_LAYOUT_TRIES):
+    """`scatter_obstacles` of `shapes`, dropping one shape after every failed attempt (a small
+    arena does not hold the most crowded draws)."""
+    while True:
         placed = scatter_obstacles(rng, _inner(size), shapes, min_gap, spawn_clearance=0.5)
         if placed is not None:
             return placed
-    raise RuntimeError("scatter found no placement")  # the sizes above always leave room
+        shapes = shapes[:-1]
 
 
 def _field(rng: np.random.Generator, top_speed: float) -> _Layout:

@@ -1,0 +1,179 @@
+"""Generated training worlds: seeded, every family valid and reachable, never an evaluation world."""
+
+from __future__ import annotations
+
+import itertools
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from rnd3qn.core.robots import robot_spec
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.world_generator import (
+    FAMILIES,
+    GOAL_CLEARANCE,
+    REACH_RADIUS,
+    generated_world,
+    is_evaluation_world,
+    layout_sequence,
+    parse_generated,
+    reachable,
+    training_world,
+    world_by_name,
+)
+from rnd3qn.simulator.worlds import (
+    BUNDLED_DIR,
+    Cylinder,
+    GridGoals,
+    RotationMotion,
+    WaypointMotion,
+    World,
+    bundled_worlds,
+    resolve_world,
+    world_to_dict,
+)
+
+SEEDS = range(3)  # per family
+
+
+def test_same_seed_same_world_and_seeds_differ() -> None:
+    for seed in range(5):
+        a, b = generated_world(seed), generated_world(seed)
+        assert a == b and world_to_dict(a) == world_to_dict(b)
+    layouts = {str(world_to_dict(generated_world(seed))) for seed in range(10)}
+    assert len(layouts) == 10
+
+
+def test_consecutive_seeds_cycle_the_families() -> None:
+    names = [generated_world(seed).name for seed in range(5)]
+    assert names == [f"generated:{family}:{seed}" for seed, family in enumerate(FAMILIES)]
+
+
+@pytest.mark.parametrize(("family", "seed"), list(itertools.product(FAMILIES, SEEDS)))
+def test_every_family_builds_a_valid_world_with_reachable_goals(family: str, seed: int) -> None:
+    world = generated_world(seed, family=family)
+    assert isinstance(world, World) and world.name == f"generated:{family}:{seed}"
+    goals = world.goals
+    assert isinstance(goals, GridGoals) and len(goals.candidates) > 20
+    spawn = np.array([[world.spawn.x, world.spawn.y]])
+    assert world.distance(spawn)[0] > REACH_RADIUS
+    assert (world.distance(goals.candidates) >= GOAL_CLEARANCE - 1e-9).all()
+    assert reachable(world, goals.candidates).all()
+    assert tuple(goals.first) in {tuple(p) for p in goals.candidates.tolist()}
+    # MuJoCo builds it and steps it.
+    sim = BatchWorld(world, "waffle_pi", 2, seed=seed, threads=1)
+    sim.reset()
+    sensors = sim.step(0.1, 0.0)
+    assert sensors.ranges.shape == (2, 24) and not sensors.physics_reset.any()
+
+
+def test_reachability_sees_a_sealed_room() -> None:
+    # Rooms with their doorways bricked up: only the spawn's room is reachable.
+    world = generated_world(0, family="rooms")
+    sealed = World(
+        name="sealed",
+        boxes=world.boxes,
+        cylinders=tuple(Cylinder(c, 0.5) for c in _door_centres(world)),  # a plug on every doorway
+        movers=(),
+        spawn=world.spawn,
+        goals=world.goals,
+        bounds=world.bounds,
+    )
+    assert not reachable(sealed, world.goals.candidates).all()
+    assert reachable(sealed, np.array([[world.spawn.x, world.spawn.y]])).all()
+
+
+def _door_centres(world: World) -> list[tuple[float, float]]:
+    """Points on interior walls' lines that no box covers: the doorways (probed on a grid)."""
+    xs = np.arange(world.bounds[0] + 0.3, world.bounds[1] - 0.3, 0.05)
+    ys = np.arange(world.bounds[2] + 0.3, world.bounds[3] - 0.3, 0.05)
+    grid = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1).reshape(-1, 2)
+    free = world.distance(grid) > 0.05
+    interior = [b for b in world.boxes[4:]]
+    near_wall_line = np.zeros(len(grid), dtype=bool)
+    for box in interior:
+        x0, x1, y0, y1 = box.extent()
+        if x1 - x0 < y1 - y0:  # runs along y
+            near_wall_line |= np.abs(grid[:, 0] - (x0 + x1) / 2) < 0.03
+        else:
+            near_wall_line |= np.abs(grid[:, 1] - (y0 + y1) / 2) < 0.03
+    return [tuple(p) for p in grid[free & near_wall_line][::6].tolist()]
+
+
+@pytest.mark.parametrize("robot", ["burger", "waffle_pi"])
+def test_movers_are_no_faster_than_the_robot(robot: str) -> None:
+    top = robot_spec(robot).max_linear_speed
+    speeds = []
+    for seed in range(12):
+        for mover in generated_world(seed, robot, family="movers").movers:
+            motion = mover.motion
+            if isinstance(motion, WaypointMotion):
+                speeds.append(motion.speed)
+            else:
+                assert isinstance(motion, RotationMotion)
+                speeds.append(abs(motion.angular_speed) * motion.radius)
+    assert len(speeds) > 20
+    assert 0.0 < min(speeds) and max(speeds) <= top + 1e-3
+    assert max(speeds) > 0.6 * top  # the draw covers the range up to the robot's speed
+
+
+def test_generated_names_are_never_evaluation_names() -> None:
+    for seed, family in itertools.product(range(10), FAMILIES):
+        assert not is_evaluation_world(f"generated:{family}:{seed}")
+    evaluation = [
+        "stage1", "stage4", "2", "stage3_ros1", *bundled_worlds(), "random:0", "random:17",
+        "barn_12", "world_3",
+    ]  # fmt: skip
+    assert all(is_evaluation_world(name) for name in evaluation)
+    # Evaluation cannot be given a generated world: it resolves only its own names.
+    with pytest.raises(ValueError, match="unknown world"):
+        resolve_world("generated:3")
+
+
+def test_training_refuses_held_out_worlds(tmp_path: Path) -> None:
+    for name in ("corridor", "warehouse", "random:4"):
+        with pytest.raises(ValueError, match="held out for evaluation"):
+            training_world(name)
+    # A copy of an evaluation world under another file name keeps its name, and is refused.
+    copy = tmp_path / "my_world.yaml"
+    shutil.copy(BUNDLED_DIR / "corridor.yaml", copy)
+    with pytest.raises(ValueError, match="held out for evaluation"):
+        training_world(str(copy))
+    assert training_world("stage2").name == "stage2"
+    assert training_world("stage3_ros1").name == "stage3_ros1"
+    assert training_world("generated:6") == generated_world(6)
+    assert training_world("generated") == generated_world(0)
+
+
+def test_generated_names_parse() -> None:
+    assert parse_generated("generated") == (None, None)
+    assert parse_generated("generated:12") == (12, None)
+    assert parse_generated("generated:office:3") == (3, "office")
+    assert parse_generated("stage2") is None
+    for bad in ("generated:x", "generated:castle:3", "generated:1:2:3", "generated:-1"):
+        with pytest.raises(ValueError, match="generated"):
+            parse_generated(bad)
+    assert world_by_name("generated:rooms:4") == generated_world(4, family="rooms")
+    assert world_by_name("stage1") == resolve_world("stage1")
+
+
+def test_layout_sequence_strides_apart() -> None:
+    first = [w.name for w in itertools.islice(layout_sequence(10, stride=2), 3)]
+    second = [w.name for w in itertools.islice(layout_sequence(11, stride=2), 3)]
+    assert [n.rsplit(":", 1)[1] for n in first] == ["10", "12", "14"]
+    assert not set(first) & set(second)
+    fixed = itertools.islice(layout_sequence(0, family="corridors"), 3)
+    assert [w.name for w in fixed] == [f"generated:corridors:{k}" for k in range(3)]
+
+
+def test_bad_arguments_fail_clearly() -> None:
+    with pytest.raises(ValueError, match="seed must be an integer >= 0"):
+        generated_world(-1)
+    with pytest.raises(ValueError, match="unknown world family 'castle'"):
+        generated_world(0, family="castle")
+    with pytest.raises(ValueError, match="unknown robot"):
+        generated_world(0, "tank")
+    assert math.isfinite(generated_world(0).spawn.yaw)
