@@ -1,4 +1,4 @@
-"""Generated training worlds: seeded, every family valid and reachable, never an evaluation world."""
+"""Generated training worlds: seeded, every family valid and reachable, never an eval world."""
 
 from __future__ import annotations
 
@@ -116,7 +116,7 @@ def test_movers_are_no_faster_than_the_robot(robot: str) -> None:
                 assert isinstance(motion, RotationMotion)
                 speeds.append(abs(motion.angular_speed) * motion.radius)
     assert len(speeds) > 20
-    assert 0.0 < min(speeds) and max(speeds) <= top + 1e-3
+    assert min(speeds) > 0.0 and max(speeds) <= top + 1e-3
     assert max(speeds) > 0.6 * top  # the draw covers the range up to the robot's speed
 
 
