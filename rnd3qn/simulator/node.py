@@ -73,7 +73,7 @@ class LockstepSim:
         self._queryables = [
             node.serve(keys.sim_step(sim_id), types.STEP_REQUEST, self.step),
             node.serve(keys.sim_reset(sim_id), types.RESET_REQUEST, self.reset),
-            node.serve(keys.sim_info(sim_id), None, lambda _: self._info),
+            node.serve(keys.sim_info(sim_id), None, self.info),
         ]
 
     def info(self, _request: Any) -> Any:

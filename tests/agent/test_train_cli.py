@@ -268,3 +268,62 @@ def test_a_child_that_will_not_stay_up_ends_the_run_with_the_resume_command(
     assert "| sim 0: lockstep, 4 worlds" in err  # the log's tail
     assert err.rstrip().endswith(f"continue the run with: {resume_command(argv, run)}")
     assert resume_command(argv, run).endswith(f"--quiet --resume --run-dir {run}")
+
+
+def test_generated_world_run_in_process_end_to_end(tmp_path: Path) -> None:
+    from rnd3qn.agent.train import SimOptions, train_in_process
+    from rnd3qn.simulator.faults import SensorFaults
+
+    faults = SensorFaults(noise=0.02, dropout=0.1, lds="lds01", latency=1)
+    cfg = TrainConfig(
+        world="generated", steps=3_000, worlds=8, sims=2, in_process=True, eval_episodes=4,
+        quiet=True, sim=SimOptions(layout_every=60, faults=faults), algo=AlgoOptions(seed=3),
+    )  # fmt: skip
+    summary = train_in_process(cfg, tmp_path / "run")
+    assert summary["env_steps"] >= 3_000 and summary["profile_stage"] == 4
+    assert summary["sim_worlds"] == ["generated:300000", "generated:300001"]
+    # 3,000 steps on 2 x 8 worlds are ~190 decisions per sim: 3 layouts each at 60.
+    assert summary["layouts_seen"] == 2 * 4
+    assert summary["faults"] == dataclasses.asdict(faults)
+    assert summary["eval"]["world"] == "stage4"  # never a generated (trained-on) world
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["world"] == "generated" and saved["sim"]["faults"]["lds"] == "lds01"
+    cut = [e for e in map(json.loads, (tmp_path / "run" / "episodes.jsonl").open())]
+    assert any(e["outcome"] == "physics_reset" for e in cut)  # episodes cut by a new layout
+
+
+def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path: Path) -> None:
+    from rnd3qn.agent.actor import ActConfig
+    from rnd3qn.agent.train import SimOptions
+    from rnd3qn.simulator.cli import SimConfig
+    from rnd3qn.simulator.faults import SensorFaults
+
+    faults = SensorFaults(dropout=0.2, lds="lds02", latency=1)
+    cfg = TrainConfig(
+        world="generated:office:40", sims=2, sim=SimOptions(layout_every=250, faults=faults)
+    )
+    children = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")
+    sims = [parse(SimConfig, children[f"sim-{i}"][1:], "rnd3qn sim", "") for i in range(2)]
+    assert [s.world for s in sims] == ["generated:office:40", "generated:office:41"]
+    assert all(s.faults == faults and s.layout_every == 250 and s.layout_stride == 2 for s in sims)
+    assert parse(ActConfig, children["actor-0"][1:], "rnd3qn act", "").stage == 4
+    assert parse(LearnConfig, children["learner"][1:], "rnd3qn learn", "").stage == 4
+    # A stage world trains as that stage, with its own profile.
+    assert TrainConfig(world="stage3_ros1").profile_stage == 3
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--world", "corridor"], "held out for evaluation"),
+        (["--world", "random:3"], "held out for evaluation"),
+        (["--world", "generated:castle:1"], "families: field, corridors"),
+        (["--sim.faults.dropout", "1.5"], "--sim.faults.dropout must be in [0, 1)"),
+        (["--sim.faults.lds", "lds03"], "lds03"),
+        (["--sim.layout-every", "-1"], "--sim.layout-every must be >= 0"),
+    ],
+)
+def test_bad_world_and_fault_options_are_rejected(args: list[str], message: str) -> None:
+    proc = _train(*args)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 2 and message in err, err
