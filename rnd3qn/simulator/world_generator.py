@@ -36,15 +36,14 @@ from rnd3qn.simulator.worlds import (
     WALL_THICKNESS,
     Box,
     Cylinder,
-    GridGoals,
     MovingCylinder,
     Pose2D,
     RotationMotion,
     WaypointMotion,
     World,
+    arena_goals,
     arena_walls,
     bundled_worlds,
-    free_grid,
     resolve_world,
     scatter_obstacles,
 )
@@ -412,28 +411,19 @@ def _assemble(name: str, layout: _Layout, rng: np.random.Generator) -> World | N
     """The World of a layout, its first goal drawn from the goal pool with `rng`; None if the
     spawn is not clear, the pool is empty or a goal is unreachable from the spawn."""
     boxes = (*arena_walls(layout.size), *layout.inner_boxes)
-    half = np.floor(_inner(layout.size) * 10) / 10
     spawn = layout.spawn
-    grid = {
-        "xmin": -half[0],
-        "xmax": half[0],
-        "ymin": -half[1],
-        "ymax": half[1],
-        "step": 0.1,
-        "exclude_squares": ((spawn.x, spawn.y),),
-        "clearance": GOAL_CLEARANCE,
-        "obstacles": (*boxes, *layout.cylinders),
-    }
+    obstacles = (*boxes, *layout.cylinders)
     try:
-        pool = free_grid(**grid)
-        first = tuple(pool[int(rng.integers(len(pool)))].tolist())
+        goals = arena_goals(
+            _inner(layout.size), spawn, obstacles, GOAL_CLEARANCE, MIN_GOAL_SEPARATION, rng
+        )
         world = World(
             name=name,
             boxes=boxes,
             cylinders=tuple(layout.cylinders),
             movers=tuple(layout.movers),
             spawn=spawn,
-            goals=GridGoals(first, min_separation=MIN_GOAL_SEPARATION, **grid),
+            goals=goals,
             bounds=(
                 -layout.size[0] / 2,
                 layout.size[0] / 2,
@@ -445,7 +435,7 @@ def _assemble(name: str, layout: _Layout, rng: np.random.Generator) -> World | N
         return None  # no free goal point, or the spawn inside an obstacle or a mover
     if float(world.distance(np.array([[spawn.x, spawn.y]]))[0]) <= REACH_RADIUS:
         return None
-    if not reachable(world, pool).all():
+    if not reachable(world, goals.candidates).all():
         return None
     return world
 

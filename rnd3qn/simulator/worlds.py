@@ -1009,6 +1009,33 @@ def scatter_obstacles(
     return obstacles
 
 
+def arena_goals(
+    inner: np.ndarray,
+    spawn: Pose2D,
+    obstacles: Sequence[Box | Cylinder],
+    clearance: float,
+    min_separation: float,
+    rng: np.random.Generator,
+) -> GridGoals:
+    """Grid goals over an arena centred on the origin whose inside reaches +-`inner` (x, y):
+    the inside rounded inwards to the 0.1 m grid (walls kept off by `clearance`), the 0.8 m
+    square around the spawn excluded, the first goal drawn from the pool with `rng`."""
+    half = np.floor(np.asarray(inner, dtype=float) * 10) / 10
+    grid = {
+        "xmin": -half[0],
+        "xmax": half[0],
+        "ymin": -half[1],
+        "ymax": half[1],
+        "step": 0.1,
+        "exclude_squares": ((spawn.x, spawn.y),),
+        "clearance": clearance,
+        "obstacles": tuple(obstacles),
+    }
+    pool = free_grid(**grid)
+    first = tuple(pool[int(rng.integers(len(pool)))].tolist())
+    return GridGoals(first, min_separation=min_separation, **grid)
+
+
 def random_world(
     seed: int,
     size: tuple[float, float] = (4.0, 4.0),
@@ -1070,21 +1097,9 @@ def random_world(
         )
     boxes = (*walls, *(o for o in obstacles if isinstance(o, Box)))
     cylinders = tuple(o for o in obstacles if isinstance(o, Cylinder))
-    # The region is the inside rounded inwards to the 0.1 m grid; walls are kept off by clearance.
-    half = np.floor(inner * 10) / 10
-    grid = {
-        "xmin": -half[0],
-        "xmax": half[0],
-        "ymin": -half[1],
-        "ymax": half[1],
-        "step": 0.1,
-        "exclude_squares": ((spawn.x, spawn.y),),
-        "clearance": goal_clearance,
-        "obstacles": (*boxes, *cylinders),
-    }
-    pool = free_grid(**grid)
-    first = tuple(pool[int(rng.integers(len(pool)))].tolist())
-    goals = GridGoals(first, min_separation=min_goal_separation, **grid)
+    goals = arena_goals(
+        inner, spawn, (*boxes, *cylinders), goal_clearance, min_goal_separation, rng
+    )
     return World(
         name=f"random:{seed}",
         boxes=boxes,
