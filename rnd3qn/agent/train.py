@@ -173,6 +173,8 @@ class TrainConfig:
             return self.stage
         if self.world is None:
             return 1
+        if self.generated:
+            return GENERATED_PROFILE_STAGE
         from rnd3qn.simulator.world_generator import training_world
 
         own = re.fullmatch(r"stage([1-4])(_ros1)?", training_world(self.world, self.robot).name)
