@@ -1,4 +1,9 @@
-"""`rnd3qn train --stage N`: a whole training run, then export and evaluation.
+"""`rnd3qn train --stage N` (or `--world W`): a whole training run, then export and evaluation.
+
+`--world` trains on generated layouts (`generated[:FAMILY][:SEED]`, a new one per sim every
+`--sim.layout-every` decisions), a stage or a world file, never on a world evaluation holds out
+(`simulator.world_generator.training_world`); `--sim.faults.*` adds lidar faults and action
+latency (`simulator.faults`). docs/worlds.md describes both.
 
 By default it starts a router (unless `--connect` names one), `--sims` lockstep sims, one actor
 per sim, the learner and (unless `--no-record`) the MCAP recorder as child processes of the same
@@ -17,9 +22,10 @@ died, the end of its log and the `--resume` command that continues the run (docs
 `--in-process` runs the same `Actor` and `LearnerService` classes in this one process without
 Zenoh (`train_in_process`), deterministic for a seed: for tests and quick experiments.
 
-Run folder (`runs/stage<N>-<UTC time>` unless `--run-dir`): config.json, checkpoints/,
-episodes.jsonl (one line per training episode), learner.jsonl (learner statistics), curves.png,
-model.onnx, eval.json, eval.csv, summary.json, logs/ (children's output).
+Run folder (`runs/stage<N>-<UTC time>`, `runs/<world>-<UTC time>` with --world, unless
+`--run-dir`): config.json, checkpoints/, episodes.jsonl (one line per training episode),
+learner.jsonl (learner statistics), curves.png, model.onnx, eval.json, eval.csv, summary.json,
+logs/ (children's output).
 
 A training episode "succeeds" here when it reached at least one goal (episodes go on after a
 goal, so this is the training-time success rate the progress line shows).
