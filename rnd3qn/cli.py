@@ -61,11 +61,21 @@ COMMANDS: dict[str, Command] = {
     "eval": Command(
         "rnd3qn.agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"
     ),
+    "generalise": Command(
+        "rnd3qn.agent.generalisation",
+        "trained policies on unseen worlds and BARN: one table, spread over seeds",
+        "train",
+    ),
     "ablate": Command(
         "rnd3qn.agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
     ),
     "record": Command("rnd3qn.recordings.recorder", "write everything under a namespace to MCAP"),
     "view": Command("rnd3qn.recordings.view", "show an MCAP session in Rerun", "train"),
+    "replay": Command(
+        "rnd3qn.agent.session_replay",
+        "a recorded session through ONNX policies: agreement, what-if, --sensor-report",
+        "train",
+    ),
 }
 
 

@@ -67,7 +67,7 @@ class LidarConfig:
     @classmethod
     def training(cls) -> LidarConfig:
         """ROBOTIS's simulated training sensor: 24 beams over [0, 2π] (beams 0 and 23 both
-        point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (task.md §2)."""
+        point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (docs/spec/task.md §2)."""
         return cls()
 
     @classmethod
@@ -98,6 +98,24 @@ class LidarConfig:
     def no_return_value(self) -> float:
         """The float a no-return beam reports."""
         return _NO_RETURN_VALUES[self.no_return]
+
+    def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """What this lidar reports (float32[n, beams]) for exact hit distances ([n, beams], -1
+        for a miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return
+        code, then dropout (drawn from the same streams after the noise, only when it is on).
+        Also used without MuJoCo, on distances measured by another sensor."""
+        dist = np.asarray(distances, dtype=np.float64)
+        hit = dist >= 0.0
+        noise = np.stack([rng.standard_normal(self.beams) for rng in rngs])
+        if self.noise_rel > 0.0:
+            sigma = np.where(dist < self.noise_rel_from, self.noise_std, self.noise_rel * dist)
+        else:
+            sigma = self.noise_std
+        ranges = dist + noise * sigma
+        valid = hit & (ranges >= self.range_min) & (ranges <= self.range_max)
+        if self.dropout > 0.0:
+            valid &= np.stack([rng.random(self.beams) for rng in rngs]) >= self.dropout
+        return np.where(valid, ranges, self.no_return_value).astype(np.float32)
 
 
 class Lidar:
@@ -145,17 +163,5 @@ class Lidar:
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
         miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code,
-        then dropout (drawn from the same streams after the noise, only when it is on)."""
-        cfg = self.config
-        dist = np.asarray(distances, dtype=np.float64)
-        hit = dist >= 0.0
-        noise = np.stack([rng.standard_normal(cfg.beams) for rng in rngs])
-        if cfg.noise_rel > 0.0:
-            sigma = np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
-        else:
-            sigma = cfg.noise_std
-        ranges = dist + noise * sigma
-        valid = hit & (ranges >= cfg.range_min) & (ranges <= cfg.range_max)
-        if cfg.dropout > 0.0:
-            valid &= np.stack([rng.random(cfg.beams) for rng in rngs]) >= cfg.dropout
-        return np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
+        then dropout."""
+        return self.config.measure(distances, rngs)
