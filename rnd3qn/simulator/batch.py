@@ -460,6 +460,9 @@ class SingleWorld(BatchWorld):
             world, robot, 1, seed=seed, lidar=lidar, physics_dt=physics_dt,
             decision_dt=decision_dt, threads=1,
         )  # fmt: skip
+        if self.lidar.dropout:
+            # Its fast sensing path (`_sense`) has no dropout: refuse rather than ignore it.
+            raise ValueError("SingleWorld has no lidar dropout: use a BatchWorld of one world")
         self._data = mujoco.MjData(self.model)
         # The inherited code reads and writes these as the batch's [1, ...] rows.
         self._qpos = self._data.qpos[None]
