@@ -133,16 +133,19 @@ def _cli_value(value: object) -> str:
     return repr(value) if isinstance(value, float) else str(value)
 
 
-def cli_args(config: Any, prefix: str) -> list[str]:
+def cli_args(config: Any, prefix: str, omit_none: bool = False) -> list[str]:
     """The flags that make tyro parse every field of the dataclass `config` back to its value,
     as a field `prefix` of a command's config (`cli_args(dqn, "--algo.")`); ValueError for a
-    None, which `parse` does not take on a command line."""
+    None, which `parse` does not take on a command line, unless `omit_none` leaves such fields
+    out (for fields whose default is None)."""
     args: list[str] = []
     for field in dataclasses.fields(config):
         name = field.name.replace("_", "-")
         value = getattr(config, field.name)
+        if value is None and omit_none:
+            continue
         if dataclasses.is_dataclass(value):
-            args += cli_args(value, f"{prefix}{name}.")
+            args += cli_args(value, f"{prefix}{name}.", omit_none)
         elif isinstance(value, bool):
             args.append(f"{prefix}{name}" if value else f"{prefix}no-{name}")
         elif isinstance(value, tuple):

@@ -45,6 +45,8 @@ class LidarConfig:
     no_return: NoReturn = "inf"
     """What a beam with no valid return reports: "inf" (Gazebo, REP 117), "zero" (the hls
     driver) or "nan"."""
+    dropout: float = 0.0
+    """Probability that a beam returns nothing (reports ``no_return``), per beam and scan."""
 
     def __post_init__(self) -> None:
         if self.beams < 1:
@@ -55,6 +57,8 @@ class LidarConfig:
             )
         if self.noise_std < 0 or self.noise_rel < 0:
             raise ValueError("lidar noise_std and noise_rel must be non-negative")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"lidar dropout must be in [0, 1), got {self.dropout}")
         if self.no_return not in _NO_RETURN_VALUES:
             raise ValueError(
                 f"lidar no_return must be one of inf, zero, nan; got {self.no_return!r}"
@@ -98,7 +102,8 @@ class LidarConfig:
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """What this lidar reports (float32[n, beams]) for exact hit distances ([n, beams], -1
         for a miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return
-        code. Also used without MuJoCo, on distances measured by another sensor."""
+        code, then dropout (drawn from the same streams after the noise, only when it is on).
+        Also used without MuJoCo, on distances measured by another sensor."""
         dist = np.asarray(distances, dtype=np.float64)
         hit = dist >= 0.0
         noise = np.stack([rng.standard_normal(self.beams) for rng in rngs])
@@ -108,6 +113,8 @@ class LidarConfig:
             sigma = self.noise_std
         ranges = dist + noise * sigma
         valid = hit & (ranges >= self.range_min) & (ranges <= self.range_max)
+        if self.dropout > 0.0:
+            valid &= np.stack([rng.random(self.beams) for rng in rngs]) >= self.dropout
         return np.where(valid, ranges, self.no_return_value).astype(np.float32)
 
 
@@ -155,5 +162,6 @@ class Lidar:
 
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
-        miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code."""
+        miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code,
+        then dropout."""
         return self.config.measure(distances, rngs)
