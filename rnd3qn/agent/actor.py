@@ -31,9 +31,15 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from rnd3qn.agent.dqn import DQNConfig, build_network
+from rnd3qn.agent.dqn import PRESET_TASK, DQNConfig, build_network
 from rnd3qn.agent.network import epsilon_greedy, load_weights_bytes, read_weights
-from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import (
+    StateHistory,
+    TaskConfig,
+    TaskTracker,
+    action_to_twist,
+    pool_scans,
+)
 from rnd3qn.wire.codec import WireError
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 from rnd3qn.wire.train import SensorBatch, Transitions
@@ -43,8 +49,10 @@ BACKLOG_PATIENCE = 5.0
 
 
 def task_for(stage: int, dqn: DQNConfig) -> TaskConfig:
-    """The task of a stage as a preset learns it (its reward form, its discount)."""
-    return TaskConfig.for_stage(stage, reward=dqn.reward_form, gamma=dqn.gamma)
+    """The task of a stage as a preset learns it (its reward form, its discount, and its task
+    options in `agent.dqn.PRESET_TASK`)."""
+    options = PRESET_TASK.get(dqn.preset, {})
+    return TaskConfig.for_stage(stage, reward=dqn.reward_form, gamma=dqn.gamma, **options)
 
 
 class SimLink(Protocol):
@@ -70,12 +78,23 @@ class LocalSim:
     """
 
     def __init__(
-        self, stage: int, robot: str, num_worlds: int, seed: int, threads: int | None = 1
+        self,
+        stage: int,
+        robot: str,
+        num_worlds: int,
+        seed: int,
+        threads: int | None = 1,
+        task: TaskConfig | None = None,
     ) -> None:
         from rnd3qn.simulator.batch import BatchWorld
+        from rnd3qn.simulator.lidar import LidarConfig
         from rnd3qn.simulator.worlds import stage as stage_world
 
-        self.batch = BatchWorld(stage_world(stage), robot, num_worlds, seed=seed, threads=threads)
+        # The task's rays (`sim --lockstep --dense-lidar` for a 'min_sector' task).
+        lidar = None if task is None else LidarConfig.for_task(task)
+        self.batch = BatchWorld(
+            stage_world(stage), robot, num_worlds, seed=seed, lidar=lidar, threads=threads
+        )
         self.num_worlds = num_worlds
         self._started = False
 
@@ -181,6 +200,9 @@ class Actor:
         self.net = build_network(dqn, task).eval()
         self.rng = np.random.default_rng([seed, 2])
         self.tracker = TaskTracker(task, num_worlds)
+        self.history = StateHistory(task, num_worlds)
+        """Past ranges and actions of the temporal state entries."""
+        self._ranges = np.zeros((num_worlds, task.beams), dtype=np.float32)
         self.weights_version = 0
         """Version of the installed weights (0: the initial random network)."""
         self.epsilon = 1.0
@@ -221,7 +243,8 @@ class Actor:
     # ---------------------------------------------------------------- stepping
 
     def _observe_states(self, sensors: SensorBatch) -> np.ndarray:
-        return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.task)
+        self._ranges = pool_scans(sensors.ranges, self.task)
+        return self.history.states(self._ranges, sensors.odom_pose, sensors.goal)
 
     def start(self, sensors: SensorBatch) -> None:
         """Begin episodes everywhere from a sim reset (also after the sim came back)."""
@@ -230,6 +253,7 @@ class Actor:
                 f"the sim has {np.shape(sensors.ranges)[0]} worlds, this actor drives "
                 f"{self.num_worlds}: give both the same --worlds"
             )
+        self.history.restart()
         self.states = self._observe_states(sensors)
         self.tracker.reset(self.states)
         self._need_reset[:] = False
@@ -255,9 +279,12 @@ class Actor:
         """Score the decision `plan` led to; returns the episodes it ended."""
         assert self.states is not None
         b = self.task.beams
-        states = self._observe_states(sensors)
         acted = ~(plan.reset | plan.new_goal)
         goal_only = plan.new_goal & ~plan.reset
+        # A re-sensed world (new goal) took no decision: its history stands.
+        self.history.record(self._ranges, plan.actions, acted)
+        self.history.restart(plan.reset)
+        states = self._observe_states(sensors)
         # A held goal transition ends at the re-sensed state, which points at the new goal.
         for i in np.flatnonzero(goal_only):
             obs, action, reward = self._held.pop(int(i))
@@ -440,13 +467,15 @@ class ActConfig:
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-        from rnd3qn.agent.dqn import PRESETS
+        from rnd3qn.agent.dqn import ALL_PRESETS
         from rnd3qn.wire.keys import validate_name
 
         if self.stage not in (1, 2, 3, 4):
             raise ValueError(f"unknown stage {self.stage}: choose 1, 2, 3 or 4")
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
+        if self.preset not in ALL_PRESETS:
+            raise ValueError(
+                f"unknown preset {self.preset!r}: choose one of {', '.join(ALL_PRESETS)}"
+            )
         for name in ("send_every", "weights_every"):
             if getattr(self, name) < 1:
                 raise ValueError(

@@ -12,6 +12,8 @@ One implementation with switches covers the whole ablation ladder (docs/spec/tas
 | nd3qn       | yes     | yes    | 3      | no                   | robotis     |
 | rnd3qn      | yes     | yes    | 3      | yes                  | robotis     |
 
+"rnd3qn_deploy" is RND3QN's algorithm on a richer task (`PRESET_TASK`), not part of the paper.
+
 "dqn_sparse" is the paper's DQN' (**choice**: DQN without the shaped reward, see docs/spec/task.md).
 
 Targets: y = reward_scale * R_n + discount * Q_target(s_boot, a*), with R_n and discount
@@ -194,17 +196,37 @@ PRESET_SWITCHES: dict[str, dict[str, Any]] = {
     "d3qn": {"dueling": True, "double": True, "n_step": 1, "reward_epsilon": False},
     "nd3qn": {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": False},
     "rnd3qn": {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
+    "rnd3qn_deploy": {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
 }
-"""The switches of each preset of the paper's ablation; everything else is shared."""
+"""The switches of each preset (the paper's ablation, then those beyond it); everything else
+is shared."""
 
-PRESETS: tuple[str, ...] = tuple(PRESET_SWITCHES)
-"""Preset names, from the weakest (DQN') to RND3QN."""
+PRESET_TASK: dict[str, dict[str, Any]] = {
+    # RND3QN's algorithm on a richer state for the robot (docs/training.md, "The deploy state"):
+    # one decision of range changes and the previous action, so a moving obstacle's direction is
+    # observable; beams pooled by sector minimum over the full scan; inputs scaled to about
+    # [-1, 1], as the state now mixes metres, radians and one-hot entries.
+    "rnd3qn_deploy": {
+        "history": 1,
+        "previous_action": True,
+        "pooling": "min_sector",
+        "normalize_inputs": True,
+    },
+}
+"""TaskConfig overrides of the presets beyond the paper (`agent.actor.task_for` applies them);
+a preset not listed learns the paper's task."""
+
+PRESETS: tuple[str, ...] = tuple(name for name in PRESET_SWITCHES if name not in PRESET_TASK)
+"""The paper's ablation ladder, from the weakest (DQN') to RND3QN."""
+
+ALL_PRESETS: tuple[str, ...] = tuple(PRESET_SWITCHES)
+"""Every preset `preset` builds: the ladder, then those beyond the paper (rnd3qn_deploy)."""
 
 
 def preset(name: str, **overrides: Any) -> DQNConfig:
     """The DQNConfig of a preset, with field overrides; unknown name -> ValueError."""
     if name not in PRESET_SWITCHES:
-        raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(PRESETS)}")
+        raise ValueError(f"unknown preset {name!r}: choose one of {', '.join(ALL_PRESETS)}")
     try:
         config = DQNConfig(preset=name, **{**PRESET_SWITCHES[name], **overrides})
     except TypeError as exc:
@@ -228,7 +250,7 @@ def combined_config_json(config: DQNConfig, task: TaskConfig) -> str:
 def build_network(config: DQNConfig, task: TaskConfig = DEFAULT_TASK) -> QNetwork:
     """The Q network a config and task call for (also what an actor loads weights into)."""
     return QNetwork(
-        obs_dim=task.beams + 4,
+        obs_dim=task.state_size,
         n_actions=task.n_actions,
         trunk=config.trunk,
         advantage=config.advantage_hidden,
@@ -310,7 +332,7 @@ class Learner:
         self.target = copy.deepcopy(self.online).requires_grad_(False).eval()
         self.optimizer = _make_optimizer(config, self.online.parameters())
         self.replay = ReplayMemory(
-            config.replay_capacity, task.beams + 4, config.n_step, config.gamma, config.sampling
+            config.replay_capacity, task.state_size, config.n_step, config.gamma, config.sampling
         )
         self.exploration = EpsilonSchedule(config.epsilon, config.reward_epsilon, task.goal_value)
         self.rng = np.random.default_rng(config.seed)

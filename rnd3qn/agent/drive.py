@@ -52,11 +52,12 @@ from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from rnd3qn.core.task import (
     ResampleMode,
+    StateHistory,
     TaskConfig,
     action_to_twist,
-    build_state,
     range_handling,
     resample_scan,
+    state_layout,
 )
 from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
 from rnd3qn.wire import robot as robot_msgs
@@ -89,8 +90,9 @@ def parse_goal(text: str) -> tuple[float, float]:
 
 def task_from_metadata(policy: OnnxPolicy) -> TaskConfig:
     """The TaskConfig a model was trained with (metadata `config`), whose `range_handling` must
-    be what this version does for that config (`core.task.range_handling`, every key); PolicyError
-    if either is missing, unknown to this version or different."""
+    be what this version does for that config (`core.task.range_handling`, every key) and whose
+    `state_layout` the one this version builds for it; PolicyError if any is missing, unknown to
+    this version or different."""
     try:
         task_fields = json.loads(policy.metadata["config"])["task"]
     except (json.JSONDecodeError, KeyError, TypeError):
@@ -116,6 +118,11 @@ def task_from_metadata(policy: OnnxPolicy) -> TaskConfig:
             f"{policy.path}: its range_handling is not what this version does for its task "
             "config, on " + ", ".join(f"{k} ({a!r} vs {b!r})" for k, (a, b) in wrong.items())
         )
+    if policy.state_layout != state_layout(task):
+        raise PolicyError(
+            f"{policy.path}: its state_layout ({len(policy.state_layout)} entries) is not the "
+            f"one this version builds for its task config ({task.state_size})"
+        )
     return task
 
 
@@ -133,8 +140,12 @@ def load_policy(
     its task. PolicyError for any mismatch."""
     spec = robot_spec(robot)
     mapped = TaskConfig(linear_speed=linear_speed, angular_step=angular_step, n_actions=n_actions)
-    policy = OnnxPolicy(
-        model, expect_robot=spec.name, expect_actions=mapped.action_table, trust=trust
+    policy = OnnxPolicy(  # the layout is checked against the model's own task config below
+        model,
+        expect_robot=spec.name,
+        expect_layout=None,
+        expect_actions=mapped.action_table,
+        trust=trust,
     )
     task = task_from_metadata(policy)
     if not np.array_equal(task.action_table, policy.action_table):
@@ -173,7 +184,12 @@ class _Scan:
 
 class Driver:
     """The decision logic, without any networking: feed it scans, odometry, goals and e-stops
-    (from any thread), ask it for a decision per scan. `clock` is monotonic seconds."""
+    (from any thread), ask it for a decision per scan. `clock` is monotonic seconds.
+
+    A task with temporal entries gets them as in training (`core.task.StateHistory`): every
+    decision the policy drives is one step of history; any stop restarts it, as the robot then
+    goes on from rest like an episode from its spawn; a new goal does not. `resample` defaults
+    to the task's own pooling."""
 
     def __init__(
         self,
@@ -184,12 +200,15 @@ class Driver:
         stop_distance: float = DEFAULT_STOP_DISTANCE,
         scan_timeout: float = 0.5,
         odom_timeout: float = 0.25,
-        resample: ResampleMode = "nearest",
+        resample: ResampleMode | None = None,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.policy, self.task = policy, task
         self.robot = robot_spec(robot)
-        self.stop_distance, self.resample = stop_distance, resample
+        self.stop_distance = stop_distance
+        self.resample: ResampleMode = task.resample_mode if resample is None else resample
+        self.history = StateHistory(task, 1)
+        """The previous decisions' ranges and action, for the temporal state entries."""
         self.scan_timeout, self.odom_timeout = scan_timeout, odom_timeout
         self.clock = clock
         self.goal: tuple[float, float] | None = None
@@ -252,19 +271,26 @@ class Driver:
         with self._lock:
             reason = self._stop_reason(self.clock())
             scan, pose, goal = self._scan, self.pose, self.goal
+            if reason is not None:
+                self.history.restart()
         if reason is not None:
             return Decision(0.0, 0.0, reason)
         if not new_scan:
             return None
         assert scan is not None and pose is not None and goal is not None
-        state, ahead = self._perceive(scan, pose, goal)
+        ranges, state, ahead = self._perceive(scan, pose, goal)
         if state[self.task.beams + 1] < self.task.goal_distance:
             with self._lock:
                 self._arrived = self.goal == goal
+                self.history.restart()
             return Decision(0.0, 0.0, "arrived", scan.stamp_ns, state=state)
         if ahead is not None:
+            with self._lock:
+                self.history.restart()
             return Decision(0.0, 0.0, "obstacle", scan.stamp_ns, state=state)
         decision = self._policy_decision(scan, state)
+        with self._lock:
+            self.history.record(ranges[None], np.array([decision.action]))
         self.decisions += 1
         return decision
 
@@ -276,13 +302,14 @@ class Driver:
             scan, pose, goal = self._scan, self.pose, self.goal
         if scan is None or pose is None:
             return None
-        state, _ = self._perceive(scan, pose, goal or (pose[0] + 1.0, pose[1]))
+        _, state, _ = self._perceive(scan, pose, goal or (pose[0] + 1.0, pose[1]))
         return self._policy_decision(scan, state)
 
     def _perceive(
         self, scan: _Scan, pose: tuple[float, float, float], goal: tuple[float, float]
-    ) -> tuple[np.ndarray, float | None]:
-        """The state, and the distance of the nearest return inside the stop box (or None)."""
+    ) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """The state's ranges, the state (history included; nothing is recorded), and the
+        distance of the nearest return inside the stop box (or None)."""
         ranges = resample_scan(
             scan.ranges,
             scan.angle_min,
@@ -299,7 +326,9 @@ class Driver:
             self.stop_distance,
             self.robot.footprint[1] / 2.0,
         )
-        return build_state(ranges, pose, goal, self.task), ahead
+        with self._lock:
+            state = self.history.states(ranges[None], np.array([pose]), np.array([goal]))[0]
+        return ranges, state, ahead
 
     def _policy_decision(self, scan: _Scan, state: np.ndarray) -> Decision:
         action, _ = self.policy.act(state)
@@ -468,9 +497,10 @@ class DriveConfig:
     """Stop when no scan came for this long, s (the scan comes at 5 Hz)."""
     odom_timeout: float = 0.25
     """Stop when no odometry came for this long, s (it comes at 20 Hz)."""
-    resample: ResampleMode = "nearest"
-    """How the dense scan becomes the state's beams: nearest reading (what the simulated lidar's
-    single rays give in training), or the sector's minimum (more cautious, unlike training)."""
+    resample: ResampleMode | None = None
+    """How the dense scan becomes the state's beams (default: as the model was trained, its
+    task's `pooling`): nearest reading (what the simulated lidar's single rays give a 'ray'
+    model), or the sector's minimum (what a 'min_sector' model saw; more cautious otherwise)."""
     prewarm: float = DEFAULT_PREWARM
     """Warm up the decision this long before the next scan is due, s, so that it runs on warm
     caches (0: off)."""
@@ -533,10 +563,11 @@ def main(argv: list[str]) -> int:
             f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
             f"{policy.training_steps} updates), namespace {node.keys.ns}"
         )
-        if cfg.resample != "nearest":
+        if driver.resample != task.resample_mode:
             drive.log(
-                f"--resample {cfg.resample}: each state beam is its sector's minimum, shorter "
-                "than the single rays the model saw in training (those match --resample nearest)"
+                f"--resample {driver.resample}: the model was trained with "
+                f"{task.resample_mode} (its task's {task.pooling!r} pooling); its beams now "
+                "read otherwise than in training"
             )
         with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
             drive.run(node.stop)

@@ -35,11 +35,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from rnd3qn.core.task import (
+    StateHistory,
     TaskConfig,
     TaskTracker,
     action_to_twist,
-    build_states,
     normalize_state,
+    pool_scans,
 )
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.lidar import LidarConfig
@@ -85,13 +86,8 @@ def _task_config(
 
 
 def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
-    """The training sensor laid out like the state's beams (first and last both forward)."""
-    lidar = dataclasses.replace(
-        LidarConfig.training(),
-        beams=config.beams,
-        angle_increment=2.0 * math.pi / (config.beams - 1),
-        range_max=config.range_max,
-    )
+    """The training sensor for the task (`LidarConfig.for_task`), with the noise given."""
+    lidar = LidarConfig.for_task(config)
     if noise is not None:
         if not noise >= 0:
             raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {noise}")
@@ -111,6 +107,9 @@ def observation_space(config: TaskConfig, world: World) -> gym.spaces.Box:
     xmin, xmax, ymin, ymax = world.bounds
     high[b + 1] = 2.0 * math.hypot(xmax - xmin, ymax - ymin)
     high[b + 3] = b - 1
+    low[b + 4 : b + 4 + config.history * b] = -config.range_max  # range changes
+    if config.previous_action:
+        high[config.state_size - config.n_actions :] = 1.0
     # Scaled with the very float32 arithmetic `normalize_state` applies to observations.
     return gym.spaces.Box(normalize_state(low, config), normalize_state(high, config))
 
@@ -132,7 +131,7 @@ class StepResult:
     """One decision of N worlds."""
 
     states: np.ndarray
-    """float32 [N, 28]: raw states after the step (new goals and resets applied)."""
+    """float32 [N, state_size]: raw states after the step (new goals and resets applied)."""
     reward: np.ndarray
     """float64 [N]."""
     terminated: np.ndarray
@@ -175,13 +174,17 @@ class NavWorlds:
         )  # fmt: skip
         self.num_worlds = num_worlds
         self.tracker = TaskTracker(self.config, num_worlds)
+        self.history = StateHistory(self.config, num_worlds)
+        """Past ranges and actions of the temporal state entries."""
+        self._ranges = np.zeros((num_worlds, self.config.beams), dtype=np.float32)
         self.states: np.ndarray | None = None
         """Raw states the next step starts from (None before the first reset)."""
         self.sensors: SensorBatch | None = None
         """The latest sensor batch."""
 
     def _observe(self, sensors: SensorBatch) -> np.ndarray:
-        return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.config)
+        self._ranges = pool_scans(sensors.ranges, self.config)
+        return self.history.states(self._ranges, sensors.odom_pose, sensors.goal)
 
     def reset(self, rng: np.random.Generator | None, new_goal: bool = False) -> np.ndarray:
         """Start episodes in every world at the spawn: with fresh random streams drawn from
@@ -196,6 +199,7 @@ class NavWorlds:
                 sensors = self.batch.step(0.0, 0.0, new_goal=everyone)
         else:
             sensors = self.batch.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
+        self.history.restart()
         self.states, self.sensors = self._observe(sensors), sensors
         self.tracker.reset(self.states)
         return self.states
@@ -210,8 +214,10 @@ class NavWorlds:
         reset = np.zeros(self.num_worlds, dtype=bool) if reset is None else reset
         v, omega = action_to_twist(actions, self.config)
         sensors = self.batch.step(v, omega, reset=reset)
-        states = self._observe(sensors)
         stepped = ~reset
+        self.history.record(self._ranges, actions, stepped)
+        self.history.restart(reset)
+        states = self._observe(sensors)
         reward, terminated, truncated, goal, info = self.tracker.step(
             self.states,
             states,
@@ -226,8 +232,8 @@ class NavWorlds:
             # Not BatchWorld.step(new_goal=...), which would advance the other worlds: the goal
             # changes in the same instant, so the scan and pose stay valid.
             sensors.goal[goal] = self.batch.draw_goals(goal)[goal]
-            states[goal] = build_states(
-                sensors.ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], self.config
+            states[goal] = self.history.states(
+                self._ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], goal
             )
             self.tracker.goal_changed(goal, states[goal, self.config.beams + 1])
         self.states, self.sensors = states, sensors

@@ -42,7 +42,14 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy
-from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import (
+    StateHistory,
+    TaskConfig,
+    TaskTracker,
+    action_to_twist,
+    pool_scans,
+    state_layout,
+)
 from rnd3qn.simulator.episodes import EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
@@ -227,7 +234,7 @@ def run_episode_set(
         raise ValueError(f"latency must be >= 0 decisions, got {latency}")
     shares = episodes.shares(worlds)
     worlds = len(shares)
-    lidar = LidarConfig.training()
+    lidar = LidarConfig.for_task(task)
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
     sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
@@ -259,8 +266,10 @@ def run_episode_set(
         return placed
 
     tracker = TaskTracker(task, worlds)
+    history = StateHistory(task, worlds)
     b = task.beams
     states = np.zeros((worlds, task.state_size), dtype=np.float32)
+    ranges = np.zeros((worlds, b), dtype=np.float32)
     start = np.zeros(worlds)
     path = np.zeros(worlds)
     last_xy = np.zeros((worlds, 2))
@@ -278,13 +287,17 @@ def run_episode_set(
         actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
         if stepped.any():
             actions = np.asarray(act(states), dtype=np.int64)
+        # The state holds the action chosen, as on the robot, whatever latency delays it.
+        history.record(ranges, actions, stepped)
+        history.restart(placed)
         if latency:
             pending[:, fresh] = actions[fresh]
             queue = np.concatenate([pending, actions[None]])
             actions, pending = queue[0], queue[1:]
         v, omega = action_to_twist(actions, task)
         sensors = sim.step(v, omega, hold=~stepped)
-        new = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
+        ranges = pool_scans(sense(sensors.ranges), task)
+        new = history.states(ranges, sensors.odom_pose, sensors.goal)
         if placed.any():
             tracker.reset(new, placed)
             start[placed] = new[placed, b + 1]
@@ -352,10 +365,13 @@ def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
     fields = dict(config["task"])
     fields.pop("stage", None)
     profile = TaskConfig.for_stage(stage)
-    # The stage's terminal values, the model's cleaning, timeout and reward form.
+    # The stage's terminal values, the model's cleaning, timeout, reward form and state.
     for name in ("collision_value", "goal_value", "proximity_penalty"):
         fields[name] = getattr(profile, name)
-    return TaskConfig(stage=stage, **fields)
+    task = TaskConfig(stage=stage, **fields)
+    if policy.state_layout != state_layout(task):
+        raise ValueError(f"{policy.path}: its state_layout is not the one of its task config")
+    return task
 
 
 def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
@@ -390,7 +406,7 @@ def evaluate(
     are the sim-to-real keyword arguments of `run_episode_set`."""
     from rnd3qn.simulator.episodes import draw_episodes
 
-    policy = OnnxPolicy(model)
+    policy = OnnxPolicy(model, expect_layout=None)  # policy_task checks it
     if isinstance(episodes, EpisodeSet):
         if world is not None or first_goal:
             raise ValueError("an EpisodeSet brings its world and goals: drop world and first_goal")
@@ -482,7 +498,7 @@ def main(argv: list[str]) -> int:
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
         if cfg.trust is not None:  # the signature, before either way of running the model
-            OnnxPolicy(cfg.model, trust=cfg.trust)
+            OnnxPolicy(cfg.model, expect_layout=None, trust=cfg.trust)
         stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
         if cfg.realtime:
             from rnd3qn.agent.rehearsal import rehearse  # imports this module: no top-level import

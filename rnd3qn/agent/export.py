@@ -45,7 +45,7 @@ from rnd3qn.agent.dqn import DQNConfig, combined_config_json, config_hash
 from rnd3qn.agent.network import QNetwork
 from rnd3qn.agent.policy import INPUT_NAME, METADATA_FORMAT, OUTPUT_NAME, OnnxPolicy
 from rnd3qn.core.robots import robot_spec
-from rnd3qn.core.task import STATE_LAYOUT, TaskConfig, input_scale, range_handling
+from rnd3qn.core.task import TaskConfig, input_scale, range_handling, state_layout
 
 PARITY_TOLERANCE = 1e-5
 """Default largest allowed |Q_onnx - Q_torch_float64| (absolute, at any Q scale)."""
@@ -80,18 +80,13 @@ def model_metadata(
     config: DQNConfig, task: TaskConfig, robot: str, training_steps: int
 ) -> dict[str, str]:
     """The metadata strings of an exported model (all but the measured `parity`)."""
-    if len(STATE_LAYOUT) != task.beams + 4:
-        raise ValueError(
-            f"the task has {task.beams} beams but core.task.STATE_LAYOUT describes "
-            f"{len(STATE_LAYOUT) - 4}: export a model of the standard layout"
-        )
     return {
         "rnd3qn_metadata": METADATA_FORMAT,
         "rnd3qn_version": rnd3qn.__version__,
         "robot": robot_spec(robot).name,
         "stage": str(task.stage),
         "preset": config.preset,
-        "state_layout": json.dumps(list(STATE_LAYOUT)),
+        "state_layout": json.dumps(list(state_layout(task))),
         "action_table": json.dumps(task.action_table.tolist()),
         "range_handling": json.dumps(range_handling(task)),
         "input_scale": json.dumps(input_scale(task).tolist()),
@@ -103,15 +98,24 @@ def model_metadata(
 
 
 def random_states(count: int, task: TaskConfig, rng: np.random.Generator) -> np.ndarray:
-    """Plausible raw states float32 [count, beams + 4] for parity checks (not physical scenes:
-    ranges uniform in [0, range_max], any heading, distances up to 2 arena widths)."""
-    ranges = rng.uniform(0.0, task.range_max, size=(count, task.beams))
-    states = np.empty((count, task.beams + 4), dtype=np.float32)
-    states[:, : task.beams] = ranges
-    states[:, task.beams] = rng.uniform(-math.pi, math.pi, size=count)
-    states[:, task.beams + 1] = rng.uniform(0.0, 10.0, size=count)
-    states[:, task.beams + 2] = ranges.min(axis=1)
-    states[:, task.beams + 3] = ranges.argmin(axis=1)
+    """Plausible raw states float32 [count, state_size] for parity checks (not physical scenes:
+    ranges uniform in [0, range_max], any heading, distances up to 2 arena widths, range
+    changes within +-range_max, any previous action)."""
+    b = task.beams
+    ranges = rng.uniform(0.0, task.range_max, size=(count, b))
+    states = np.empty((count, task.state_size), dtype=np.float32)
+    states[:, :b] = ranges
+    states[:, b] = rng.uniform(-math.pi, math.pi, size=count)
+    states[:, b + 1] = rng.uniform(0.0, 10.0, size=count)
+    states[:, b + 2] = ranges.min(axis=1)
+    states[:, b + 3] = ranges.argmin(axis=1)
+    changes = task.history * b
+    if changes:
+        top = task.range_max
+        states[:, b + 4 : b + 4 + changes] = rng.uniform(-top, top, size=(count, changes))
+    if task.previous_action:
+        taken = rng.integers(0, task.n_actions, size=count)
+        states[:, b + 4 + changes :] = np.eye(task.n_actions)[taken]
     return states
 
 
@@ -230,6 +234,7 @@ def export_onnx(
         policy = OnnxPolicy(
             model_path,
             expect_robot=metadata["robot"],
+            expect_layout=state_layout(task),
             expect_actions=task.action_table,
             verify_digest=verify_digest,
             trust=signing_key.public_key() if signing_key and verify_digest else None,

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from rnd3qn.agent.dqn import PRESETS, DQNConfig, Learner, preset
+from rnd3qn.agent.dqn import ALL_PRESETS, DQNConfig, Learner, preset
 from rnd3qn.agent.exploration import EpsilonConfig
 from rnd3qn.agent.inbound import (
     EpisodeLedger,
@@ -153,7 +153,8 @@ class AlgoOptions:
     """
 
     preset: str = "rnd3qn"
-    """Ablation preset: dqn_sparse, dqn, double_dqn, dueling_dqn, d3qn, nd3qn, rnd3qn."""
+    """Ablation preset: dqn_sparse, dqn, double_dqn, dueling_dqn, d3qn, nd3qn, rnd3qn; or
+    rnd3qn_deploy (RND3QN on the deploy state, beyond the paper)."""
     lr: float = 5e-4
     """Learning rate."""
     optimizer: str = "adam"
@@ -182,8 +183,10 @@ class AlgoOptions:
 
     def validate(self) -> None:
         """ValueError naming the first bad value (the full config is checked too)."""
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}: choose one of {', '.join(PRESETS)}")
+        if self.preset not in ALL_PRESETS:
+            raise ValueError(
+                f"unknown preset {self.preset!r}: choose one of {', '.join(ALL_PRESETS)}"
+            )
         if self.optimizer not in ("adam", "rmsprop"):
             raise ValueError(f"unknown optimizer {self.optimizer!r}: choose 'adam' or 'rmsprop'")
         if not self.replay_ratio > 0:

@@ -51,7 +51,7 @@ from rnd3qn.agent.evaluate import (
 )
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import obstacle_ahead
-from rnd3qn.core.task import TaskConfig, TaskTracker, build_state, resample_scan
+from rnd3qn.core.task import StateHistory, TaskConfig, TaskTracker, resample_scan
 from rnd3qn.simulator.worlds import world_to_dict
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
@@ -281,7 +281,7 @@ def rehearse(
 def _model_robot(model: str | Path) -> str:
     from rnd3qn.agent.policy import OnnxPolicy
 
-    return OnnxPolicy(model).robot
+    return OnnxPolicy(model, expect_layout=None).robot  # load_policy checks the layout
 
 
 class _Runner:
@@ -292,6 +292,7 @@ class _Runner:
     ) -> None:
         self.plane, self.task, self.children = plane, task, children
         self.tracker = TaskTracker(task, 1)
+        self.history = StateHistory(task, 1)
         self.half_width = robot_spec(robot).footprint[1] / 2.0
 
     def _next_scan(self) -> Any:
@@ -305,7 +306,8 @@ class _Runner:
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"no scan from the sim for {SCAN_SILENCE} s") from None
 
-    def _state(self, scan: Any, goal: tuple[float, float]) -> np.ndarray:
+    def _state(self, scan: Any, goal: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+        """The state's ranges and the state, as the drive builds them (its task's pooling)."""
         ranges = resample_scan(
             scan.ranges,
             float(scan.angle_min),
@@ -315,20 +317,22 @@ class _Runner:
             config=self.task,
         )
         pose = self.plane.pose or (0.0, 0.0, 0.0)
-        return build_state(ranges, pose, goal, self.task)
+        return ranges, self.history.states(ranges[None], np.array([pose]), np.array([goal]))[0]
 
     def episode(self, goal: tuple[float, float], index: int) -> EvalEpisode:
         """Follow the drive from the next scan until goal, collision or timeout."""
         self.plane.drain()
         scan = self._next_scan()
-        state = self._state(scan, goal)
+        self.history.restart()
+        ranges, state = self._state(scan, goal)
         self.tracker.reset(state[None])
         self.plane.restart_path()
         start = float(state[self.task.beams + 1])
         while True:
             action = self.plane.action_for(robot_msgs.stamp_to_ns(scan.header.stamp))
+            self.history.record(ranges[None], np.array([action]))
             scan = self._next_scan()
-            new = self._state(scan, goal)
+            ranges, new = self._state(scan, goal)
             # The drive stops for this (its stop distance is the collision distance): a contact.
             blocked = obstacle_ahead(
                 scan.ranges,

@@ -279,7 +279,7 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
     dqn = learner.config
     task = task_for(cfg.stage, dqn)
     sims = [
-        LocalSim(cfg.stage, cfg.robot, cfg.worlds, seed=cfg.algo.seed * 1_000 + i)
+        LocalSim(cfg.stage, cfg.robot, cfg.worlds, seed=cfg.algo.seed * 1_000 + i, task=task)
         for i in range(cfg.sims)
     ]
     actors = [
@@ -379,11 +379,15 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
         ],
     }  # fmt: skip
     per_actor = None if cfg.steps is None else -(-cfg.steps // cfg.sims)
+    from rnd3qn.agent.actor import task_for
+
+    # A task pooling by sector minimum learns from the full scan.
+    dense = task_for(cfg.stage, a.dqn_config()).pooling == "min_sector"
     for i in range(cfg.sims):
         children[f"sim-{i}"] = [
             "sim", "--lockstep", "--stage", str(cfg.stage), "--robot", cfg.robot,
             "--worlds", str(cfg.worlds), "--sim-id", str(i), "--threads", "1",
-            "--seed", str(a.seed * 1_000 + i), *zenoh,
+            "--seed", str(a.seed * 1_000 + i), *(["--dense-lidar"] if dense else []), *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [
             "act", "--stage", str(cfg.stage), "--preset", a.preset, "--actor-id", str(i),

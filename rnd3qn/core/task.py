@@ -11,6 +11,11 @@ State layout (`STATE_LAYOUT`): 0-23 the 24 cleaned ranges (m), 24 heading to the
 positive = goal on the left), 25 goal distance (m), 26 smallest range (m), 27 its beam index.
 With `TaskConfig.round_state` (ROBOTIS) 24-26 are rounded to 0.01; the reward reads the heading
 and distance from the state, rounded as the policy sees them, exactly as ROBOTIS does.
+
+Temporal entries (off by default, `TaskConfig.history` and `previous_action`) follow those 28:
+per-beam range changes over the last decisions, then the previous action one-hot
+(`state_layout(config)`). `StateHistory` keeps what they need per world, for the simulator's
+batches and for the robot's drive alike.
 """
 
 from __future__ import annotations
@@ -30,14 +35,23 @@ HEADING, DISTANCE, MIN_RANGE, MIN_INDEX = 24, 25, 26, 27
 """Indices of the four non-range entries with the default 24 beams (beams + 0..3 in general)."""
 
 
-def state_layout(beams: int = 24) -> tuple[str, ...]:
-    """Name of every state entry, in order, for a scan of `beams` ranges."""
+def state_layout(config: int | TaskConfig = 24) -> tuple[str, ...]:
+    """Name of every state entry, in order: of a task, or of the default task with `config`
+    beams. `range_change_J_KK` is range KK now minus J decisions ago; `previous_action_A` is 1
+    when the previous action was A."""
+    if isinstance(config, int):
+        beams, history, actions = config, 0, 0
+    else:
+        beams, history = config.beams, config.history
+        actions = config.n_actions if config.previous_action else 0
     return (
         *(f"range_{k:02d}" for k in range(beams)),
         "heading",
         "goal_distance",
         "min_range",
         "min_range_index",
+        *(f"range_change_{j}_{k:02d}" for j in range(1, history + 1) for k in range(beams)),
+        *(f"previous_action_{a}" for a in range(actions)),
     )
 
 
@@ -50,6 +64,10 @@ STAGES = (1, 2, 3, 4)
 RewardForm = Literal["robotis", "potential", "sparse"]
 BelowRangeMin = Literal["clamp", "discard"]
 ResampleMode = Literal["nearest", "min_sector"]
+Pooling = Literal["ray", "min_sector"]
+
+DENSE_BEAMS = 360
+"""Rays of the full scan a 'min_sector' task pools from (the LDS-01's and LDS-02's 1 degree)."""
 
 
 @dataclass(frozen=True)
@@ -84,8 +102,24 @@ class TaskConfig:
     round_state: bool = True
     """Round heading, distance and smallest range (state 24-26) to 0.01, as ROBOTIS does."""
     normalize_inputs: bool = False
-    """Scale the policy input (`normalize_state`): ranges and distance / range_max, heading / pi,
-    index / (beams - 1). Off reproduces ROBOTIS, which feeds raw values."""
+    """Scale the policy input (`normalize_state`): ranges, distance and range changes /
+    range_max, heading / pi, index / (beams - 1). Off reproduces ROBOTIS, which feeds raw
+    values."""
+    pooling: Pooling = "ray"
+    """How a full scan becomes the state's beams. 'ray' (ROBOTIS): one ray per beam, the
+    reading nearest each beam's direction (the simulator casts only those). 'min_sector': the
+    smallest reading of the beam's sector of +-pi/(beams-1) of the full scan (`DENSE_BEAMS`
+    rays in the simulator), so a chair leg or pillar between two beam directions still shows."""
+    history: int = 0
+    """Decisions of scan history in the state: for j = 1..history, every beam's range now minus
+    its range j decisions ago (m; positive = opening up). Changes rather than the past scans
+    themselves (**choice**): the same information, but zero-centred and zero for anything
+    static, so a moving obstacle's approach is one sign on a few beams instead of a difference
+    the network must learn to take. At an episode start the past is the first scan (changes
+    0, nothing known to move); a new goal does not restart it (the scene did not change)."""
+    previous_action: bool = False
+    """Add the previous decision's action one-hot (all zeros at an episode start), which tells
+    the robot's own turning apart from the obstacles' motion in the range changes."""
     collision_distance: float = 0.13
     """A positive range below this is a collision, m (the lidar sees no closer on the robot)."""
     contact_is_collision: bool = True
@@ -137,6 +171,10 @@ class TaskConfig:
             )
         if self.timeout < 1:
             raise ValueError(f"timeout must be at least 1 decision, got {self.timeout}")
+        if self.pooling not in ("ray", "min_sector"):
+            raise ValueError(f"unknown pooling {self.pooling!r}: choose 'ray' or 'min_sector'")
+        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
+            raise ValueError(f"history must be a whole number >= 0 of decisions: {self.history}")
         for name in ("range_max", "collision_distance", "goal_distance"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
@@ -160,8 +198,24 @@ class TaskConfig:
 
     @property
     def state_size(self) -> int:
-        """Length of the state: the ranges, then heading, distance, smallest range, its index."""
-        return self.beams + 4
+        """Length of the state: the ranges, then heading, distance, smallest range, its index,
+        then the temporal entries if any."""
+        return self.beams + 4 + self.history * self.beams + self.previous_action * self.n_actions
+
+    @property
+    def temporal(self) -> bool:
+        """Whether the state holds anything from past decisions (`StateHistory` needed)."""
+        return self.history > 0 or self.previous_action
+
+    @property
+    def scan_beams(self) -> int:
+        """Rays the simulator casts for this task: the state's beams, or the full scan."""
+        return DENSE_BEAMS if self.pooling == "min_sector" else self.beams
+
+    @property
+    def resample_mode(self) -> ResampleMode:
+        """The `resample_scan` mode of this task's pooling."""
+        return "min_sector" if self.pooling == "min_sector" else "nearest"
 
     @property
     def action_table(self) -> np.ndarray:
@@ -209,6 +263,7 @@ def range_handling(config: TaskConfig = DEFAULT) -> dict[str, object]:
         "below_range_min": config.below_range_min,
         "round_state": config.round_state,
         "collision_distance": config.collision_distance,
+        **({"pooling": config.pooling} if config.pooling != "ray" else {}),
     }
 
 
@@ -246,7 +301,7 @@ def resample_scan(
     range_min: float,
     range_max: float,
     beams: int | None = None,
-    mode: ResampleMode = "nearest",
+    mode: ResampleMode | None = None,
     config: TaskConfig = DEFAULT,
 ) -> np.ndarray:
     """Resample a dense `LaserScan` (e.g. the LDS-01's 360 beams) to the training directions.
@@ -256,50 +311,79 @@ def resample_scan(
     measurements; +inf or above the sensor's range_max means free space (-> config.range_max);
     NaN and the driver's `config.no_return_code` mean no data; -inf or below range_min is 'too
     close' (`config.below_range_min`). 'nearest' takes the closest-in-angle reading of the sector
-    that has data, 'min_sector' the smallest one (a safety option); a sector without any data
-    reads config.range_max. Returns float32[beams] (default config.beams), clean for
-    `build_state`.
+    that has data, 'min_sector' the smallest one (default: the task's `pooling`); a sector
+    without any data reads config.range_max. Returns float32[beams] (default config.beams),
+    clean for `build_state`; scans [N, n] give [N, beams] (the simulator's batches).
     """
     beams = config.beams if beams is None else beams
+    mode = config.resample_mode if mode is None else mode
     if mode not in ("nearest", "min_sector"):
         raise ValueError(f"unknown resample mode {mode!r}: choose 'nearest' or 'min_sector'")
     r = np.asarray(ranges, dtype=np.float64)
-    if r.ndim != 1 or r.size == 0:
-        raise ValueError(f"ranges must be a non-empty 1-D array, got shape {r.shape}")
+    if r.ndim not in (1, 2) or r.shape[-1] == 0:
+        raise ValueError(f"ranges must be a non-empty 1-D or 2-D array, got shape {r.shape}")
     if not (math.isfinite(angle_increment) and angle_increment != 0.0):
         raise ValueError(f"angle_increment must be finite and non-zero, got {angle_increment}")
     if not math.isfinite(angle_min):
         raise ValueError(f"angle_min must be finite, got {angle_min}")
-    index, rows = _sector_candidates(r.size, float(angle_min), float(angle_increment), beams)
+    n = r.shape[-1]
+    index, rows = _sector_candidates(n, float(angle_min), float(angle_increment), beams)
 
     # Every reading's value, NaN for no data; one NaN more at the end for the padding. This runs
     # on every scan of the deployed drive: few array operations, as a core fresh from idle pays
     # for each one.
-    value = np.empty(r.size + 1)
-    np.minimum(r, config.range_max, out=value[:-1])  # NaN stays NaN
-    value[-1] = math.nan
-    value[:-1][r > range_max] = config.range_max
+    value = np.empty((*r.shape[:-1], n + 1))
+    readings = value[..., :-1]
+    np.minimum(r, config.range_max, out=readings)  # NaN stays NaN
+    value[..., -1] = math.nan
+    readings[r > range_max] = config.range_max
     too_close = r < range_min
-    value[:-1][too_close] = (
+    readings[too_close] = (
         min(range_min, config.range_max) if config.below_range_min == "clamp" else math.nan
     )
     if config.no_return_code is not None:
-        value[:-1][r == config.no_return_code] = math.nan
+        readings[r == config.no_return_code] = math.nan
 
-    candidates = value[index]
-    if mode == "nearest":  # candidates are sorted by angle: the first one with data
+    candidates = value[..., index]
+    if mode == "min_sector":
+        out = np.fmin.reduce(candidates, axis=-1)
+    elif r.ndim == 1:  # candidates are sorted by angle: the first one with data
         out = candidates[rows, np.isnan(candidates).argmin(axis=1)]
     else:
-        out = np.fmin.reduce(candidates, axis=1)
+        first = np.isnan(candidates).argmin(axis=-1)[..., None]
+        out = np.take_along_axis(candidates, first, axis=-1)[..., 0]
     out[np.isnan(out)] = config.range_max
     return out.astype(np.float32)
 
 
+def pool_scans(ranges: np.ndarray, config: TaskConfig = DEFAULT) -> np.ndarray:
+    """The state's beams from simulated scans [N, config.scan_beams], laid out as the simulator
+    casts them for this task (`scan_beams` rays evenly over the circle from straight ahead):
+    as they are for 'ray' pooling, through `resample_scan` (the drive's very function) for
+    'min_sector'. The simulator already reports anything outside its range as a no-return."""
+    r = np.asarray(ranges)
+    if r.ndim != 2 or r.shape[1] != config.scan_beams:
+        raise ValueError(
+            f"scans must have shape [N, {config.scan_beams}] for {config.pooling!r} pooling, "
+            f"got {r.shape}: cast the rays `TaskConfig.scan_beams` asks for"
+        )
+    if config.pooling == "ray":
+        return r
+    return resample_scan(r, 0.0, 2.0 * math.pi / r.shape[1], 0.0, math.inf, config=config)
+
+
 def build_states(
-    ranges: np.ndarray, odom_pose: np.ndarray, goal: np.ndarray, config: TaskConfig = DEFAULT
+    ranges: np.ndarray,
+    odom_pose: np.ndarray,
+    goal: np.ndarray,
+    config: TaskConfig = DEFAULT,
+    past_ranges: np.ndarray | None = None,
+    previous_action: np.ndarray | None = None,
 ) -> np.ndarray:
     """States of N worlds: ranges [N, beams], odom pose [N, 3] (x, y, yaw), goal [N, 2] (odom
-    frame) -> float32[N, state_size], laid out as `state_layout(beams)`."""
+    frame) -> float32[N, state_size], laid out as `state_layout(config)`. A temporal task also
+    needs the ranges of the last `history` decisions, newest first, [N, history, beams], and
+    the previous actions [N] (-1: none yet), as `StateHistory` keeps them."""
     r = clean_ranges(ranges, config)
     pose = np.asarray(odom_pose, dtype=np.float64)
     g = np.asarray(goal, dtype=np.float64)
@@ -319,8 +403,28 @@ def build_states(
         np.round(tail[:, :3], 2, out=tail[:, :3])
     tail[:, 3] = r.argmin(axis=1)
     states = np.empty((n, config.state_size), dtype=np.float32)
-    states[:, : config.beams] = r
-    states[:, config.beams :] = tail
+    b = config.beams
+    states[:, :b] = r
+    states[:, b : b + 4] = tail
+    if config.history:
+        if past_ranges is None or np.shape(past_ranges) != (n, config.history, b):
+            raise ValueError(
+                f"past_ranges must have shape [{n}, {config.history}, {b}] (history on), "
+                f"got {None if past_ranges is None else np.shape(past_ranges)}"
+            )
+        changes = r[:, None, :] - clean_ranges(past_ranges, config)
+        states[:, b + 4 : b + 4 + config.history * b] = changes.reshape(n, -1)
+    if config.previous_action:
+        a = None if previous_action is None else np.asarray(previous_action)
+        if a is None or a.shape != (n,) or not np.issubdtype(a.dtype, np.integer):
+            raise ValueError(
+                f"previous_action must be integers of shape [{n}] (-1: none), got "
+                f"{None if a is None else (a.dtype, a.shape)}"
+            )
+        one_hot = states[:, config.state_size - config.n_actions :]
+        one_hot[:] = 0.0
+        taken = a >= 0
+        one_hot[np.flatnonzero(taken), a[taken]] = 1.0
     return states
 
 
@@ -330,13 +434,92 @@ def build_state(
     goal: tuple[float, float] | np.ndarray,
     config: TaskConfig = DEFAULT,
 ) -> np.ndarray:
-    """The state of one world: float32[state_size] (see `build_states`)."""
+    """The state of one world of a task without history: float32[state_size] (see
+    `build_states`; `StateHistory` builds temporal ones)."""
     return build_states(
         np.asarray(ranges)[None, :],
         np.asarray(odom_pose)[None, :],
         np.asarray(goal)[None, :],
         config,
     )[0]
+
+
+class StateHistory:
+    """What the temporal state entries need, per world: the ranges of the last `history`
+    decisions and the previous action. The simulator's batches and the robot's drive (one
+    world) keep it the same way, so both build the same states.
+
+    Protocol: `states(ranges, pose, goal)` builds the current states (it changes nothing);
+    after a decision `record(ranges, actions, mask)` with the ranges the states were built
+    from and the actions taken; `restart(mask)` where an episode begins (or the robot stopped),
+    so that the next state's past is its own scan and there is no previous action. A new goal
+    changes neither: the scene and the motion go on. Every world starts restarted.
+    """
+
+    def __init__(self, config: TaskConfig, num_worlds: int) -> None:
+        if num_worlds < 1:
+            raise ValueError(f"num_worlds must be at least 1, got {num_worlds}")
+        self.config = config
+        self.num_worlds = num_worlds
+        self.past = np.zeros((num_worlds, config.history, config.beams))
+        """Cleaned ranges of the last decisions, newest first."""
+        self.previous_action = np.full(num_worlds, -1, dtype=np.int64)
+        """Action of the last decision, -1 for none."""
+        self.fresh = np.ones(num_worlds, dtype=bool)
+        """Worlds whose next state begins a history."""
+
+    def _rows(self, mask: np.ndarray | None) -> np.ndarray:
+        if mask is None:
+            return np.arange(self.num_worlds)
+        m = np.asarray(mask)
+        if m.dtype == bool:
+            if m.shape != (self.num_worlds,):
+                raise ValueError(f"mask must have shape [{self.num_worlds}], got {m.shape}")
+            return np.flatnonzero(m)
+        return m.reshape(-1).astype(np.int64)
+
+    def restart(self, mask: np.ndarray | None = None) -> None:
+        """Worlds of `mask` (all by default; bools or indices) begin a new history."""
+        rows = self._rows(mask)
+        self.fresh[rows] = True
+        self.previous_action[rows] = -1
+
+    def states(
+        self,
+        ranges: np.ndarray,
+        odom_pose: np.ndarray,
+        goal: np.ndarray,
+        mask: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """`build_states` of the worlds of `mask` (all by default) with their history."""
+        rows = self._rows(mask)
+        if not self.config.temporal:
+            return build_states(ranges, odom_pose, goal, self.config)
+        now = clean_ranges(ranges, self.config)
+        if now.shape != (len(rows), self.config.beams):
+            raise ValueError(
+                f"ranges must have shape [{len(rows)}, {self.config.beams}], got {now.shape}"
+            )
+        fresh = self.fresh[rows]
+        past = np.where(fresh[:, None, None], now[:, None, :], self.past[rows])
+        action = np.where(fresh, -1, self.previous_action[rows])
+        return build_states(now, odom_pose, goal, self.config, past, action)
+
+    def record(
+        self, ranges: np.ndarray, actions: np.ndarray, mask: np.ndarray | None = None
+    ) -> None:
+        """The worlds of `mask` (all by default) took `actions` [N] from states built from
+        `ranges` [N, beams] (all worlds' rows; only the masked ones are read)."""
+        rows = self._rows(mask)
+        if not self.config.temporal or not len(rows):
+            return
+        now = clean_ranges(np.asarray(ranges)[rows], self.config)
+        if self.config.history:
+            fresh = self.fresh[rows]
+            older = np.where(fresh[:, None, None], now[:, None, :], self.past[rows])
+            self.past[rows] = np.concatenate([now[:, None, :], older[:, :-1]], axis=1)
+        self.previous_action[rows] = np.asarray(actions)[rows]
+        self.fresh[rows] = False
 
 
 def input_scale(config: TaskConfig = DEFAULT) -> np.ndarray:
@@ -348,6 +531,7 @@ def input_scale(config: TaskConfig = DEFAULT) -> np.ndarray:
         scale[:b] = scale[b + 1] = scale[b + 2] = 1.0 / config.range_max
         scale[b] = 1.0 / math.pi
         scale[b + 3] = 1.0 / (b - 1)
+        scale[b + 4 : b + 4 + config.history * b] = 1.0 / config.range_max  # range changes
     return scale
 
 

@@ -45,6 +45,9 @@ class SimConfig:
     """Seed of goals and lidar noise."""
     threads: int | None = None
     """Physics threads in lockstep mode (default: one per core, at most one per world)."""
+    dense_lidar: bool = False
+    """Lockstep mode: cast the full 360-ray scan a 'min_sector' task pools from (default: the
+    24 training rays)."""
     pace: float = 1.0
     """Real-time mode: sim seconds per wall second."""
     cmd_timeout: float = 0.5
@@ -142,7 +145,14 @@ def serve(cfg: SimConfig) -> int:
             with recording(node, cfg.rec.recording_dir("sim"), cfg):
                 server.run(node.stop)
         else:
-            sim = BatchWorld(world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads)
+            from rnd3qn.core.task import TaskConfig
+
+            # The rays a task of either pooling learns from (`LidarConfig.for_task`).
+            task = TaskConfig(pooling="min_sector" if cfg.dense_lidar else "ray")
+            sim = BatchWorld(
+                world, cfg.robot, cfg.worlds, seed=cfg.seed, threads=cfg.threads,
+                lidar=LidarConfig.for_task(task),
+            )  # fmt: skip
             LockstepSim(node, sim, cfg.sim_id, info)
             print(
                 f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "

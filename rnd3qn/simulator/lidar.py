@@ -16,6 +16,7 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from rnd3qn.core.task import TaskConfig
 from rnd3qn.simulator.mjcf import WORLD_GROUP
 
 NoReturn = Literal["inf", "zero", "nan"]
@@ -65,6 +66,18 @@ class LidarConfig:
         """ROBOTIS's simulated training sensor: 24 beams over [0, 2π] (beams 0 and 23 both
         point forward), 0.12-3.5 m, σ = 0.01 m, no return as inf (docs/spec/task.md §2)."""
         return cls()
+
+    @classmethod
+    def for_task(cls, task: TaskConfig) -> LidarConfig:
+        """The training sensor a task learns from: `task.scan_beams` rays evenly over [0, 2π],
+        the first straight ahead (for 'ray' pooling the last one too, as ROBOTIS lays out the
+        state's beams), capped at the task's range_max, with the training noise."""
+        ray = task.pooling == "ray"
+        return cls(
+            beams=task.scan_beams,
+            angle_increment=2.0 * math.pi / (task.beams - 1 if ray else task.scan_beams),
+            range_max=task.range_max,
+        )
 
     @classmethod
     def lds01(cls) -> LidarConfig:

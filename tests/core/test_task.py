@@ -337,3 +337,72 @@ def test_task_imports_no_heavy_module() -> None:
         "sys.exit(1 if bad else 0)"
     )
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
+
+
+DEPLOY = TaskConfig(history=2, previous_action=True, pooling="min_sector", normalize_inputs=True)
+"""A temporal task: two decisions of range changes, the previous action, sector pooling."""
+
+
+def test_temporal_state_layout_and_sizes() -> None:
+    assert TaskConfig().state_size == 28 and task.state_layout(TaskConfig()) == STATE_LAYOUT
+    assert not TaskConfig().temporal and TaskConfig().scan_beams == 24
+    layout = task.state_layout(DEPLOY)
+    assert DEPLOY.state_size == len(layout) == 28 + 2 * 24 + 5
+    assert layout[:28] == STATE_LAYOUT  # the paper's entries keep their places
+    assert layout[28] == "range_change_1_00" and layout[28 + 24] == "range_change_2_00"
+    assert layout[-5:] == tuple(f"previous_action_{a}" for a in range(5))
+    assert DEPLOY.temporal and DEPLOY.scan_beams == task.DENSE_BEAMS == 360
+    scale = task.input_scale(DEPLOY)
+    assert scale.shape == (DEPLOY.state_size,)
+    assert np.all(scale[28 : 28 + 48] == np.float32(1 / 3.5)) and np.all(scale[-5:] == 1.0)
+    for bad, match in (({"history": -1}, "history"), ({"pooling": "mean"}, "pooling")):
+        with pytest.raises(ValueError, match=match):
+            TaskConfig(**bad)  # type: ignore[arg-type]
+
+
+def test_min_sector_sees_a_thin_pillar_between_two_beam_directions() -> None:
+    """A thin pillar at 1 m, 8-10 degrees left: between beams 0 (0 deg) and 1 (15.7 deg), three
+    of the 360 one-degree readings hit it. The reading nearest each beam direction misses it."""
+    dense = np.full(360, 2.5, dtype=np.float32)
+    dense[8:11] = 1.0
+    inc = 2 * math.pi / 360
+    nearest = resample_scan(dense, 0.0, inc, 0.12, 3.5, config=TaskConfig())  # 'ray' pooling
+    pooled = resample_scan(dense, 0.0, inc, 0.12, 3.5, config=DEPLOY)  # the task's own mode
+    assert nearest[1] == nearest[0] == 2.5
+    assert pooled[1] == 1.0 and pooled[0] == 2.5 and pooled[2] == 2.5
+    # The simulator's batches pool with the very same function, row by row.
+    rows = np.stack([dense, np.roll(dense, 90)])
+    batch = task.pool_scans(rows, DEPLOY)
+    assert np.array_equal(batch[0], pooled)
+    assert np.array_equal(batch[1], resample_scan(rows[1], 0.0, inc, 0.0, math.inf, config=DEPLOY))
+    assert np.array_equal(task.pool_scans(rows[:, :24], TaskConfig()), rows[:, :24])
+    with pytest.raises(ValueError, match=r"\[N, 360\]"):
+        task.pool_scans(rows[:, :24], DEPLOY)
+
+
+def test_state_history_starts_each_episode_afresh_and_goes_on_over_goals() -> None:
+    config = dataclasses.replace(DEPLOY, normalize_inputs=False)
+    history = task.StateHistory(config, 2)
+    pose, goal = np.zeros((2, 3)), np.array([[1.0, 0.0], [0.0, 1.0]])
+    scans = [np.full((2, 24), 2.0), np.full((2, 24), 1.5), np.full((2, 24), 1.25)]
+    first = history.states(scans[0], pose, goal)
+    assert first.shape == (2, config.state_size)
+    assert np.all(first[:, 28:] == 0.0)  # no change known, no previous action
+    assert np.array_equal(first[:, :28], build_states(scans[0], pose, goal))
+    history.record(scans[0], np.array([0, 4]))
+    second = history.states(scans[1], pose, goal)
+    assert np.allclose(second[:, 28:52], -0.5) and np.allclose(second[:, 52:76], -0.5)
+    assert second[0, 76:].tolist() == [1, 0, 0, 0, 0] and second[1, 76:].tolist() == [0, 0, 0, 0, 1]
+    history.record(scans[1], np.array([2, 2]))
+    # World 1 begins an episode; world 0 gets a new goal, which leaves its history alone.
+    history.restart(np.array([False, True]))
+    third = history.states(scans[2], pose, np.array([[0.0, -1.0], [0.0, 1.0]]))
+    assert np.allclose(third[0, 28:52], -0.25) and np.allclose(third[0, 52:76], -0.75)
+    assert third[0, 76:].tolist() == [0, 0, 1, 0, 0]
+    assert np.all(third[1, 28:] == 0.0)
+    # `states` records nothing: asking twice gives the same states.
+    assert np.array_equal(
+        history.states(scans[2], pose, goal), history.states(scans[2], pose, goal)
+    )
+    with pytest.raises(ValueError, match="past_ranges"):
+        build_states(scans[0], pose, goal, config)
