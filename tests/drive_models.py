@@ -54,7 +54,9 @@ def export_steering_model(
     def steer(net: Any, n_actions: int) -> None:
         targets = (2 - torch.arange(n_actions, dtype=torch.float32)) * TARGET_STEP
         first, hidden, out = net.trunk[0], net.advantage[0], net.advantage[2]
-        first.weight[0, HEADING], first.weight[1, HEADING] = 1.0, -1.0  # relu(h), relu(-h)
+        # relu(h), relu(-h) of the raw heading, whatever input scale the network applies.
+        unscale = 1.0 / net.input_scale[HEADING]
+        first.weight[0, HEADING], first.weight[1, HEADING] = unscale, -unscale
         hidden.weight[0, 0] = hidden.weight[1, 1] = 1.0
         out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
         out.bias[:] = -(targets**2)
@@ -86,10 +88,15 @@ def _export_hand_set(
     from rnd3qn.agent.dqn import preset
     from rnd3qn.agent.export import export_onnx
     from rnd3qn.agent.network import QNetwork
-    from rnd3qn.core.task import TaskConfig
+    from rnd3qn.core.task import TaskConfig, input_scale
 
     task_config = TaskConfig.for_stage(stage, **task)
-    net = QNetwork(task_config.state_size, task_config.n_actions, dueling=False)
+    net = QNetwork(
+        task_config.state_size,
+        task_config.n_actions,
+        dueling=False,
+        input_scale=input_scale(task_config),
+    )
     with torch.no_grad():
         for p in net.parameters():
             p.zero_()

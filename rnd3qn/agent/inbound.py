@@ -66,9 +66,11 @@ class TaskBounds:
     @property
     def state_low(self) -> np.ndarray:
         """float32[state_size]: the lowest value of every state entry."""
-        b = self.task.beams
-        low = np.zeros(self.task.state_size, dtype=np.float32)
+        t = self.task
+        b = t.beams
+        low = np.zeros(t.state_size, dtype=np.float32)
         low[b] = -math.pi - 0.01  # heading, rounded to 0.01
+        low[b + 4 : b + 4 + t.history * b] = -t.range_max  # range changes
         return low
 
     @property
@@ -79,6 +81,9 @@ class TaskBounds:
         high[t.beams] = math.pi + 0.01
         high[t.beams + 1] = self.max_distance
         high[t.beams + 3] = t.beams - 1
+        high[t.beams + 4 :] = t.range_max  # range changes
+        if t.previous_action:
+            high[t.state_size - t.n_actions :] = 1.0
         return high
 
     def max_steps(self, goals: int) -> int:

@@ -51,6 +51,39 @@ def test_actor_streams_are_continuous_across_goals() -> None:
                 assert np.array_equal(batch.next_obs[a], batch.obs[b])
 
 
+def test_a_deploy_actor_restarts_the_history_with_each_episode_and_passes_the_door() -> None:
+    """rnd3qn_deploy: the actor's sim casts the full scan, every episode's first state has no
+    past (no range change, no previous action), every later one has its previous action, and
+    what it sends is what the learner's door lets in."""
+    from rnd3qn.agent.inbound import TaskBounds, check_transitions
+
+    dqn = preset("rnd3qn_deploy")
+    task = task_for(2, dqn)
+    assert (task.history, task.previous_action, task.pooling) == (1, True, "min_sector")
+    sim = LocalSim(2, "waffle_pi", 4, seed=3, task=task)
+    assert sim.batch.lidar.beams == 360
+    actor = Actor(task, dqn, 4, seed=1)
+    actor.set_policy(None, 1, epsilon=1.0)
+    actor.start(sim.reset())
+    for _ in range(200):
+        actor.run_step(sim)
+    batch = actor.drain()
+    assert batch is not None and batch.obs.shape[1] == task.state_size == 28 + 24 + 5
+    check_transitions(batch, TaskBounds.for_task(task))
+    one_hot = slice(task.state_size - task.n_actions, None)
+    for world in range(4):
+        rows = np.flatnonzero(batch.world == world)
+        ends = batch.terminated[rows] | batch.truncated[rows]
+        assert ends.any()
+        starts = np.concatenate([[True], ends[:-1]])
+        first, later = batch.obs[rows[starts]], batch.obs[rows[~starts]]
+        assert np.all(first[:, 28:] == 0.0)
+        assert np.all(later[:, one_hot].sum(axis=1) == 1.0)
+        # The previous action of each later state is the action of the transition before it.
+        previous = batch.action[rows[np.flatnonzero(~starts) - 1]]
+        assert np.array_equal(later[:, one_hot].argmax(axis=1), previous)
+
+
 def test_a_step_cut_by_unstable_physics_is_not_learned(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -210,6 +210,58 @@ def test_warm_up_runs_the_policy_and_changes_nothing(model: Path) -> None:
     assert driver.decisions == 1
 
 
+def test_driver_builds_the_training_states_of_a_recorded_sim_run(tmp_path: Path) -> None:
+    """The drive of a deploy-preset model, fed the scans (the sim's 360 rays, as the LDS
+    publishes them) and odometry of a stage-2 run that its own actions drive, builds exactly
+    the states the training env (`agent.env.NavWorlds`) builds for that run: the sector
+    pooling, the range changes and the previous action included. A stop restarts its history,
+    as an episode start does in training."""
+    from rnd3qn.agent.dqn import PRESET_TASK
+    from rnd3qn.agent.env import NavWorlds
+
+    path = tmp_path / "deploy.onnx"
+    export_steering_model(path, "waffle_pi", stage=2, **PRESET_TASK["rnd3qn_deploy"])
+    policy, task = load_policy(path, "waffle_pi")
+    assert task.temporal and task.pooling == "min_sector"
+    sim = NavWorlds(1, world="stage2", robot="waffle_pi", task=task)
+    clock = Clock()
+    driver = Driver(policy, task, "waffle_pi", stop_distance=1e-3, clock=clock)
+    assert driver.resample == "min_sector"
+    lidar = sim.lidar
+    states = sim.reset(np.random.default_rng(4))
+    compared = 0
+    for stamp in range(1, 41):
+        s = sim.sensors
+        assert s is not None and s.ranges.shape == (1, 360)
+        driver.set_goal(*s.goal[0])
+        driver.on_odom(odom_msg(*s.odom_pose[0]))
+        driver.on_scan(
+            robot_msgs.laser_scan(
+                s.ranges[0],
+                stamp_ns=stamp,
+                angle_min=lidar.angle_min,
+                angle_increment=lidar.angle_increment,
+                range_min=lidar.range_min,
+                range_max=lidar.range_max,
+            )
+        )
+        decision = driver.decide()
+        assert decision is not None and decision.status == "driving", decision
+        np.testing.assert_allclose(decision.state, states[0], rtol=0, atol=1e-6)
+        compared += 1
+        out = sim.step(np.array([decision.action]))
+        if out.terminated[0] or out.truncated[0]:
+            break
+        states = out.states
+    assert compared >= 10
+    assert np.any(decision.state[28:52] != 0.0)  # range changes were compared, not only zeros
+    driver.set_estop(True)
+    assert driver.decide().status == "estop"
+    driver.set_estop(False)
+    after = driver.decide()
+    assert after is not None and np.all(after.state[28:] == 0.0)
+
+
 def test_scan_cadence_expects_the_next_scan_after_the_shortest_interval() -> None:
     cadence = ScanCadence(window=5)
     for t in (0.0, 0.2):

@@ -273,3 +273,56 @@ def test_vector_of_one_matches_single_env() -> None:
         assert (r_v[0], term_v[0], trunc_v[0]) == (r_s, term_s, trunc_s)
         if term_s or trunc_s:
             break
+
+
+TEMPORAL = {"history": 1, "previous_action": True, "pooling": "min_sector"}
+"""The deploy preset's state options (without the input scaling, to read metres)."""
+
+
+def test_min_sector_pooling_sees_a_pillar_between_two_training_rays() -> None:
+    """A 2 cm pillar 1 m away, 9.4 degrees left of the lidar: between the training rays at 0
+    and 15.7 degrees. The 24 rays of 'ray' pooling pass by it; sector pooling of the 360 rays
+    the sim then casts puts it in beam 1."""
+    import dataclasses
+
+    from rnd3qn.simulator.worlds import Cylinder, stage
+
+    angle = math.radians(10.0)
+    pillar = Cylinder((math.cos(angle), math.sin(angle)), 0.02)
+    world = dataclasses.replace(stage(1), name="pillar", cylinders=(pillar,))
+    seen = {}
+    for pooling in ("ray", "min_sector"):
+        env = TurtleBot3NavEnv(world=world, task={"pooling": pooling}, lidar_noise=0.0)
+        obs, _ = env.reset(seed=0)
+        assert env._core.lidar.beams == (360 if pooling == "min_sector" else 24)
+        seen[pooling] = obs[:24]
+    assert seen["ray"][1] > 1.5 and seen["ray"][0] > 1.5
+    assert seen["min_sector"][1] == pytest.approx(1.0, abs=0.1)
+    assert seen["min_sector"][0] > 1.5 and seen["min_sector"][2] > 1.5
+
+
+def test_history_starts_with_each_episode_and_goes_on_over_a_goal() -> None:
+    env = TurtleBot3NavEnv(stage=1, robot="waffle_pi", task=TEMPORAL, lidar_noise=0.0)
+    config = env.config
+    assert env.observation_space.shape == (28 + 24 + 5,) == (config.state_size,)
+    obs, _ = env.reset(seed=2)
+    assert np.all(obs[28:] == 0.0)  # no range change known, no previous action
+    obs, *_, info = env.step(1)
+    assert obs[52:].tolist() == [0, 1, 0, 0, 0] and obs in env.observation_space
+    before = obs
+    goals = 0
+    for _ in range(200):
+        obs, _, terminated, _, info = env.step(STRAIGHT)
+        assert obs in env.observation_space
+        # Straight at the +x wall: the range ahead shrinks by 0.15 m/s * 0.2 s per decision.
+        assert obs[52:].tolist() == [0, 0, 1, 0, 0]
+        if info["goal_reached"]:
+            goals += 1  # the new goal's state still carries the change since the last decision
+            assert obs[28] == pytest.approx(-0.03, abs=0.01)
+        if terminated:
+            break
+        before = obs
+    assert goals >= 1 and info["collision"]
+    assert obs[28] == pytest.approx(obs[0] - before[0], abs=1e-6)
+    obs, _ = env.reset()
+    assert np.all(obs[28:] == 0.0)
