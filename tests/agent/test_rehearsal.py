@@ -12,6 +12,7 @@ import pytest
 from drive_models import export_constant_model, export_steering_model
 from zenoh_testing import ROOT, clean_env
 
+from rnd3qn.agent.dqn import PRESET_TASK
 from rnd3qn.agent.rehearsal import run_rehearsal
 from rnd3qn.wire.session import SessionConfig
 
@@ -58,13 +59,16 @@ def realtime_args(session_config: SessionConfig, episodes: int) -> list[str]:
             "--connect", cfg.connect[0], "--namespace", cfg.namespace]  # fmt: skip
 
 
+@pytest.mark.parametrize("task", [{}, PRESET_TASK["rnd3qn_deploy"]], ids=["paper", "deploy"])
 def test_eval_realtime_matches_in_process_eval(
-    tmp_path: Path, session_config: SessionConfig
+    tmp_path: Path, session_config: SessionConfig, task: dict[str, object]
 ) -> None:
     """`rnd3qn eval --realtime` (drive + real-time sim over the router) and the in-process eval of
-    the same model agree within statistical noise."""
+    the same model agree within statistical noise: of the paper's state, and of the deploy
+    preset's (history, previous action, sector pooling of the full scan, scaled inputs), which
+    the drive builds from the metadata alone."""
     model = tmp_path / "steer.onnx"
-    export_steering_model(model, "waffle_pi", stage=1)
+    export_steering_model(model, "waffle_pi", stage=1, **task)
     in_process = run_eval(model, "--episodes", "40")
     rehearsal = run_eval(
         model, *realtime_args(session_config, 6), "--csv", str(tmp_path / "rt.csv")
