@@ -1,9 +1,10 @@
 """The actor: drives a batch of simulated worlds with the current policy and streams experience.
 
-One `Actor` owns N worlds of one sim. Per decision it builds the 28-number states with the shared
-task module, picks epsilon-greedy actions with its copy of the learner's network, has the sim
-step (in lockstep: `StepRequest`, or in process: `LocalSim` over `BatchWorld`), scores the step
-with `TaskTracker` and records one-step transitions per world (the stream `(actor, world)`).
+One `Actor` owns N worlds of one sim. Per decision it builds the states with the shared task
+module (history included, `core.task.StateHistory`), picks epsilon-greedy actions with its copy
+of the learner's network, has the sim step (in lockstep: `StepRequest`, or in process:
+`LocalSim` over `BatchWorld`), scores the step with `TaskTracker` and records one-step
+transitions per world (the stream `(actor, world)`).
 
 The sim follows gymnasium's next-step autoreset: a world flagged `reset` (after a collision or
 timeout) or `new_goal` (after a reached goal) is not advanced on the next step, only re-sensed.

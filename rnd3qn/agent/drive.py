@@ -5,8 +5,9 @@
 It subscribes `<ns>/scan` and `<ns>/odom`, takes goals from `--goal` and `<ns>/goal_pose`
 (a point in the odometry frame; a new one replaces the old), and on every scan builds the state
 with the training task module (`core.task`: the dense scan resampled to the training beam
-directions, cleaned with the range handling the model's metadata names), runs the network and
-publishes the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header
+directions as the model's task pools them, cleaned with the range handling its metadata names,
+with the history of past decisions a temporal task asks for), runs the network and publishes
+the action's TwistStamped on `<ns>/cmd_vel`: 5 Hz, the scan rate. The command's header
 carries the stamp of the scan it answers (the robot ignores it; benchmarks match on it).
 
 Shortly before the next scan may come (`--prewarm` before the last one plus the shortest of the

@@ -248,11 +248,11 @@ class NavWorlds:
 class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
     """One TurtleBot3 navigating one world (stage 1-4 or any world `resolve_world` knows).
 
-    Observation: the 28-number state (`core.task.STATE_LAYOUT`), float32, normalised only if
-    the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right. Info: 'goal_reached',
-    'collision', 'physics_reset' (the simulator reset the world for unstable physics: the episode
-    is truncated), 'pose' (odometry x, y, yaw), 'true_pose', 'goal', 'sim_time', and 'episode'
-    ({'r', 'l', 'goals'}) when the episode ends.
+    Observation: the state (`core.task.state_layout(config)`, 28 numbers by default), float32,
+    normalised only if the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right.
+    Info: 'goal_reached', 'collision', 'physics_reset' (the simulator reset the world for
+    unstable physics: the episode is truncated), 'pose' (odometry x, y, yaw), 'true_pose',
+    'goal', 'sim_time', and 'episode' ({'r', 'l', 'goals'}) when the episode ends.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012 (gymnasium API)
