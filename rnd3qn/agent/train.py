@@ -363,6 +363,8 @@ def _cli_value(value: object) -> str:
 
 def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list[str]]:
     """The command line of every child but the router."""
+    from rnd3qn.agent.actor import task_for  # torch: not at the CLI's import
+
     zenoh = ["--connect", endpoint, "--namespace", cfg.zenoh.namespace]
     a = cfg.algo
     algo = [  # every AlgoOptions field, so the learner runs exactly this run's options
@@ -379,8 +381,6 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
         ],
     }  # fmt: skip
     per_actor = None if cfg.steps is None else -(-cfg.steps // cfg.sims)
-    from rnd3qn.agent.actor import task_for
-
     # A task pooling by sector minimum learns from the full scan.
     dense = task_for(cfg.stage, a.dqn_config()).pooling == "min_sector"
     for i in range(cfg.sims):
