@@ -254,6 +254,13 @@ class Actor:
                 f"the sim has {np.shape(sensors.ranges)[0]} worlds, this actor drives "
                 f"{self.num_worlds}: give both the same --worlds"
             )
+        rays, task = np.shape(sensors.ranges)[1], self.task
+        if rays != task.scan_beams:
+            dense = task.pooling == "min_sector"
+            raise ValueError(
+                f"the sim casts {rays} rays, the {task.pooling!r} pooling of this task needs "
+                f"{task.scan_beams}: start the sim {'with' if dense else 'without'} --dense-lidar"
+            )
         self.history.restart()
         self.states = self._observe_states(sensors)
         self.tracker.reset(self.states)

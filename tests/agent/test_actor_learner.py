@@ -60,6 +60,8 @@ def test_a_deploy_actor_restarts_the_history_with_each_episode_and_passes_the_do
     dqn = preset("rnd3qn_deploy")
     task = task_for(2, dqn)
     assert (task.history, task.previous_action, task.pooling) == (1, True, "min_sector")
+    with pytest.raises(ValueError, match="with --dense-lidar"):  # a sim of the 24 rays
+        Actor(task, dqn, 4).start(LocalSim(2, "waffle_pi", 4, seed=3).reset())
     sim = LocalSim(2, "waffle_pi", 4, seed=3, task=task)
     assert sim.batch.lidar.beams == 360
     actor = Actor(task, dqn, 4, seed=1)
