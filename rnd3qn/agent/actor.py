@@ -1,9 +1,10 @@
 """The actor: drives a batch of simulated worlds with the current policy and streams experience.
 
-One `Actor` owns N worlds of one sim. Per decision it builds the 28-number states with the shared
-task module, picks epsilon-greedy actions with its copy of the learner's network, has the sim
-step (in lockstep: `StepRequest`, or in process: `LocalSim` over `BatchWorld`), scores the step
-with `TaskTracker` and records one-step transitions per world (the stream `(actor, world)`).
+One `Actor` owns N worlds of one sim. Per decision it builds the states with the shared task
+module (history included, `core.task.StateHistory`), picks epsilon-greedy actions with its copy
+of the learner's network, has the sim step (in lockstep: `StepRequest`, or in process:
+`LocalSim` over `BatchWorld`), scores the step with `TaskTracker` and records one-step
+transitions per world (the stream `(actor, world)`).
 
 The sim follows gymnasium's next-step autoreset: a world flagged `reset` (after a collision or
 timeout) or `new_goal` (after a reached goal) is not advanced on the next step, only re-sensed.
@@ -33,7 +34,14 @@ import torch
 
 from rnd3qn.agent.dqn import PRESET_TABLE, DQNConfig, PresetName, build_network
 from rnd3qn.agent.network import epsilon_greedy, load_weights_bytes, read_weights
-from rnd3qn.core.task import Stage, TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import (
+    Stage,
+    StateHistory,
+    TaskConfig,
+    TaskTracker,
+    action_to_twist,
+    pool_scans,
+)
 from rnd3qn.wire.codec import WireError
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 from rnd3qn.wire.train import SensorBatch, Transitions
@@ -86,8 +94,10 @@ class LocalSim:
         faults: SensorFaults | None = None,
         layout_every: int = 0,
         layout_stride: int = 1,
+        task: TaskConfig | None = None,
     ) -> None:
         from rnd3qn.simulator.batch import lockstep_batch
+        from rnd3qn.simulator.lidar import LidarConfig
 
         self.batch = lockstep_batch(
             world,
@@ -99,6 +109,8 @@ class LocalSim:
             faults=faults,
             layout_every=layout_every,
             layout_stride=layout_stride,
+            # The task's rays (`sim --lockstep --dense-lidar` for a 'min_sector' task).
+            lidar=None if task is None else LidarConfig.for_task(task),
         )
         self.num_worlds = num_worlds
         self._started = False
@@ -205,6 +217,9 @@ class Actor:
         self.net = build_network(dqn, task).eval()
         self.rng = np.random.default_rng([seed, 2])
         self.tracker = TaskTracker(task, num_worlds)
+        self.history = StateHistory(task, num_worlds)
+        """Past ranges and actions of the temporal state entries."""
+        self._ranges = np.zeros((num_worlds, task.beams), dtype=np.float32)
         self.weights_version = 0
         """Version of the installed weights (0: the initial random network)."""
         self.epsilon = 1.0
@@ -245,7 +260,8 @@ class Actor:
     # ---------------------------------------------------------------- stepping
 
     def _observe_states(self, sensors: SensorBatch) -> np.ndarray:
-        return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.task)
+        self._ranges = pool_scans(sensors.ranges, self.task)
+        return self.history.states(self._ranges, sensors.odom_pose, sensors.goal)
 
     def start(self, sensors: SensorBatch) -> None:
         """Begin episodes everywhere from a sim reset (also after the sim came back)."""
@@ -254,6 +270,14 @@ class Actor:
                 f"the sim has {np.shape(sensors.ranges)[0]} worlds, this actor drives "
                 f"{self.num_worlds}: give both the same --worlds"
             )
+        rays, task = np.shape(sensors.ranges)[1], self.task
+        if rays != task.scan_beams:
+            dense = task.pooling == "min_sector"
+            raise ValueError(
+                f"the sim casts {rays} rays, the {task.pooling!r} pooling of this task needs "
+                f"{task.scan_beams}: start the sim {'with' if dense else 'without'} --dense-lidar"
+            )
+        self.history.restart()
         self.states = self._observe_states(sensors)
         self.tracker.reset(self.states)
         self._need_reset[:] = False
@@ -279,9 +303,12 @@ class Actor:
         """Score the decision `plan` led to; returns the episodes it ended."""
         assert self.states is not None
         b = self.task.beams
-        states = self._observe_states(sensors)
         acted = ~(plan.reset | plan.new_goal)
         goal_only = plan.new_goal & ~plan.reset
+        # A re-sensed world (new goal) took no decision: its history stands.
+        self.history.record(self._ranges, plan.actions, acted)
+        self.history.restart(plan.reset)
+        states = self._observe_states(sensors)
         # A held goal transition ends at the re-sensed state, which points at the new goal.
         for i in np.flatnonzero(goal_only):
             obs, action, reward = self._held.pop(int(i))

@@ -107,8 +107,23 @@ PRESET_TABLE: dict[str, Preset] = {
     "d3qn": Preset({"dueling": True, "double": True, "n_step": 1, "reward_epsilon": False}),
     "nd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": False}),
     "rnd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True}),
+    # RND3QN's algorithm on a richer state for the robot (docs/training.md, "The deploy state"):
+    # one decision of range changes and the previous action, so a moving obstacle's direction is
+    # observable; beams pooled by sector minimum over the full scan; inputs scaled to about
+    # [-1, 1], as the state then mixes metres, radians and one-hot entries.
+    "rnd3qn_deploy": Preset(
+        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
+        ladder=False,
+        task={
+            "history": 1,
+            "previous_action": True,
+            "pooling": "min_sector",
+            "normalize_inputs": True,
+        },
+    ),
 }
-"""Every preset by name, the ladder from the weakest (DQN') to RND3QN first."""
+"""Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
+the paper (rnd3qn_deploy: not the paper's RND3QN)."""
 
 HPARAMS: dict[str, dict[str, Any]] = {
     "paper": {},  # the DQNConfig defaults are the paper's values
@@ -312,7 +327,7 @@ def combined_config_json(config: DQNConfig, task: TaskConfig) -> str:
 def build_network(config: DQNConfig, task: TaskConfig = DEFAULT_TASK) -> QNetwork:
     """The Q network a config and task call for (also what an actor loads weights into)."""
     return QNetwork(
-        obs_dim=task.beams + 4,
+        obs_dim=task.state_size,
         n_actions=task.n_actions,
         trunk=config.trunk,
         advantage=config.advantage_hidden,
@@ -394,7 +409,7 @@ class Learner:
         self.target = copy.deepcopy(self.online).requires_grad_(False).eval()
         self.optimizer = _make_optimizer(config, self.online.parameters())
         self.replay = ReplayMemory(
-            config.replay_capacity, task.beams + 4, config.n_step, config.gamma, config.sampling
+            config.replay_capacity, task.state_size, config.n_step, config.gamma, config.sampling
         )
         self.exploration = EpsilonSchedule(config.epsilon, config.reward_epsilon, task.goal_value)
         self.rng = np.random.default_rng(config.seed)

@@ -37,13 +37,14 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from rnd3qn.core.task import (
+    StateHistory,
     TaskConfig,
     TaskTracker,
     action_to_twist,
-    build_states,
     clean_ranges,
     input_scale,
     normalize_state,
+    pool_scans,
 )
 from rnd3qn.simulator.batch import BatchWorld, SingleWorld
 from rnd3qn.simulator.lidar import LidarConfig
@@ -89,13 +90,8 @@ def _task_config(
 
 
 def _lidar_config(config: TaskConfig, noise: float | None) -> LidarConfig:
-    """The training sensor laid out like the state's beams (first and last both forward)."""
-    lidar = dataclasses.replace(
-        LidarConfig.training(),
-        beams=config.beams,
-        angle_increment=2.0 * math.pi / (config.beams - 1),
-        range_max=config.range_max,
-    )
+    """The training sensor for the task (`LidarConfig.for_task`), with the noise given."""
+    lidar = LidarConfig.for_task(config)
     if noise is not None:
         if not noise >= 0:
             raise ValueError(f"lidar_noise must be a standard deviation >= 0 m, got {noise}")
@@ -129,6 +125,9 @@ def observation_space(config: TaskConfig, world: World) -> gym.spaces.Box:
     xmin, xmax, ymin, ymax = world.bounds
     high[b + 1] = 2.0 * math.hypot(xmax - xmin, ymax - ymin)
     high[b + 3] = b - 1
+    low[b + 4 : b + 4 + config.history * b] = -config.range_max  # range changes
+    if config.previous_action:
+        high[config.state_size - config.n_actions :] = 1.0
     # Scaled with the very float32 arithmetic `normalize_state` applies to observations.
     return gym.spaces.Box(normalize_state(low, config), normalize_state(high, config))
 
@@ -150,7 +149,7 @@ class StepResult:
     """One decision of N worlds."""
 
     states: np.ndarray
-    """float32 [N, 28]: raw states after the step (new goals and resets applied)."""
+    """float32 [N, state_size]: raw states after the step (new goals and resets applied)."""
     reward: np.ndarray
     """float64 [N]."""
     terminated: np.ndarray
@@ -191,13 +190,17 @@ class NavWorlds:
         )  # fmt: skip
         self.num_worlds = num_worlds
         self.tracker = TaskTracker(self.config, num_worlds)
+        self.history = StateHistory(self.config, num_worlds)
+        """Past ranges and actions of the temporal state entries."""
+        self._ranges = np.zeros((num_worlds, self.config.beams), dtype=np.float32)
         self.states: np.ndarray | None = None
         """Raw states the next step starts from (None before the first reset)."""
         self.sensors: SensorBatch | None = None
         """The latest sensor batch."""
 
     def _observe(self, sensors: SensorBatch) -> np.ndarray:
-        return build_states(sensors.ranges, sensors.odom_pose, sensors.goal, self.config)
+        self._ranges = pool_scans(sensors.ranges, self.config)
+        return self.history.states(self._ranges, sensors.odom_pose, sensors.goal)
 
     def reset(self, rng: np.random.Generator | None, new_goal: bool = False) -> np.ndarray:
         """Start episodes in every world at the spawn: with fresh random streams drawn from
@@ -212,6 +215,7 @@ class NavWorlds:
                 sensors = self.batch.step(0.0, 0.0, new_goal=everyone)
         else:
             sensors = self.batch.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
+        self.history.restart()
         self.states, self.sensors = self._observe(sensors), sensors
         self.tracker.reset(self.states)
         return self.states
@@ -226,8 +230,10 @@ class NavWorlds:
         reset = np.zeros(self.num_worlds, dtype=bool) if reset is None else reset
         v, omega = action_to_twist(actions, self.config)
         sensors = self.batch.step(v, omega, reset=reset)
-        states = self._observe(sensors)
         stepped = ~reset
+        self.history.record(self._ranges, actions, stepped)
+        self.history.restart(reset)
+        states = self._observe(sensors)
         reward, terminated, truncated, goal, info = self.tracker.step(
             self.states,
             states,
@@ -242,8 +248,8 @@ class NavWorlds:
             # Not BatchWorld.step(new_goal=...), which would advance the other worlds: the goal
             # changes in the same instant, so the scan and pose stay valid.
             sensors.goal[goal] = self.batch.draw_goals(goal)[goal]
-            states[goal] = build_states(
-                sensors.ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], self.config
+            states[goal] = self.history.states(
+                self._ranges[goal], sensors.odom_pose[goal], sensors.goal[goal], goal
             )
             self.tracker.goal_changed(goal, states[goal, self.config.beams + 1])
         self.states, self.sensors = states, sensors
@@ -308,6 +314,11 @@ class SingleNavWorld:
         self._range_max = np.array(c.range_max)
         self._index = 0
         """The beam of the smallest range in `state` (unrounded)."""
+        # A temporal or sector-pooled task goes through the task module's own batch code for
+        # its one world (`StateHistory`, `pool_scans`); the scalar path is the paper's state.
+        self._general = c.temporal or c.pooling != "ray"
+        self.history = StateHistory(c, 1)
+        self._pooled = np.zeros((1, c.beams), dtype=np.float32)
         self.state: np.ndarray | None = None
         """Raw state (float32[state_size]) the next step starts from (None before a reset)."""
         self.d0 = 1.0
@@ -326,6 +337,11 @@ class SingleNavWorld:
         """`build_states` of the simulator's latest scan, pose and goal."""
         c, sim = self.config, self.sim
         b = c.beams
+        if self._general:
+            self._pooled = pool_scans(sim.ranges[None], c)
+            state = self.history.states(self._pooled, sim.odom_pose[None], sim.goal[None])[0]
+            self._index = int(state[b + 3])
+            return state
         # clean_ranges without np.clip's overhead: +inf -> range_max, -inf -> 0, NaN (which
         # argmin finds first) -> nan_value.
         ranges = np.maximum(sim.ranges, 0.0, out=self._ranges)
@@ -367,6 +383,7 @@ class SingleNavWorld:
                 self.sim.step(0.0, 0.0, new_goal=everyone)
         else:
             self.sim.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
+        self.history.restart()
         self._restart_task(self._observe())
         return self.state
 
@@ -384,6 +401,8 @@ class SingleNavWorld:
         c, sim = self.config, self.sim
         b = c.beams
         sim.advance(*self._twists[action])
+        if self._general:
+            self.history.record(self._pooled, np.array([action]))
         prev, state = self.state, self._observe()
         heading, distance, nearest = state[b : b + 3].tolist()
         cut = sim.physics_reset
@@ -429,11 +448,11 @@ class SingleNavWorld:
 class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
     """One TurtleBot3 navigating one world (stage 1-4 or any world `resolve_world` knows).
 
-    Observation: the 28-number state (`core.task.STATE_LAYOUT`), float32, normalised only if
-    the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right. Info: 'goal_reached',
-    'collision', 'physics_reset' (the simulator reset the world for unstable physics: the episode
-    is truncated), 'pose' (odometry x, y, yaw), 'true_pose', 'goal', 'sim_time', and 'episode'
-    ({'r', 'l', 'goals'}) when the episode ends.
+    Observation: the state (`core.task.state_layout(config)`, 28 numbers by default), float32,
+    normalised only if the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right.
+    Info: 'goal_reached', 'collision', 'physics_reset' (the simulator reset the world for
+    unstable physics: the episode is truncated), 'pose' (odometry x, y, yaw), 'true_pose',
+    'goal', 'sim_time', and 'episode' ({'r', 'l', 'goals'}) when the episode ends.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 5}  # noqa: RUF012 (gymnasium API)

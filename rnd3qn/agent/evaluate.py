@@ -49,7 +49,14 @@ from rnd3qn.agent.scoring import (
     write_csv,
 )
 from rnd3qn.core.robots import RobotName
-from rnd3qn.core.task import Stage, TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import (
+    Stage,
+    StateHistory,
+    TaskConfig,
+    TaskTracker,
+    action_to_twist,
+    pool_scans,
+)
 from rnd3qn.simulator.episodes import EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
@@ -113,7 +120,7 @@ def run_episode_set(
         raise ValueError(f"latency must be >= 0 decisions, got {latency}")
     shares = episodes.shares(worlds)
     worlds = len(shares)
-    lidar = LidarConfig.training()
+    lidar = LidarConfig.for_task(task)
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
     sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
@@ -145,8 +152,10 @@ def run_episode_set(
         return placed
 
     tracker = TaskTracker(task, worlds)
+    history = StateHistory(task, worlds)
     b = task.beams
     states = np.zeros((worlds, task.state_size), dtype=np.float32)
+    ranges = np.zeros((worlds, b), dtype=np.float32)
     start = np.zeros(worlds)
     path = np.zeros(worlds)
     last_xy = np.zeros((worlds, 2))
@@ -164,13 +173,17 @@ def run_episode_set(
         actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
         if stepped.any():
             actions = np.asarray(act(states), dtype=np.int64)
+        # The state holds the action chosen, as on the robot, whatever latency delays it.
+        history.record(ranges, actions, stepped)
+        history.restart(placed)
         if latency:
             pending[:, fresh] = actions[fresh]
             queue = np.concatenate([pending, actions[None]])
             actions, pending = queue[0], queue[1:]
         v, omega = action_to_twist(actions, task)
         sensors = sim.step(v, omega, hold=~stepped)
-        new = build_states(sense(sensors.ranges), sensors.odom_pose, sensors.goal, task)
+        ranges = pool_scans(sense(sensors.ranges), task)
+        new = history.states(ranges, sensors.odom_pose, sensors.goal)
         if placed.any():
             tracker.reset(new, placed)
             start[placed] = new[placed, b + 1]
@@ -241,7 +254,7 @@ def evaluate(
     are the sim-to-real keyword arguments of `run_episode_set`."""
     from rnd3qn.simulator.episodes import draw_episodes
 
-    policy = OnnxPolicy(model)
+    policy = OnnxPolicy(model, expect_layout=None)  # policy_task checks it
     if isinstance(episodes, EpisodeSet):
         if world is not None or first_goal:
             raise ValueError("an EpisodeSet brings its world and goals: drop world and first_goal")
@@ -331,7 +344,7 @@ def main(argv: list[str]) -> int:
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
         if cfg.trust is not None:  # the signature, before either way of running the model
-            OnnxPolicy(cfg.model, trust=cfg.trust)
+            OnnxPolicy(cfg.model, expect_layout=None, trust=cfg.trust)
         stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
         if cfg.realtime:
             from rnd3qn.agent.rehearsal import rehearse

@@ -11,6 +11,7 @@ import csv
 import dataclasses
 import json
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy
-from rnd3qn.core.task import TaskConfig
+from rnd3qn.core.task import TaskConfig, state_layout
 from rnd3qn.simulator.worlds import World
 
 EVAL_SEED = 1_000
@@ -149,10 +150,13 @@ def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
     fields = dict(config["task"])
     fields.pop("stage", None)
     profile = TaskConfig.for_stage(stage)
-    # The stage's terminal values, the model's cleaning, timeout and reward form.
+    # The stage's terminal values, the model's cleaning, timeout, reward form and state.
     for name in ("collision_value", "goal_value", "proximity_penalty"):
         fields[name] = getattr(profile, name)
-    return TaskConfig(stage=stage, **fields)
+    task = TaskConfig(stage=stage, **fields)
+    if policy.state_layout != state_layout(task):
+        raise ValueError(f"{policy.path}: its state_layout is not the one of its task config")
+    return task
 
 
 def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
@@ -160,10 +164,10 @@ def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) ->
     own stage number, else the stage the model was trained on."""
     if stage is not None:
         return stage
-    if world is not None:
-        digits = world.name.removeprefix("stage")
-        if world.name.startswith("stage") and digits in ("1", "2", "3", "4"):
-            return int(digits)
+    # "stage3" and its variants ("stage3_ros1") score on their stage's profile.
+    named = None if world is None else re.match(r"stage([1-4])(?:_|$)", world.name)
+    if named:
+        return int(named[1])
     return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
 
 

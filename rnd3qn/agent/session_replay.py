@@ -84,7 +84,7 @@ class DriveSettings:
     stop_distance: float = DriveConfig.stop_distance
     scan_timeout: float = DriveConfig.scan_timeout
     odom_timeout: float = DriveConfig.odom_timeout
-    resample: ResampleMode = "nearest"
+    resample: ResampleMode | None = None
     goal: str | None = None
     """The drive's `--goal` X,Y (goals published later arrive on goal_pose, in the recording)."""
     model_sha256: str | None = None
@@ -774,8 +774,9 @@ class ReplayConfig:
     """The robot, when the drive's own config is not in the recording."""
     stop_distance: float = DriveConfig.stop_distance
     """The drive's stop distance, m, when its config is not in the recording."""
-    resample: ResampleMode = "nearest"
-    """The drive's resampling, when its config is not in the recording."""
+    resample: ResampleMode | None = None
+    """The drive's resampling, when its config is not in the recording (default: the
+    model's own)."""
     goal: str | None = None
     """A goal X,Y set before the first message, when the recording holds no drive `--goal`."""
 

@@ -373,6 +373,7 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
             cfg.robot,
             cfg.worlds,
             seed=cfg.algo.seed * 1_000 + i,
+            task=task,
             **cfg.sim_options(i),
         )
         for i in range(cfg.sims)
@@ -466,6 +467,8 @@ def sim_summary(cfg: TrainConfig) -> dict[str, Any]:
 
 def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list[str]]:
     """The command line of every child but the router."""
+    from rnd3qn.agent.actor import task_for  # torch: not at the CLI's import
+
     zenoh = ["--connect", endpoint, "--namespace", cfg.zenoh.namespace]
     a = cfg.algo
     algo = cli_args(a, "--algo.")  # every field, so the learner runs exactly this run's config
@@ -480,6 +483,8 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
     per_actor = None if cfg.steps is None else -(-cfg.steps // cfg.sims)
     # Every fault, as flags of `rnd3qn sim` (noise None, the lidar's own, stays unset).
     faults = cli_args(cfg.sim.faults, "--faults.", omit_none=True)
+    # A task pooling by sector minimum learns from the full scan.
+    dense = task_for(cfg.profile_stage, a).pooling == "min_sector"
     for i in range(cfg.sims):
         options = cfg.sim_options(i)
         where = ["--stage", str(cfg.profile_stage)]
@@ -490,7 +495,8 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
             "--worlds", str(cfg.worlds), "--sim-id", str(i), "--threads", "1",
             "--seed", str(a.seed * 1_000 + i),
             "--layout-every", str(options["layout_every"]),
-            "--layout-stride", str(options["layout_stride"]), *faults, *zenoh,
+            "--layout-stride", str(options["layout_stride"]), *faults,
+            *(["--dense-lidar"] if dense else []), *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [
             "act", "--stage", str(cfg.profile_stage), "--preset", a.preset, "--actor-id", str(i),

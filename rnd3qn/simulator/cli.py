@@ -55,6 +55,9 @@ class SimConfig:
     parallel sims never share a layout)."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lockstep mode: lidar faults and action latency (default: none)."""
+    dense_lidar: bool = False
+    """Lockstep mode: cast the full 360-ray scan a 'min_sector' task pools from (default: the
+    24 training rays)."""
     pace: float = 1.0
     """Real-time mode: sim seconds per wall second."""
     cmd_timeout: float = 0.5
@@ -157,6 +160,10 @@ def serve(cfg: SimConfig) -> int:
             with recording(node, cfg.rec.recording_dir("sim"), cfg):
                 server.run(node.stop)
         else:
+            from rnd3qn.core.task import TaskConfig
+
+            # The rays a task of either pooling learns from (`LidarConfig.for_task`).
+            task = TaskConfig(pooling="min_sector" if cfg.dense_lidar else "ray")
             sim = lockstep_batch(
                 cfg.world,
                 cfg.stage,
@@ -167,6 +174,7 @@ def serve(cfg: SimConfig) -> int:
                 faults=cfg.faults,
                 layout_every=cfg.layout_every,
                 layout_stride=cfg.layout_stride,
+                lidar=LidarConfig.for_task(task),
             )
             LockstepSim(node, sim, cfg.sim_id, info)
             print(

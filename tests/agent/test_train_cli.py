@@ -309,7 +309,8 @@ def test_generated_world_run_in_process_end_to_end(tmp_path: Path) -> None:
     faults = SensorFaults(noise=0.02, dropout=0.1, lds="lds01", latency=1)
     cfg = TrainConfig(
         world="generated", steps=3_000, worlds=8, sims=2, in_process=True, eval_episodes=4,
-        quiet=True, sim=SimOptions(layout_every=60, faults=faults), algo=dataclasses.replace(training_config(), seed=3),
+        quiet=True, sim=SimOptions(layout_every=60, faults=faults),
+        algo=dataclasses.replace(training_config(), seed=3),
     )  # fmt: skip
     summary = train_in_process(cfg, tmp_path / "run")
     assert summary["env_steps"] >= 3_000 and summary["profile_stage"] == 4
