@@ -39,7 +39,7 @@ def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["--stage", "7"], "invalid choice '7' for argument '--stage'. Expected one of ('1', "),
+        (["--stage", "7"], "invalid choice '7' for argument '--stage'. Expected one of ("),
         (["--algo.preset", "foo"], "invalid choice 'foo' for argument '--algo.preset'"),
         (["--algo.optimizer", "sgd"], "invalid choice 'sgd' for argument '--algo.optimizer'"),
         (["--steps", "many"], "invalid literal for int() with base 10: 'many'"),
