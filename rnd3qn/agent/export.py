@@ -1,22 +1,35 @@
 """ONNX export of a trained Q network, with metadata and a parity check.
 
 The file is self-contained (weights inside, no external data), takes `obs` float32 [B, obs_dim]
-raw states with a dynamic batch and returns `q` float64 [B, n_actions]; input normalisation, if
-the task uses it, is part of the graph. The arithmetic runs in float64 inside the graph (the
-input is cast once, the weights are stored as float64): a trained net's Q-values reach hundreds,
-where float32 itself resolves only 3e-5 to 6e-5, so only float64 arithmetic and output can agree
-with torch to 1e-5 in absolute terms. The cost at batch 1 is nil (a few microseconds either
-way). Its metadata (keys in `agent.policy.METADATA_KEYS`, plus `parity`) says what the policy
-was trained for: robot, stage, state layout, action table, range handling, training steps, the
-sha256 of the algorithm+task config JSON, the rnd3qn version, and the parity measured at export;
-last the digest of the whole file and, with `sign`, an ECDSA signature (`agent.model_integrity`).
+raw states with a dynamic batch and returns `q` [B, n_actions] in the graph's compute dtype
+(metadata `compute_dtype`, `dtype=` here); input normalisation, if the task uses it, is part of
+the graph. Two graphs:
+
+- float64 (the input is cast once, the weights are stored as float64): a trained net's Q-values
+  reach hundreds, where float32 itself resolves only 3e-5 to 6e-5, so only float64 arithmetic
+  and output agree with torch to 1e-5 in absolute terms.
+- float32 (the default, `DEFAULT_DTYPE`): the network as trained. Its Q-values carry float32
+  rounding, which matters to the robot only where it changes the greedy action.
+
+Its metadata (keys in `agent.policy.METADATA_KEYS`, plus `compute_dtype` and `parity`) says
+what the policy was trained for: robot, stage, state layout, action table, range handling,
+training steps, the sha256 of the algorithm+task config JSON, the rnd3qn version, and the parity
+measured at export; last the digest of the whole file and, with `sign`, an ECDSA signature
+(`agent.model_integrity`).
 
 Before the file replaces anything at the target path, ONNX Runtime (through `OnnxPolicy`, so the
-metadata is checked as the robot will check it) must reproduce torch's Q-values, computed in
-float64 from the same float32 states, to `PARITY_TOLERANCE` in absolute terms, on the given
-states (recorded ones, e.g. from the replay) and on random plausible states. The deviation from
-the float32 network the learner trains is measured and reported too (it is float32 rounding of
-that network, not an export error, so it is not held to the tolerance).
+metadata is checked as the robot will check it) is compared with torch's Q-values computed in
+float64 from the same float32 states, on the given states (recorded ones, e.g. from the replay)
+and on random plausible states:
+
+- a float64 graph must agree to `tolerance` (default `PARITY_TOLERANCE`) in absolute terms;
+- a float32 graph must pick torch's greedy action on every state but near ties (states whose two
+  best float64 Q-values are closer than twice the measured error, counted in the report), with
+  the largest |dQ| within `FLOAT32_TOLERANCE` of the largest |Q| (at least 1).
+
+Both report the greedy-action agreement, the largest |dQ| and the deviation from the float32
+network the learner trains (for a float64 graph that is float32 rounding of the trained network,
+not an export error, so it is not held to the tolerance).
 """
 
 from __future__ import annotations
@@ -43,12 +56,27 @@ from rnd3qn.agent import model_integrity
 from rnd3qn.agent.checkpoint import write_atomically
 from rnd3qn.agent.dqn import DQNConfig, combined_config_json, config_hash
 from rnd3qn.agent.network import QNetwork
-from rnd3qn.agent.policy import INPUT_NAME, METADATA_FORMAT, OUTPUT_NAME, OnnxPolicy
+from rnd3qn.agent.policy import (
+    DTYPE_KEY,
+    INPUT_NAME,
+    METADATA_FORMAT,
+    OUTPUT_NAME,
+    OnnxPolicy,
+)
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.task import STATE_LAYOUT, TaskConfig, input_scale, range_handling
 
 PARITY_TOLERANCE = 1e-5
 """Default largest allowed |Q_onnx - Q_torch_float64| (absolute, at any Q scale)."""
+FLOAT32_TOLERANCE = 1e-4
+"""Largest allowed |Q_onnx - Q_torch_float64| of a float32 graph, relative to max(1, max |Q|):
+float32 rounding through three layers stays near 1e-6 of the Q scale, so this is far above
+rounding and far below anything a wrong graph would give."""
+EXPORT_DTYPES = ("float32", "float64")
+"""Compute dtypes an export can have (metadata `compute_dtype`)."""
+DEFAULT_DTYPE = "float32"
+"""The default compute dtype (docs/benchmarks.md, "float32 or float64": the drive's decision
+measured with both)."""
 PARITY_KEY = "parity"
 """Metadata key of the parity measured at export (JSON; informational, not required to load)."""
 
@@ -70,6 +98,13 @@ class ExportReport:
     """Largest |Q_onnx - Q_torch| against the float32 network as trained (float32 rounding)."""
     max_abs_q: float
     """Largest |Q_torch| over the checked states."""
+    greedy_agreement: float
+    """Share of the checked states where ONNX Runtime's greedy action is torch's (float64)."""
+    near_ties: int
+    """Checked states whose two best float64 Q-values are closer than twice `max_abs_error`
+    (a disagreement there is rounding, allowed for a float32 graph)."""
+    dtype: str
+    """The graph's compute dtype, "float32" or "float64"."""
     states_checked: int
     """Number of states in the parity check (recorded plus random)."""
     metadata: dict[str, str]
@@ -115,16 +150,18 @@ def random_states(count: int, task: TaskConfig, rng: np.random.Generator) -> np.
     return states
 
 
-class _Float64Graph(nn.Module):
-    """The exported graph: float32 states, cast once, then the network in float64."""
+class _Graph(nn.Module):
+    """The exported graph: float32 states, cast once to `dtype` (a no-op for float32), then the
+    network in `dtype`."""
 
-    def __init__(self, net: QNetwork) -> None:
+    def __init__(self, net: QNetwork, dtype: torch.dtype) -> None:
         super().__init__()
-        self.net = copy.deepcopy(net).cpu().eval().double()
+        self.dtype = dtype
+        self.net = copy.deepcopy(net).cpu().eval().to(dtype)
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        """Q-values float64 [B, n_actions] for float32 states [B, obs_dim]."""
-        return self.net(obs.to(torch.float64))
+        """Q-values [B, n_actions] in `dtype` for float32 states [B, obs_dim]."""
+        return self.net(obs.to(self.dtype))
 
 
 @contextlib.contextmanager
@@ -153,7 +190,10 @@ def torch_q(net: nn.Module, states: np.ndarray, dtype: torch.dtype) -> np.ndarra
 
 def parity(net: nn.Module, policy: OnnxPolicy, states: np.ndarray) -> dict[str, float]:
     """Largest |Q_onnx - Q_torch| over `states` [N, obs_dim] against torch in float64
-    (`max_abs_error`) and in float32 (`max_abs_error_float32`), and the largest |Q|.
+    (`max_abs_error`) and in float32 (`max_abs_error_float32`), the largest |Q|, the share of
+    states where the greedy actions agree (`greedy_agreement`, against float64), the states
+    whose two best float64 Q-values are closer than twice `max_abs_error` (`near_ties`) and the
+    disagreements outside them (`greedy_disagreements`).
 
     ONNX Runtime runs the states at batch 1 (the first one) and as one batch: the dynamic
     batch must give the same answer for both."""
@@ -161,11 +201,36 @@ def parity(net: nn.Module, policy: OnnxPolicy, states: np.ndarray) -> dict[str, 
     trained = torch_q(net, states, torch.float32)
     onnx_q = np.concatenate([policy.q_values(states[:1]), policy.q_values(states)])
     both = np.concatenate([reference[:1], reference])
+    error = float(np.max(np.abs(onnx_q - both)))
+    agree = np.argmax(onnx_q[1:], axis=1) == np.argmax(reference, axis=1)
+    top_two = np.sort(reference, axis=1)[:, -2:]
+    tie = top_two[:, 1] - top_two[:, 0] <= 2.0 * error
     return {
-        "max_abs_error": float(np.max(np.abs(onnx_q - both))),
+        "max_abs_error": error,
         "max_abs_error_float32": float(np.max(np.abs(onnx_q[1:] - trained))),
         "max_abs_q": float(np.max(np.abs(reference))),
+        "greedy_agreement": float(agree.mean()),
+        "near_ties": int(tie.sum()),
+        "greedy_disagreements": int((~agree & ~tie).sum()),
     }
+
+
+def parity_failure(measured: dict[str, float], dtype: str, tolerance: float) -> str | None:
+    """Why `measured` (from `parity`) fails a `dtype` graph's check, or None if it passes."""
+    error, scale = measured["max_abs_error"], measured["max_abs_q"]
+    if dtype == "float64":
+        if error <= tolerance:
+            return None
+        return f"by {error:.3g} (Q-values up to {scale:.3g}, allowed {tolerance:g})"
+    allowed = FLOAT32_TOLERANCE * max(1.0, scale)
+    if not error <= allowed:
+        return f"by {error:.3g} (Q-values up to {scale:.3g}, allowed {allowed:.3g} in float32)"
+    if measured["greedy_disagreements"]:
+        return (
+            f"in the greedy action on {measured['greedy_disagreements']} states that are no near "
+            f"ties (largest |dQ| {error:.3g})"
+        )
+    return None
 
 
 def export_onnx(
@@ -181,6 +246,7 @@ def export_onnx(
     seed: int = 0,
     tolerance: float = PARITY_TOLERANCE,
     sign: str | os.PathLike[str] | None = None,
+    dtype: str = DEFAULT_DTYPE,
 ) -> ExportReport:
     """Export `net` to one ONNX file at `path` after checking it against torch.
 
@@ -193,16 +259,21 @@ def export_onnx(
         states: recorded raw states [N, obs_dim] to include in the parity check.
         random_count: random plausible states added to the check.
         seed: seed of the random states.
-        tolerance: largest allowed |Q_onnx - Q_torch_float64| (absolute); ParityError beyond
-            it, and nothing is written.
+        tolerance: largest allowed |Q_onnx - Q_torch_float64| (absolute) of a float64 graph;
+            ParityError beyond it, and nothing is written (a float32 graph's check is in the
+            module docstring).
         sign: a PEM ECDSA private key (e.g. `ca.key` of `rnd3qn secure init`): the model's
             canonical bytes are signed with it (`agent.model_integrity`), for `drive --trust`.
+        dtype: the graph's compute dtype, "float32" or "float64" (`EXPORT_DTYPES`).
     """
     if not (math.isfinite(tolerance) and tolerance >= 0.0):
         raise ValueError(f"tolerance must be a finite number >= 0, got {tolerance}")
+    if dtype not in EXPORT_DTYPES:
+        raise ValueError(f"dtype must be one of {', '.join(EXPORT_DTYPES)}, got {dtype!r}")
     signing_key = None if sign is None else model_integrity.load_signing_key(sign)
     metadata = model_metadata(config, task, robot, training_steps)
-    graph = _Float64Graph(net).eval()
+    metadata[DTYPE_KEY] = dtype
+    graph = _Graph(net, getattr(torch, dtype)).eval()
     obs_dim = graph.net.obs_dim
     checked = random_states(random_count, task, np.random.default_rng(seed))
     if states is not None:
@@ -235,10 +306,10 @@ def export_onnx(
             trust=signing_key.public_key() if signing_key and verify_digest else None,
         )
         measured = parity(net, policy, checked)
-        if not measured["max_abs_error"] <= tolerance:
+        failure = parity_failure(measured, dtype, tolerance)
+        if failure is not None:
             raise ParityError(
-                f"ONNX Runtime differs from torch (float64) by {measured['max_abs_error']:.3g} "
-                f"(Q-values up to {measured['max_abs_q']:.3g}, allowed {tolerance:g}) over "
+                f"ONNX Runtime ({dtype} graph) differs from torch (float64) {failure} over "
                 f"{checked.shape[0]} states: the model was not written"
             )
         return measured
@@ -253,7 +324,9 @@ def export_onnx(
     metadata[PARITY_KEY] = json.dumps(
         {
             "reference": "torch float64 on the same float32 states",
-            "tolerance": tolerance,
+            "dtype": dtype,
+            "tolerance": tolerance if dtype == "float64" else FLOAT32_TOLERANCE,
+            "tolerance_kind": "absolute" if dtype == "float64" else "relative to max(1, max |Q|)",
             "states": int(checked.shape[0]),
             **measured,
         }
@@ -276,6 +349,9 @@ def export_onnx(
         max_abs_error=measured["max_abs_error"],
         max_abs_error_float32=measured["max_abs_error_float32"],
         max_abs_q=measured["max_abs_q"],
+        greedy_agreement=measured["greedy_agreement"],
+        near_ties=int(measured["near_ties"]),
+        dtype=dtype,
         states_checked=checked.shape[0],
         metadata=metadata,
     )

@@ -2,8 +2,10 @@
 
 The parity check (`agent.export.export_onnx`) runs on recorded states, i.e. states the actors
 met (sampled from the checkpoint's replay memory), plus random plausible ones; the file is only
-written when ONNX Runtime matches torch. The robot comes from `--robot`, else from the run
-folder's config.json next to the checkpoint, else waffle_pi.
+written when ONNX Runtime matches torch. `--dtype` picks the graph's arithmetic: float32 (the
+default: the network as trained, the greedy action checked against torch's float64 one) or
+float64 (Q-values within 1e-5 of torch's in absolute terms). The robot comes from `--robot`,
+else from the run folder's config.json next to the checkpoint, else waffle_pi.
 """
 
 from __future__ import annotations
@@ -12,10 +14,11 @@ import json
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
-from rnd3qn.agent.export import ExportReport
+from rnd3qn.agent.export import DEFAULT_DTYPE, ExportReport
 from rnd3qn.core.robots import robot_spec
 
 
@@ -43,9 +46,10 @@ def export_checkpoint(
     recorded: int = 512,
     seed: int = 0,
     sign: Path | None = None,
+    dtype: str | None = None,
 ) -> ExportReport:
     """Export a checkpoint's online network with parity on recorded and random states, signed
-    with the `sign` key if given."""
+    with the `sign` key if given, computing in `dtype` (default `agent.export.DEFAULT_DTYPE`)."""
     from rnd3qn.agent.checkpoint import load_learner
     from rnd3qn.agent.export import export_onnx
 
@@ -60,6 +64,7 @@ def export_checkpoint(
         states=recorded_states(learner, recorded, seed),
         seed=seed,
         sign=sign,
+        dtype=dtype or DEFAULT_DTYPE,
     )
 
 
@@ -79,6 +84,9 @@ class ExportConfig:
     """Seed of the state draws."""
     sign: Path | None = None
     """A PEM ECDSA private key (e.g. lab-pki/ca.key): sign the model, for `drive --trust`."""
+    dtype: Literal["float32", "float64"] = DEFAULT_DTYPE  # type: ignore[assignment]
+    """The graph's arithmetic: float32 (greedy action checked against torch's float64) or
+    float64 (Q-values within 1e-5 of torch's)."""
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
@@ -104,15 +112,17 @@ def main(argv: list[str]) -> int:
     cfg = parse(ExportConfig, argv, "rnd3qn export", __doc__)
     try:
         report = export_checkpoint(
-            cfg.checkpoint, cfg.out, cfg.robot, cfg.recorded, cfg.seed, cfg.sign
+            cfg.checkpoint, cfg.out, cfg.robot, cfg.recorded, cfg.seed, cfg.sign, cfg.dtype
         )
     except (CheckpointError, ParityError, ValueError) as exc:
         print(f"rnd3qn export: error: {exc}", file=sys.stderr)
         return 2
     signed = ", signed" if cfg.sign is not None else ""
     print(
-        f"wrote {report.path}{signed}: parity max |dQ| {report.max_abs_error:.2e} over "
-        f"{report.states_checked} states, {report.metadata['training_steps']} updates, "
+        f"wrote {report.path}{signed}: {report.dtype}, greedy action as torch's (float64) on "
+        f"{report.greedy_agreement:.2%} of {report.states_checked} states ({report.near_ties} "
+        f"near ties), max |dQ| {report.max_abs_error:.2e} (max |Q| {report.max_abs_q:.3g}), "
+        f"{report.metadata['training_steps']} updates, "
         f"robot {report.metadata['robot']}, stage {report.metadata['stage']}"
     )
     return 0

@@ -9,13 +9,17 @@ the digest written at export and, given `trust`, one not signed with the trusted
 
 ONNX Runtime runs on one thread, sequentially, without spinning: on the robot's small computer
 the policy must not steal cores from the lidar and bridge processes, and a 28-64-64-5 network
-gains nothing from threads.
+gains nothing from threads. One state at a time (the drive's call) runs through an IOBinding
+whose input and output are bound once to buffers of this object: that skips the per-call
+conversion of `InferenceSession.run` and takes a third off a float32 call (docs/benchmarks.md,
+"ONNX per-call overhead", also for what did not help).
 """
 
 from __future__ import annotations
 
 import json
 import os
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +35,11 @@ METADATA_FORMAT = "1"
 INPUT_NAME = "obs"
 """Model input: float32 [batch, obs_dim] raw states (any normalisation is inside the model)."""
 OUTPUT_NAME = "q"
-"""Model output: float64 [batch, n_actions] Q-values (computed in float64, see agent.export)."""
+"""Model output: [batch, n_actions] Q-values in the model's compute dtype (see agent.export)."""
+DTYPE_KEY = "compute_dtype"
+"""Metadata key of the graph's compute dtype, "float32" or "float64" (absent: float64, the only
+one before it existed)."""
+_OUTPUT_TYPES = {"float32": "tensor(float)", "float64": "tensor(double)"}
 METADATA_KEYS: tuple[str, ...] = (
     "rnd3qn_metadata",
     "rnd3qn_version",
@@ -111,6 +119,12 @@ class OnnxPolicy:
         self.action_table = np.asarray(self._json("action_table"), dtype=np.float64)
         self.range_handling: dict[str, Any] = self._json("range_handling")
         self.training_steps = int(self.metadata["training_steps"])
+        self.dtype = self.metadata.get(DTYPE_KEY, "float64")
+        if self.dtype not in _OUTPUT_TYPES:
+            raise PolicyError(
+                f"{path} has compute dtype {self.dtype!r}, this version runs "
+                f"{' or '.join(_OUTPUT_TYPES)}"
+            )
         self.obs_dim = len(self.state_layout)
         self.n_actions = self.action_table.shape[0]
         if expect_robot is not None and self.robot != expect_robot:
@@ -128,6 +142,18 @@ class OnnxPolicy:
                 f"caller maps {np.asarray(expect_actions).tolist()}"
             )
         self._check_io()
+        # The batch-1 buffers, bound once (ONNX Runtime reads and writes them in place); the
+        # lock because the drive's warm-up and its decision may run on two threads.
+        self._one_in = np.zeros((1, self.obs_dim), dtype=np.float32)
+        self._one_out = np.zeros((1, self.n_actions), dtype=np.dtype(self.dtype))
+        self._one_values = (
+            ort.OrtValue.ortvalue_from_numpy(self._one_in),
+            ort.OrtValue.ortvalue_from_numpy(self._one_out),
+        )
+        self._one_binding = self.session.io_binding()
+        self._one_binding.bind_ortvalue_input(INPUT_NAME, self._one_values[0])
+        self._one_binding.bind_ortvalue_output(OUTPUT_NAME, self._one_values[1])
+        self._one_lock = threading.Lock()
         if verify_digest or trust is not None:
             self._check_integrity(data, verify_digest, trust)
 
@@ -178,11 +204,16 @@ class OnnxPolicy:
                 f"{self.path} maps {inputs[0].shape} -> {outputs[0].shape}, its metadata says "
                 f"[batch, {self.obs_dim}] -> [batch, {self.n_actions}]"
             )
+        if inputs[0].type != "tensor(float)" or outputs[0].type != _OUTPUT_TYPES[self.dtype]:
+            raise PolicyError(
+                f"{self.path} maps {inputs[0].type} -> {outputs[0].type}, its metadata says "
+                f"tensor(float) -> {_OUTPUT_TYPES[self.dtype]} ({self.dtype})"
+            )
 
     def q_values(self, obs: np.ndarray) -> np.ndarray:
-        """Q-values float64 [B, n_actions] for raw states [B, obs_dim] (or [n_actions] for one
-        state [obs_dim]), fed to the model as float32. Raises ValueError on a wrong shape or a
-        non-finite entry."""
+        """Q-values [B, n_actions] in the model's `dtype` for raw states [B, obs_dim] (or
+        [n_actions] for one state [obs_dim]), fed to the model as float32. Raises ValueError on
+        a wrong shape or a non-finite entry."""
         states = np.asarray(obs, dtype=np.float32)
         single = states.ndim == 1
         batch = states[None] if single else states
@@ -192,7 +223,13 @@ class OnnxPolicy:
             )
         if not np.isfinite(batch).all():
             raise ValueError("obs contains NaN or inf: clean the scan before building the state")
-        q = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(batch)})[0]
+        if batch.shape[0] == 1:
+            with self._one_lock:
+                self._one_in[...] = batch
+                self.session.run_with_iobinding(self._one_binding)
+                q = self._one_out.copy()
+        else:
+            q = self.session.run([OUTPUT_NAME], {INPUT_NAME: np.ascontiguousarray(batch)})[0]
         return q[0] if single else q
 
     def act(self, obs: np.ndarray) -> tuple[int, np.ndarray]:

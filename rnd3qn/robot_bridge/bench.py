@@ -14,7 +14,10 @@
   not), which shows how much of the scan -> cmd_vel time a core waking from idle adds.
 
 Without `--connect` the bench starts its own `rnd3qn router` on a free loopback port. Without
-`--model` it exports a randomly initialised network first (needs torch: the training host).
+`--model` it exports a randomly initialised network first (needs torch: the training host), in
+both compute dtypes (`agent.export.EXPORT_DTYPES`): the router rows run the default one, and
+inference and the back-to-back drive work are measured for each, in alternating halves so
+neither gets the quieter minute, with their ratio to the default.
 Targets: p50 scan -> cmd_vel under 2 ms, inference under 50 us.
 """
 
@@ -27,7 +30,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -81,8 +84,8 @@ class DriveBenchConfig:
         self.zenoh.validate()
 
 
-def random_model(path: Path, robot: str) -> Path:
-    """Export a randomly initialised default network (torch needed)."""
+def random_model(path: Path, robot: str, dtype: str) -> Path:
+    """Export a randomly initialised default network computing in `dtype` (torch needed)."""
     try:
         import torch
     except ImportError:
@@ -96,8 +99,15 @@ def random_model(path: Path, robot: str) -> Path:
     torch.manual_seed(0)
     config, task = preset("rnd3qn"), TaskConfig()
     export_onnx(build_network(config, task), path, config=config, task=task, robot=robot,
-                training_steps=0)  # fmt: skip
+                training_steps=0, dtype=dtype)  # fmt: skip
     return path
+
+
+def _dtypes() -> tuple[str, ...]:
+    """The compute dtypes of the random network, the default first."""
+    from rnd3qn.agent.export import DEFAULT_DTYPE, EXPORT_DTYPES
+
+    return (DEFAULT_DTYPE, *(d for d in EXPORT_DTYPES if d != DEFAULT_DTYPE))
 
 
 def percentiles(samples: list[float]) -> dict[str, float]:
@@ -112,8 +122,8 @@ def percentiles(samples: list[float]) -> dict[str, float]:
     }
 
 
-def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
-    """Seconds per `q_values` call on one state, as percentiles in microseconds."""
+def inference_latency(model: Path, robot: str, count: int) -> list[float]:
+    """Microseconds per `q_values` call on one state, one sample per call."""
     policy, task = load_policy(model, robot)
     rng = np.random.default_rng(0)
     states = rng.uniform(0.2, 3.5, size=(256, task.state_size)).astype(np.float32)
@@ -125,12 +135,12 @@ def inference_latency(model: Path, robot: str, count: int) -> dict[str, float]:
         start = time.perf_counter()
         policy.q_values(state)
         times.append((time.perf_counter() - start) * 1e6)
-    return percentiles(times)
+    return times
 
 
 def decision_latency(
     model: Path, robot: str, count: int, period: float, prewarm: float = 0.0
-) -> dict[str, float]:
+) -> list[float]:
     """The drive's own work per scan (decode scan and odom, resample, state, inference, encode
     cmd_vel), µs, with `period` s of idle before each one (0: back to back), the last `prewarm`
     s of it after a warm-up (`Driver.warm_up`, as the drive runs it). On a VM, a core that
@@ -156,7 +166,19 @@ def decision_latency(
         assert decision is not None
         command_payload(decision)
         times.append((time.perf_counter() - start) * 1e6)
-    return percentiles(times[10:])
+    return times[10:]
+
+
+def alternating(
+    measure: Callable[[Path, int], list[float]], models: dict[str, Path], count: int
+) -> dict[str, dict[str, float]]:
+    """Percentiles of `measure(model, n)` per named model, `count` samples each, taken in two
+    alternating halves (so no model gets the quieter minute of a shared machine)."""
+    samples: dict[str, list[float]] = {name: [] for name in models}
+    for half in (count // 2, count - count // 2):
+        for name, model in models.items():
+            samples[name] += measure(model, half)
+    return {name: percentiles(values) for name, values in samples.items()}
 
 
 def echo_responder(session: SessionConfig, conn: Connection) -> None:
@@ -274,20 +296,35 @@ def main(argv: list[str]) -> int:
     cfg = parse(DriveBenchConfig, argv, "rnd3qn bench drive", __doc__.splitlines()[0])
     with tempfile.TemporaryDirectory() as tmp:
         try:
-            model = cfg.model or random_model(Path(tmp) / "random.onnx", cfg.robot)
+            models = (
+                {"model": cfg.model}
+                if cfg.model
+                else {
+                    dtype: random_model(Path(tmp) / f"random-{dtype}.onnx", cfg.robot, dtype)
+                    for dtype in _dtypes()
+                }
+            )
         except ValueError as exc:
             print(f"rnd3qn bench drive: error: {exc}", file=sys.stderr)
             return 2
+        main_name = next(iter(models))
+        model = models[main_name]
         connect = cfg.zenoh.connect[0] if cfg.zenoh.connect else None
         with router_endpoint(connect) as endpoint:
             session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
-            inference = inference_latency(model, cfg.robot, cfg.inferences)
+            inferences = alternating(
+                lambda m, n: inference_latency(m, cfg.robot, n), models, cfg.inferences
+            )
+            back_to_back = alternating(
+                lambda m, n: decision_latency(m, cfg.robot, n, 0.0), models, cfg.scans
+            )
+            inference = inferences[main_name]
             period = 1.0 / cfg.rate
             decision = {
-                "back_to_back": decision_latency(model, cfg.robot, cfg.scans, 0.0),
-                "idle_between": decision_latency(model, cfg.robot, cfg.scans, period),
-                "idle_warmed_up": decision_latency(
-                    model, cfg.robot, cfg.scans, period, DEFAULT_PREWARM
+                "back_to_back": back_to_back[main_name],
+                "idle_between": percentiles(decision_latency(model, cfg.robot, cfg.scans, period)),
+                "idle_warmed_up": percentiles(
+                    decision_latency(model, cfg.robot, cfg.scans, period, DEFAULT_PREWARM)
                 ),
             }
             echo = percentiles(loop_latency(cfg, session, echo_child(session), cfg.scans))
@@ -300,22 +337,32 @@ def main(argv: list[str]) -> int:
                     samples += loop_latency(cfg, session, responder, half)
             loop, cold = percentiles(warmed), percentiles(unwarmed)
     idle = f"idle {1e3 * period:g} ms before"
+    labels = {"model": ""} if cfg.model else {name: f", {name} graph" for name in models}
     rows = [
         ["scan -> cmd_vel (router)", "ms", loop["p50"], loop["p99"], loop["mean"], loop["count"],
          f"p50 < {LATENCY_TARGET_MS:g}", "yes" if loop["p50"] < LATENCY_TARGET_MS else "NO"],
-        ["ONNX inference, batch 1", "us", inference["p50"], inference["p99"], inference["mean"],
-         inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
+        ["ONNX inference, batch 1" + labels[main_name], "us", inference["p50"], inference["p99"],
+         inference["mean"], inference["count"], f"p50 < {INFERENCE_TARGET_US:g}",
          "yes" if inference["p50"] < INFERENCE_TARGET_US else "NO"],
         ["scan -> cmd_vel, --prewarm 0", "ms", cold["p50"], cold["p99"], cold["mean"],
          cold["count"], "", ""],
         ["scan -> cmd_vel, echo (no decision)", "ms", echo["p50"], echo["p99"], echo["mean"],
          echo["count"], "", ""],
         *(["drive's own work, " + label, "us", d["p50"], d["p99"], d["mean"], d["count"], "", ""]
-          for label, d in (("back to back", decision["back_to_back"]),
+          for label, d in (("back to back" + labels[main_name], decision["back_to_back"]),
                            (idle, decision["idle_between"]),
                            (f"{idle}, warmed up {1e3 * DEFAULT_PREWARM:g} ms before",
                             decision["idle_warmed_up"]))),
     ]  # fmt: skip
+    for name in list(models)[1:]:  # the other dtypes, and their ratio to the default
+        for what, unit, table in (
+            ("ONNX inference, batch 1", "us", inferences),
+            ("drive's own work, back to back", "us", back_to_back),
+        ):
+            d = table[name]
+            ratio = d["p50"] / table[main_name]["p50"]
+            rows.append([what + labels[name], unit, d["p50"], d["p99"], d["mean"], d["count"],
+                         f"p50 x{ratio:.2f} of {main_name}", ""])  # fmt: skip
     print_table(
         "rnd3qn bench drive",
         ["measure", "unit", "p50", "p99", "mean", "samples", "target", "met"],
@@ -333,6 +380,9 @@ def main(argv: list[str]) -> int:
             "echo_scan_to_cmd_vel_ms": echo,
             "inference_us": inference,
             "drive_work_us": decision,
+            "model_name": main_name,
+            "inference_us_by_model": inferences,
+            "drive_work_back_to_back_us_by_model": back_to_back,
             "targets": {"scan_to_cmd_vel_p50_ms": LATENCY_TARGET_MS,
                         "inference_p50_us": INFERENCE_TARGET_US},
         },
