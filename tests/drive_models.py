@@ -43,10 +43,15 @@ def blocked_command(argv: list[str]) -> list[str]:
 
 
 def export_steering_model(
-    path: Path, robot: str = "waffle_pi", stage: int = 1, sign: Path | None = None, **task: object
+    path: Path,
+    robot: str = "waffle_pi",
+    stage: int = 1,
+    sign: Path | None = None,
+    dtype: str = "float32",
+    **task: object,
 ):
     """Export the hand-set goal-seeking network (task overrides go into its metadata), signed
-    with the `sign` key if given."""
+    with the `sign` key if given, computing in `dtype`."""
     import torch
 
     from rnd3qn.core.task import HEADING
@@ -59,7 +64,7 @@ def export_steering_model(
         out.weight[:, 0], out.weight[:, 1] = 2 * targets, -2 * targets
         out.bias[:] = -(targets**2)
 
-    return _export_hand_set(path, robot, stage, steer, task, sign)
+    return _export_hand_set(path, robot, stage, steer, task, sign, dtype)
 
 
 def export_constant_model(path: Path, action: int, robot: str = "waffle_pi", stage: int = 1):
@@ -78,6 +83,7 @@ def _export_hand_set(
     set_weights: Callable[[Any, int], None],
     task: dict[str, Any],
     sign: Path | None,
+    dtype: str = "float32",
 ) -> Any:
     """Export a dueling-free QNetwork whose parameters are zero except what `set_weights(net,
     n_actions)` sets."""
@@ -95,5 +101,12 @@ def _export_hand_set(
             p.zero_()
         set_weights(net, task_config.n_actions)
     return export_onnx(
-        net, path, config=preset("dqn"), task=task_config, robot=robot, training_steps=0, sign=sign
+        net,
+        path,
+        config=preset("dqn"),
+        task=task_config,
+        robot=robot,
+        training_steps=0,
+        sign=sign,
+        dtype=dtype,
     )

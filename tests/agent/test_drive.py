@@ -137,6 +137,24 @@ def test_driver_turns_toward_the_goal_and_stops_at_it(model: Path) -> None:
     assert driver.decisions == 3
 
 
+def test_driver_loads_float32_and_float64_models_and_decides_alike(tmp_path: Path) -> None:
+    decisions = {}
+    for dtype in ("float32", "float64"):
+        path = tmp_path / f"steer-{dtype}.onnx"
+        export_steering_model(path, "waffle_pi", dtype=dtype)
+        policy, task = load_policy(path, "waffle_pi")
+        assert policy.dtype == dtype
+        driver = Driver(policy, task, "waffle_pi", clock=Clock())
+        driver.on_scan(scan_msg())
+        actions = []
+        for goal in ((0.0, 1.5), (1.0, -0.3), (2.0, 0.0), (-1.0, -1.0), (1.0, 0.4)):
+            driver.on_odom(odom_msg())
+            driver.set_goal(*goal)
+            actions.append(driver.decide().action)
+        decisions[dtype] = actions
+    assert decisions["float32"] == decisions["float64"] == [0, 3, 2, 4, 1]
+
+
 def test_driver_stops_for_stale_sensors_obstacles_and_estop(model: Path) -> None:
     policy, task = load_policy(model, "waffle_pi")
     clock = Clock()

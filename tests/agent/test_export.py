@@ -17,7 +17,14 @@ import torch
 
 from rnd3qn.agent.checkpoint import load_learner
 from rnd3qn.agent.dqn import Learner, config_hash, preset
-from rnd3qn.agent.export import ExportReport, ParityError, export_onnx, random_states
+from rnd3qn.agent.export import (
+    FLOAT32_TOLERANCE,
+    ExportReport,
+    ParityError,
+    export_onnx,
+    parity_failure,
+    random_states,
+)
 from rnd3qn.agent.export_cli import recorded_states
 from rnd3qn.agent.learn import AlgoOptions, checkpoint_path
 from rnd3qn.agent.network import QNetwork
@@ -74,6 +81,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, ExportR
         robot="waffle_pi",
         training_steps=learner.updates,
         states=obs[:10],
+        dtype="float64",
     )
     return learner, report
 
@@ -120,6 +128,7 @@ def test_parity_within_1e_5_absolute_on_recorded_and_random_states(
         robot="waffle_pi",
         training_steps=learner.updates,
         states=recorded,
+        dtype="float64",
     )
     assert report.states_checked == 512 + 256 and report.max_abs_error <= TOLERANCE
     parity = json.loads(report.metadata["parity"])
@@ -257,7 +266,13 @@ def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
     path = tmp_path / "policy.onnx"
     path.write_bytes(b"previous model")
     export = functools.partial(
-        export_onnx, learner.online, path, config=learner.config, task=task, training_steps=0
+        export_onnx,
+        learner.online,
+        path,
+        config=learner.config,
+        task=task,
+        training_steps=0,
+        dtype="float64",
     )
     with pytest.raises(ParityError, match="not written"):
         export(robot="burger", tolerance=0.0)
@@ -267,6 +282,85 @@ def test_parity_failure_writes_nothing(tmp_path: Path) -> None:
         export(robot="kobuki")
     with pytest.raises(ValueError, match="tolerance"):
         export(robot="burger", tolerance=-1.0)
+    with pytest.raises(ValueError, match="dtype must be one of float32, float64"):
+        export(robot="burger", dtype="float16")
+
+
+@pytest.mark.parametrize("q_scale", [1.0, 40.0])
+def test_float32_export_picks_torchs_greedy_action_on_recorded_and_random_states(
+    trained: tuple[Learner, np.ndarray], q_scale: float, tmp_path: Path
+) -> None:
+    learner, recorded = trained
+    net = copy.deepcopy(learner.online)
+    with torch.no_grad():
+        for layer in (net.advantage[-1], net.value[-1]):
+            layer.weight.mul_(q_scale)
+            layer.bias.mul_(q_scale)
+    path = tmp_path / "policy.onnx"
+    report = export_onnx(
+        net,
+        path,
+        config=learner.config,
+        task=learner.task,
+        robot="waffle_pi",
+        training_steps=learner.updates,
+        states=recorded,
+        dtype="float32",
+    )
+    policy = OnnxPolicy(path)
+    assert report.dtype == policy.dtype == policy.metadata["compute_dtype"] == "float32"
+    parity = json.loads(policy.metadata["parity"])
+    assert parity["dtype"] == "float32" and parity["greedy_agreement"] == report.greedy_agreement
+    assert parity["max_abs_error"] == report.max_abs_error and parity["states"] == 768
+    # The test's own check on the recorded states and 2,000 fresh random ones: the greedy
+    # action is torch's (float64) wherever the two best Q-values are not within rounding.
+    states = np.concatenate([recorded, random_states(2000, learner.task, np.random.default_rng(9))])
+    expected = float64_q(net, states)
+    # Batch 1 (the drive's pre-bound call) and a batch may round differently in float32.
+    one_by_one = np.stack([policy.q_values(s) for s in states[:300]])
+    batched = policy.q_values(states)
+    assert batched.dtype == one_by_one.dtype == np.float32
+    error = float(np.abs(batched - expected).max())
+    scale = float(np.abs(expected).max())
+    bound = FLOAT32_TOLERANCE * max(1.0, scale)
+    assert 0 < error <= bound and np.abs(one_by_one - expected[:300]).max() <= bound
+    top_two = np.sort(expected, axis=1)[:, -2:]
+    decided = top_two[:, 1] - top_two[:, 0] > 2 * error
+    agree = np.argmax(batched, axis=1) == np.argmax(expected, axis=1)
+    assert agree[decided].all() and decided.mean() > 0.99
+    assert [policy.act(s)[0] for s in states[:50]] == np.argmax(expected[:50], axis=1).tolist()
+    if q_scale > 1.0:
+        assert report.max_abs_q >= 256 and report.max_abs_error > TOLERANCE  # float32 rounding
+
+
+def test_float32_graph_computes_in_float32_and_is_refused_with_a_wrong_dtype_claim(
+    trained: tuple[Learner, np.ndarray], tmp_path: Path
+) -> None:
+    learner, _ = trained
+    path = tmp_path / "policy.onnx"
+    export_onnx(learner.online, path, config=learner.config, task=learner.task,
+                robot="waffle_pi", training_steps=1, dtype="float32")  # fmt: skip
+    model = onnx.load(str(path))
+    assert model.graph.output[0].type.tensor_type.elem_type == onnx.TensorProto.FLOAT
+    weights = [t for t in model.graph.initializer if t.name.startswith("net.")]
+    assert weights and {t.data_type for t in weights} == {onnx.TensorProto.FLOAT}
+    for prop in model.metadata_props:
+        if prop.key == "compute_dtype":
+            prop.value = "float64"
+    lying = tmp_path / "lying.onnx"
+    onnx.save(model, str(lying))
+    with pytest.raises(PolicyError, match=r"tensor\(double\) \(float64\)"):
+        OnnxPolicy(lying, verify_digest=False)
+
+
+def test_float32_parity_check_holds_the_error_and_the_greedy_action() -> None:
+    passing = {"max_abs_error": 2e-4, "max_abs_q": 300.0, "greedy_disagreements": 0}
+    assert parity_failure(passing, "float32", 1e-5) is None
+    assert "allowed 1e-05" in str(parity_failure(passing, "float64", 1e-5))
+    too_far = {**passing, "max_abs_error": 0.05}
+    assert "allowed 0.03 in float32" in str(parity_failure(too_far, "float32", 1e-5))
+    flipped = {**passing, "greedy_disagreements": 3}
+    assert "greedy action on 3 states" in str(parity_failure(flipped, "float32", 1e-5))
 
 
 def test_policy_runs_without_torch(exported: tuple[Learner, ExportReport]) -> None:
