@@ -34,7 +34,7 @@ import dataclasses
 import json
 import math
 import sys
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,7 +43,7 @@ import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy
 from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
-from rnd3qn.simulator.episodes import EpisodeSet
+from rnd3qn.simulator.episodes import Episode, EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
 from rnd3qn.wire.session import SessionArgs, SessionConfig
@@ -204,16 +204,19 @@ def run_episode_set(
     lidar_noise: float | None = None,
     dropout: float = 0.0,
     latency: int = 0,
+    planner: Callable[[Episode], Callable[[np.ndarray, float], int]] | None = None,
 ) -> list[EvalEpisode]:
     """Run every episode of `episodes` to its end on `worlds` parallel worlds; one result per
     episode, in the set's order.
 
     `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0), asked for
-    every world at once (rows of worlds that are not driving are ignored). World w runs the
-    episodes `episodes.shares(worlds)[w]`, one after the other, each from its own start at
-    t = 0 with its own random streams, so the results are the same for any number of worlds.
-    `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency` (decisions)
-    are the sim-to-real probes.
+    every world at once (rows of worlds that are not driving are ignored). A `planner` instead
+    (a privileged baseline, e.g. `agent.oracle.OraclePlanner`) makes a controller per episode,
+    `planner(episode)(true pose (x, y, yaw), sim time) -> action`, asked per driving world.
+    World w runs the episodes `episodes.shares(worlds)[w]`, one after the other, each from its
+    own start at t = 0 with its own random streams, so the results are the same for any number
+    of worlds. `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency`
+    (decisions) are the sim-to-real probes.
     """
     from rnd3qn.simulator.batch import BatchWorld
 
@@ -231,7 +234,8 @@ def run_episode_set(
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
     sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
-    sim.reset()
+    sensors = sim.reset()
+    controls: list[Callable[[np.ndarray, float], int] | None] = [None] * worlds
     # Dropout draws from each episode's own stream, so a dropout run sees the same goals and
     # noise as a clean one, whichever world runs it.
     drop_rngs = [np.random.default_rng(0)] * worlds
@@ -253,6 +257,8 @@ def run_episode_set(
             running[w] = shares[w][next_of[w]]
             next_of[w] += 1
             drop_rngs[w] = np.random.default_rng([episodes.episodes[running[w]].seed, 0xD50])
+            if planner is not None:
+                controls[w] = planner(episodes.episodes[running[w]])
         sim.place(ids, [episodes.episodes[running[w]] for w in ids])
         placed = np.zeros(worlds, dtype=bool)
         placed[ids] = True
@@ -276,7 +282,12 @@ def run_episode_set(
     for _ in range(longest * (task.timeout + 2) + 10):
         stepped = (running >= 0) & ~placed
         actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
-        if stepped.any():
+        if stepped.any() and planner is not None:
+            for w in np.flatnonzero(stepped):
+                control = controls[w]
+                assert control is not None
+                actions[w] = control(sensors.true_pose[w], float(sensors.sim_time[w]))
+        elif stepped.any():
             actions = np.asarray(act(states), dtype=np.int64)
         if latency:
             pending[:, fresh] = actions[fresh]
@@ -358,15 +369,17 @@ def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
     return TaskConfig(stage=stage, **fields)
 
 
-def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
+def profile_stage(policy: OnnxPolicy | None, world: World | None, stage: int | None) -> int:
     """The stage whose reward profile scores an evaluation: `stage` if given, else the world's
-    own stage number, else the stage the model was trained on."""
+    own stage number, else the stage the model was trained on (stage 1 for a planner)."""
     if stage is not None:
         return stage
     if world is not None:
         digits = world.name.removeprefix("stage")
         if world.name.startswith("stage") and digits in ("1", "2", "3", "4"):
             return int(digits)
+    if policy is None:
+        return 1
     return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
 
 

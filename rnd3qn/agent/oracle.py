@@ -9,12 +9,14 @@ simulator (`steady_twists`, measured in MuJoCo, e.g. (0.150, 0), (0.149, +-0.751
 The search is breadth-first over decisions in space-time: layer k holds the poses
 (x, y, heading) reachable after k decisions without coming closer than `clearance` to a static
 obstacle or to a mover at any of `substeps` instants of each decision, thinned to one pose per
-(`cell` m, `cell` m, `heading_bins`) bin per layer; the first layer with a pose within
-`goal_radius` of the goal gives the plan (fewest decisions). With `survive` > 0 a pose only
-counts once it has also driven `survive` more decisions without a collision after arriving
-(every action moves forward, so a robot that arrives must keep driving). The search gives up
-after `horizon` decisions (**choice**: 150, 30 s, several periods of either stage-3 ring, so
-a crossing not found by then is not there).
+(`cell` m, `cell` m, `heading_bins`) bin per layer and to the `beam` poses nearest the goal;
+the first layer with a pose within `goal_radius` of the goal gives the plan (fewest
+decisions). The thinning and the beam make it incomplete: a plan it finds is real (executed
+below), one it misses may exist, so the success it scores is a lower bound of the ceiling.
+With `survive` > 0 a pose only counts once it has also driven `survive` more decisions
+without a collision after arriving (every action moves forward, so a robot that arrives must
+keep driving). The search gives up after `horizon` decisions (**choice**: 150, 30 s, several
+periods of either stage-3 ring, so a crossing not found by then is not there).
 
 Executed in the simulator (`agent.evaluate.run_episode_set(..., planner=OraclePlanner(...))`),
 the plan is followed open loop while the true pose stays within `replan_distance` /
@@ -28,6 +30,8 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -35,6 +39,9 @@ from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.task import TaskConfig, action_to_twist
 from rnd3qn.simulator.episodes import Episode
 from rnd3qn.simulator.worlds import World, stage
+
+if TYPE_CHECKING:
+    from rnd3qn.agent.evaluate import EvalEpisode, EvalSummary
 
 Control = Callable[[np.ndarray, float], int]
 """An episode's controller: (true pose (x, y, yaw), sim time s) -> action index."""
@@ -86,9 +93,12 @@ class OraclePlanner:
     decision_dt: float
     """Seconds per decision (the simulator's)."""
     clearance: float
-    """Closest allowed approach of the robot's centre to any obstacle surface, m."""
+    """Closest allowed approach of the robot's centre (`offset` ahead of its pose) to any
+    obstacle surface, m."""
     goal_radius: float
     """Arrival: the centre within this of the goal, m (a little inside the task's rule)."""
+    offset: float = 0.0
+    """Where the centre of the robot's body is, m ahead of the pose (negative: behind)."""
     survive: int = 0
     """Collision-free decisions required after arriving (0: arriving is enough)."""
     horizon: int = 150
@@ -99,6 +109,9 @@ class OraclePlanner:
     """Heading bins of the per-layer thinning."""
     substeps: int = 3
     """Collision-check instants per decision (its end included)."""
+    beam: int = 6000
+    """Poses kept per layer at most, those nearest the goal: the search is then not complete,
+    so its ceiling is a lower bound (**choice**, a full layer holds up to ~300,000 poses)."""
     replan_distance: float = 0.03
     """Replan when the true position is this far from the planned one, m."""
     replan_heading: float = 0.08
@@ -120,20 +133,27 @@ class OraclePlanner:
         cls, world: World, robot: str, task: TaskConfig, decision_dt: float = 0.2, **options: float
     ) -> OraclePlanner:
         """A planner for `robot` driving `task`'s actions: clearance = the circle around its
-        footprint plus 1 cm, arrival 3 cm inside the task's goal distance."""
+        chassis box (centred on it) and wheels plus 1 cm, arrival 3 cm inside the task's goal
+        distance."""
         spec = robot_spec(robot)
-        half_length, half_width = spec.footprint[0] / 2, spec.footprint[1] / 2
+        half_x, half_y = spec.base_box_size[0] / 2, spec.base_box_size[1] / 2
+        wheel_y = spec.wheel_separation / 2 + spec.wheel_width / 2
+        wheel_x = abs(spec.base_box_x) + spec.wheel_radius  # the axle is at the pose
+        body = max(math.hypot(half_x, half_y), math.hypot(wheel_x, wheel_y))
         return cls(
             world,
             steady_twists(robot, task),
             decision_dt,
-            clearance=math.hypot(half_length, half_width) + 0.01,
+            clearance=body + 0.01,
             goal_radius=task.goal_distance - 0.03,
+            offset=spec.base_box_x,
             **options,  # type: ignore[arg-type]
         )
 
-    def _free(self, x: np.ndarray, y: np.ndarray, t: float) -> np.ndarray:
-        """Which centre positions keep `clearance` from everything at time t."""
+    def _free(self, x: np.ndarray, y: np.ndarray, h: np.ndarray, t: float) -> np.ndarray:
+        """Which poses keep the robot's centre `clearance` from everything at time t."""
+        x = x + self.offset * np.cos(h)
+        y = y + self.offset * np.sin(h)
         i = np.clip(np.rint((x - self._origin[0]) / self._grid_step).astype(np.int64), 0,
                     self._static.shape[0] - 1)  # fmt: skip
         j = np.clip(np.rint((y - self._origin[1]) / self._grid_step).astype(np.int64), 0,
@@ -162,8 +182,8 @@ class OraclePlanner:
             for a, (v, omega) in enumerate(self.twists):
                 ok = np.ones(len(x), dtype=bool)
                 for f in fractions:
-                    px, py, _ = _arc(x, y, h, v, omega, f * self.decision_dt)
-                    ok &= self._free(px, py, t + f * self.decision_dt)
+                    px, py, ph = _arc(x, y, h, v, omega, f * self.decision_dt)
+                    ok &= self._free(px, py, ph, t + f * self.decision_dt)
                 nx, ny, nh = _arc(x[ok], y[ok], h[ok], v, omega, self.decision_dt)
                 xs.append(nx)
                 ys.append(ny)
@@ -178,16 +198,17 @@ class OraclePlanner:
             arrived = (since < 0) & ((nx - gx) ** 2 + (ny - gy) ** 2 < self.goal_radius**2)
             since = np.where(since >= 0, since + 1, np.where(arrived, 0, -1))
             nh = np.remainder(nh + math.pi, math.tau) - math.pi
-            key = np.stack(
-                [
-                    np.floor(nx / self.cell),
-                    np.floor(ny / self.cell),
-                    np.floor((nh + math.pi) / math.tau * self.heading_bins),
-                    since,
-                ],
-                axis=1,
-            )
-            _, keep = np.unique(key, axis=0, return_index=True)
+            # One pose per bin and layer (bins as one integer key: a 1-D unique is fast).
+            ix = np.floor((nx - self._origin[0]) / self.cell).astype(np.int64)
+            iy = np.floor((ny - self._origin[1]) / self.cell).astype(np.int64)
+            ih = np.floor((nh + math.pi) / math.tau * self.heading_bins).astype(np.int64)
+            key = ((ix * 1024 + iy) * (self.heading_bins + 1) + ih) * (self.survive + 2) + since + 1
+            _, keep = np.unique(key, return_index=True)
+            if len(keep) > self.beam:
+                # Beyond the beam, the poses nearest the goal go on (arrived ones first).
+                distance = np.hypot(nx[keep] - gx, ny[keep] - gy)
+                score = np.where(since[keep] >= 0, -1.0 - since[keep], distance)
+                keep = keep[np.argpartition(score, self.beam)[: self.beam]]
             x, y, h, after = nx[keep], ny[keep], nh[keep], since[keep]
             layers.append((x, y, h, parent[keep], action[keep]))
             done = np.flatnonzero(after == self.survive)
@@ -230,3 +251,31 @@ class OraclePlanner:
             return int(plan[step, 0])  # type: ignore[index]
 
         return control
+
+
+def evaluate_oracle(
+    world: World,
+    episodes: int,
+    seed: int,
+    robot: str,
+    *,
+    survive: int = 0,
+    stage: int | None = None,
+    worlds: int = 4,
+    csv_path: Path | None = None,
+) -> tuple[EvalSummary, list[EvalEpisode]]:
+    """The oracle on `rnd3qn eval`'s fixed episode set of `world` (`episodes` drawn with
+    `seed`), executed in the simulator; `stage` picks the reward profile (see
+    `agent.evaluate.profile_stage`)."""
+    from rnd3qn.agent.evaluate import profile_stage, run_episode_set, summarize, write_csv
+    from rnd3qn.simulator.episodes import draw_episodes
+
+    chosen = draw_episodes(world, episodes, seed)
+    profile = profile_stage(None, world, stage)
+    task = TaskConfig.for_stage(profile)
+    planner = OraclePlanner.for_robot(world, robot, task, survive=survive)
+    done = run_episode_set(None, task, chosen, robot, worlds, planner=planner)
+    if csv_path is not None:
+        write_csv(done, csv_path)
+    name = "oracle" if survive == 0 else f"oracle, surviving {survive} decisions after arriving"
+    return summarize(done, profile, name, world.name, seed), done

@@ -154,6 +154,9 @@ class OnnxPolicy:
         self._one_binding.bind_ortvalue_input(INPUT_NAME, self._one_values[0])
         self._one_binding.bind_ortvalue_output(OUTPUT_NAME, self._one_values[1])
         self._one_lock = threading.Lock()
+        self.bind_single = True
+        """Run one state through the pre-bound buffers (off: `InferenceSession.run`, as before
+        them; `rnd3qn bench drive` compares the two)."""
         if verify_digest or trust is not None:
             self._check_integrity(data, verify_digest, trust)
 
@@ -223,7 +226,7 @@ class OnnxPolicy:
             )
         if not np.isfinite(batch).all():
             raise ValueError("obs contains NaN or inf: clean the scan before building the state")
-        if batch.shape[0] == 1:
+        if batch.shape[0] == 1 and self.bind_single:
             with self._one_lock:
                 self._one_in[...] = batch
                 self.session.run_with_iobinding(self._one_binding)

@@ -8,7 +8,8 @@
   half the scans, twice, alternating.
 - the same with an echo process in place of the drive (decode the scan, answer with a zero
   cmd_vel): the floor under scan -> cmd_vel, i.e. the router's and the codec's share;
-- ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it;
+- ONNX inference at batch 1: `OnnxPolicy.q_values` on one state, as the drive calls it (its
+  pre-bound IOBinding), and a bare `InferenceSession.run` on the same model for comparison;
 - the drive's own work per scan in this process (decoding, resampling, state, inference,
   encoding), back to back and with the scan period of idle before each (warmed up before, or
   not), which shows how much of the scan -> cmd_vel time a core waking from idle adds.
@@ -30,7 +31,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
@@ -122,18 +123,21 @@ def percentiles(samples: list[float]) -> dict[str, float]:
     }
 
 
-def inference_latency(model: Path, robot: str, count: int) -> list[float]:
-    """Microseconds per `q_values` call on one state, one sample per call."""
+def inference_latency(model: Path, robot: str, count: int, bound: bool = True) -> list[float]:
+    """Microseconds per `q_values` call on one state, one sample per call; with `bound` off,
+    through `InferenceSession.run` instead of the pre-bound IOBinding (as before it)."""
     policy, task = load_policy(model, robot)
+    policy.bind_single = bound
+    run = policy.q_values
     rng = np.random.default_rng(0)
     states = rng.uniform(0.2, 3.5, size=(256, task.state_size)).astype(np.float32)
     for state in states[:50]:  # warm-up
-        policy.q_values(state)
+        run(state)
     times = []
     for k in range(count):
         state = states[k % len(states)]
         start = time.perf_counter()
-        policy.q_values(state)
+        run(state)
         times.append((time.perf_counter() - start) * 1e6)
     return times
 
@@ -170,14 +174,14 @@ def decision_latency(
 
 
 def alternating(
-    measure: Callable[[Path, int], list[float]], models: dict[str, Path], count: int
+    measure: Callable[[str, int], list[float]], names: Sequence[str], count: int
 ) -> dict[str, dict[str, float]]:
-    """Percentiles of `measure(model, n)` per named model, `count` samples each, taken in two
-    alternating halves (so no model gets the quieter minute of a shared machine)."""
-    samples: dict[str, list[float]] = {name: [] for name in models}
+    """Percentiles of `measure(name, n)` per name, `count` samples each, taken in two
+    alternating halves (so no variant gets the quieter minute of a shared machine)."""
+    samples: dict[str, list[float]] = {name: [] for name in names}
     for half in (count // 2, count - count // 2):
-        for name, model in models.items():
-            samples[name] += measure(model, half)
+        for name in names:
+            samples[name] += measure(name, half)
     return {name: percentiles(values) for name, values in samples.items()}
 
 
@@ -312,11 +316,18 @@ def main(argv: list[str]) -> int:
         connect = cfg.zenoh.connect[0] if cfg.zenoh.connect else None
         with router_endpoint(connect) as endpoint:
             session = dataclasses.replace(cfg.zenoh, connect=(endpoint,))
+            unbound = {f"{name}, unbound": path for name, path in models.items()}
             inferences = alternating(
-                lambda m, n: inference_latency(m, cfg.robot, n), models, cfg.inferences
+                lambda name, n: inference_latency(
+                    {**models, **unbound}[name], cfg.robot, n, bound=name in models
+                ),
+                [*models, *unbound],
+                cfg.inferences,
             )
             back_to_back = alternating(
-                lambda m, n: decision_latency(m, cfg.robot, n, 0.0), models, cfg.scans
+                lambda name, n: decision_latency(models[name], cfg.robot, n, 0.0),
+                list(models),
+                cfg.scans,
             )
             inference = inferences[main_name]
             period = 1.0 / cfg.rate
@@ -354,15 +365,17 @@ def main(argv: list[str]) -> int:
                            (f"{idle}, warmed up {1e3 * DEFAULT_PREWARM:g} ms before",
                             decision["idle_warmed_up"]))),
     ]  # fmt: skip
-    for name in list(models)[1:]:  # the other dtypes, and their ratio to the default
-        for what, unit, table in (
-            ("ONNX inference, batch 1", "us", inferences),
-            ("drive's own work, back to back", "us", back_to_back),
-        ):
-            d = table[name]
-            ratio = d["p50"] / table[main_name]["p50"]
-            rows.append([what + labels[name], unit, d["p50"], d["p99"], d["mean"], d["count"],
-                         f"p50 x{ratio:.2f} of {main_name}", ""])  # fmt: skip
+    # The other dtypes and the unbound calls, each with its ratio to the default.
+    comparisons = [(name, "ONNX inference, batch 1", inferences) for name in list(models)[1:]]
+    comparisons += [(name, "InferenceSession.run, batch 1", inferences) for name in unbound]
+    comparisons += [(name, "drive's own work, back to back", back_to_back)
+                    for name in list(models)[1:]]  # fmt: skip
+    labels.update({f"{name}, unbound": labels[name] + ", unbound" for name in models})
+    for name, what, table in comparisons:
+        d = table[name]
+        ratio = d["p50"] / table[main_name]["p50"]
+        rows.append([what + labels[name], "us", d["p50"], d["p99"], d["mean"], d["count"],
+                     f"p50 x{ratio:.2f} of {main_name}", ""])  # fmt: skip
     print_table(
         "rnd3qn bench drive",
         ["measure", "unit", "p50", "p99", "mean", "samples", "target", "met"],
