@@ -24,7 +24,10 @@ probability) and action latency (the action chosen at decision t is applied at d
 an episode applies its first choice at once).
 
 `rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
-(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options).
+(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options). `rnd3qn eval --planner
+oracle --world W` scores the oracle of `agent.oracle` on the same episode set a model gets:
+the ceiling of a world with movers (`--survive N`: arrivals it can also survive for N
+decisions).
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -431,8 +434,14 @@ def evaluate(
 class EvalConfig:
     """`rnd3qn eval`: greedy evaluation episodes (one goal each) of an exported model."""
 
-    model: Path
-    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train`."""
+    model: Path | None = None
+    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train` (or --planner)."""
+    planner: Literal["oracle"] | None = None
+    """Instead of a model: the oracle planner (agent/oracle.py), which knows the movers'
+    future, on the same episodes."""
+    survive: int = 0
+    """With --planner oracle: count only arrivals it can drive on from for this many decisions
+    without a collision."""
     stage: int | None = None
     """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
     world's stage, else the model's)."""
@@ -479,7 +488,13 @@ class EvalConfig:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         if self.worlds < 1:
             raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
-        if not self.model.is_file():
+        if (self.model is None) == (self.planner is None):
+            raise ValueError("give either --model M.onnx or --planner oracle")
+        if self.planner is not None and (self.realtime or self.trust is not None):
+            raise ValueError("--planner runs in process and has no model: drop --realtime/--trust")
+        if self.survive < 0 or (self.survive and self.planner is None):
+            raise ValueError(f"--survive N (>= 0) goes with --planner oracle, got {self.survive}")
+        if self.model is not None and not self.model.is_file():
             raise ValueError(f"model file {str(self.model)!r} does not exist")
         if self.trust is not None and not self.trust.is_file():
             raise ValueError(f"--trust {str(self.trust)!r} does not exist")
@@ -496,28 +511,38 @@ def main(argv: list[str]) -> int:
         return benchmark_main(argv)
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
-        if cfg.trust is not None:  # the signature, before either way of running the model
-            OnnxPolicy(cfg.model, trust=cfg.trust)
-        if cfg.realtime:
-            from rnd3qn.agent.rehearsal import rehearse  # imports this module: no top-level import
+        if cfg.model is None:
+            from rnd3qn.agent.oracle import evaluate_oracle
 
-            summary, episodes = rehearse(
-                cfg.model,
-                1 if cfg.stage is None else cfg.stage,
-                cfg.episodes,
-                cfg.zenoh,
-                robot=cfg.robot,
-                seed=cfg.seed,
-                pace=cfg.pace,
-            )
-            if cfg.csv is not None:
-                write_csv(episodes, cfg.csv)
-        else:
-            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
-            summary, _ = evaluate(
-                cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
-                world=cfg.world, first_goal=cfg.first_goal,
+            summary, _ = evaluate_oracle(
+                arena_of(1 if cfg.stage is None else cfg.stage, cfg.world), cfg.episodes,
+                cfg.seed, cfg.robot or "waffle_pi", survive=cfg.survive, stage=cfg.stage,
+                worlds=cfg.worlds, csv_path=cfg.csv,
             )  # fmt: skip
+        else:
+            if cfg.trust is not None:  # the signature, before either way of running the model
+                OnnxPolicy(cfg.model, trust=cfg.trust)
+            if cfg.realtime:
+                # rehearsal imports this module: no top-level import
+                from rnd3qn.agent.rehearsal import rehearse
+
+                summary, episodes = rehearse(
+                    cfg.model,
+                    1 if cfg.stage is None else cfg.stage,
+                    cfg.episodes,
+                    cfg.zenoh,
+                    robot=cfg.robot,
+                    seed=cfg.seed,
+                    pace=cfg.pace,
+                )
+                if cfg.csv is not None:
+                    write_csv(episodes, cfg.csv)
+            else:
+                stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
+                summary, _ = evaluate(
+                    cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
+                    world=cfg.world, first_goal=cfg.first_goal,
+                )  # fmt: skip
     except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
         return 2
