@@ -109,7 +109,7 @@ class OraclePlanner:
     """Heading bins of the per-layer thinning."""
     substeps: int = 3
     """Collision-check instants per decision (its end included)."""
-    beam: int = 6000
+    beam: int = 2000
     """Poses kept per layer at most, those nearest the goal: the search is then not complete,
     so its ceiling is a lower bound (**choice**, a full layer holds up to ~300,000 poses)."""
     replan_distance: float = 0.03
@@ -133,18 +133,20 @@ class OraclePlanner:
         cls, world: World, robot: str, task: TaskConfig, decision_dt: float = 0.2, **options: float
     ) -> OraclePlanner:
         """A planner for `robot` driving `task`'s actions: clearance = the circle around its
-        chassis box (centred on it) and wheels plus 1 cm, arrival 3 cm inside the task's goal
-        distance."""
+        chassis box (centred on it) and wheels, or the task's collision range from the lidar if
+        that is more, plus 2 cm (a mover moves up to 3 cm between two checked instants at
+        0.5 rad/s); arrival 3 cm inside the task's goal distance."""
         spec = robot_spec(robot)
         half_x, half_y = spec.base_box_size[0] / 2, spec.base_box_size[1] / 2
         wheel_y = spec.wheel_separation / 2 + spec.wheel_width / 2
         wheel_x = abs(spec.base_box_x) + spec.wheel_radius  # the axle is at the pose
         body = max(math.hypot(half_x, half_y), math.hypot(wheel_x, wheel_y))
+        lidar = task.collision_distance + abs(spec.lidar_x - spec.base_box_x)
         return cls(
             world,
             steady_twists(robot, task),
             decision_dt,
-            clearance=body + 0.01,
+            clearance=max(body, lidar) + 0.02,
             goal_radius=task.goal_distance - 0.03,
             offset=spec.base_box_x,
             **options,  # type: ignore[arg-type]

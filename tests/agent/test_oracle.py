@@ -1,0 +1,100 @@
+"""The oracle planner: through a rotating ring's gap to the goal behind it, executed in MuJoCo."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from rnd3qn.agent.evaluate import run_episode_set
+from rnd3qn.agent.oracle import OraclePlanner, steady_twists
+from rnd3qn.core.task import TaskConfig
+from rnd3qn.simulator.episodes import explicit_episodes
+from rnd3qn.simulator.worlds import (
+    GoalList,
+    MovingCylinder,
+    Pose2D,
+    RotationMotion,
+    World,
+    arena_walls,
+)
+
+RING_RADIUS = 0.8
+RING_SPEED = 0.2
+"""rad/s: the gap, behind the robot at t = 0, faces the goal after pi / 0.2 = 15.7 s."""
+
+
+def ring_world() -> World:
+    """Ten places 36 degrees apart on a 0.8 m ring about the origin, cylinders on all but the two
+    at 180 and 216 degrees: 0.19 m between neighbours (a wall for any TurtleBot3), a 1.0 m gap."""
+    movers = tuple(
+        MovingCylinder(
+            0.15,
+            RotationMotion(
+                (0.0, 0.0),
+                (RING_RADIUS * math.cos(a), RING_RADIUS * math.sin(a)),
+                RING_SPEED,
+            ),
+        )
+        for a in np.radians(np.arange(0, 360, 36))
+        if not 170 < math.degrees(a) < 220
+    )
+    return World(
+        name="gap-ring",
+        boxes=arena_walls((4.0, 4.0)),
+        cylinders=(),
+        movers=movers,
+        spawn=Pose2D(0.0, 0.0, 0.0),
+        goals=GoalList((1.5, 0.0), ((1.5, 0.0), (-1.5, 0.0))),
+        bounds=(-2.0, 2.0, -2.0, 2.0),
+    )
+
+
+@pytest.mark.parametrize("robot", ["burger", "waffle_pi"])
+def test_oracle_goes_through_the_moving_gap_without_a_collision_in_mujoco(robot: str) -> None:
+    world = ring_world()
+    task = TaskConfig.for_stage(3)
+    episodes = explicit_episodes(world, [(Pose2D(0.0, 0.0, 0.0), (1.5, 0.0))])
+    planner = OraclePlanner.for_robot(world, robot, task)
+
+    # The plan crosses the ring where the gap is at that moment (centred at 198 degrees at
+    # t = 0, turning with the ring).
+    plan = planner.plan(np.zeros(3), 0.0, (1.5, 0.0))
+    assert plan is not None and len(plan) * planner.decision_dt > 1.5 / 0.15
+    k = int(np.argmax(np.hypot(plan[:, 1], plan[:, 2]) >= RING_RADIUS))
+    crossing = math.atan2(plan[k, 2], plan[k, 1])
+    gap = math.radians(198.0) + RING_SPEED * (k + 1) * planner.decision_dt
+    # Its neighbours are centred 54 degrees either side of the gap centre.
+    assert abs(math.remainder(crossing - gap, math.tau)) < math.radians(45.0)
+
+    # Executed in MuJoCo: the task's own rules (contact or a range under 0.13 m is a
+    # collision) score it a success.
+    (oracle,) = run_episode_set(None, task, episodes, robot, 1, planner=planner)
+    assert oracle.outcome == "success", oracle
+    # Driving straight at the goal meets the ring instead.
+    (straight,) = run_episode_set(
+        lambda states: np.full(len(states), 2), task, episodes, robot, 1
+    )
+    assert straight.outcome == "collision"
+
+
+def test_steady_twists_are_the_firmware_clamped_actions() -> None:
+    task = TaskConfig()
+    twists = steady_twists("waffle_pi", task)
+    commanded = task.action_table
+    # Straight and gentle turns are reached; the hard turns lose speed to the wheel clamp.
+    assert twists[1:4] == pytest.approx(commanded[1:4], abs=0.01)
+    assert twists[0, 1] == pytest.approx(-twists[4, 1], abs=0.01)
+    assert 0.9 < twists[0, 1] < commanded[0, 1] and twists[0, 0] < commanded[0, 0]
+
+
+def test_oracle_gives_up_when_the_goal_is_walled_off() -> None:
+    world = ring_world()
+    task = TaskConfig.for_stage(3)
+    planner = OraclePlanner.for_robot(world, "burger", task, horizon=40)
+    # Within 8 s the gap never reaches the goal's side: no plan, and the controller drives on.
+    assert planner.plan(np.zeros(3), 0.0, (1.5, 0.0)) is None
+    episode = explicit_episodes(world, [(Pose2D(0.0, 0.0, 0.0), (1.5, 0.0))]).episodes[0]
+    control = planner(episode)
+    assert control(np.zeros(3), 0.0) == (task.n_actions - 1) // 2
