@@ -119,7 +119,7 @@ def main(argv: list[str]) -> int:
         return 2
     signed = ", signed" if cfg.sign is not None else ""
     print(
-        f"wrote {report.path}{signed}: {report.dtype}, greedy action as torch's (float64) on "
+        f"wrote {report.path}{signed}: {report.dtype} graph, parity: greedy action as torch's on "
         f"{report.greedy_agreement:.2%} of {report.states_checked} states ({report.near_ties} "
         f"near ties), max |dQ| {report.max_abs_error:.2e} (max |Q| {report.max_abs_q:.3g}), "
         f"{report.metadata['training_steps']} updates, "

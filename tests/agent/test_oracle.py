@@ -73,9 +73,7 @@ def test_oracle_goes_through_the_moving_gap_without_a_collision_in_mujoco(robot:
     (oracle,) = run_episode_set(None, task, episodes, robot, 1, planner=planner)
     assert oracle.outcome == "success", oracle
     # Driving straight at the goal meets the ring instead.
-    (straight,) = run_episode_set(
-        lambda states: np.full(len(states), 2), task, episodes, robot, 1
-    )
+    (straight,) = run_episode_set(lambda states: np.full(len(states), 2), task, episodes, robot, 1)
     assert straight.outcome == "collision"
 
 
