@@ -75,8 +75,8 @@ rounding and far below anything a wrong graph would give."""
 EXPORT_DTYPES = ("float32", "float64")
 """Compute dtypes an export can have (metadata `compute_dtype`)."""
 DEFAULT_DTYPE = "float32"
-"""The default compute dtype (docs/benchmarks.md, "float32 or float64": the drive's decision
-measured with both)."""
+"""The default compute dtype: the faster graph in `rnd3qn bench drive` (docs/benchmarks.md,
+"ONNX compute dtype and per-call overhead")."""
 PARITY_KEY = "parity"
 """Metadata key of the parity measured at export (JSON; informational, not required to load)."""
 

@@ -12,7 +12,7 @@ the policy must not steal cores from the lidar and bridge processes, and a 28-64
 gains nothing from threads. One state at a time (the drive's call) runs through an IOBinding
 whose input and output are bound once to buffers of this object: that skips the per-call
 conversion of `InferenceSession.run` and takes a third off a float32 call (docs/benchmarks.md,
-"ONNX per-call overhead", also for what did not help).
+"ONNX compute dtype and per-call overhead", also for what did not help).
 """
 
 from __future__ import annotations
