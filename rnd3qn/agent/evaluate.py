@@ -24,16 +24,20 @@ probability) and action latency (the action chosen at decision t is applied at d
 an episode applies its first choice at once).
 
 `rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
-(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options).
+(agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options). `rnd3qn eval --planner
+oracle --world W` scores the oracle of `agent.oracle` on the same episode set a model gets:
+the ceiling of a world with movers (`--survive N`: arrivals it can also survive for N
+decisions).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -57,7 +61,7 @@ from rnd3qn.core.task import (
     action_to_twist,
     pool_scans,
 )
-from rnd3qn.simulator.episodes import EpisodeSet
+from rnd3qn.simulator.episodes import Episode, EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
 from rnd3qn.wire.session import SessionArgs, SessionConfig
@@ -97,16 +101,19 @@ def run_episode_set(
     lidar_noise: float | None = None,
     dropout: float = 0.0,
     latency: int = 0,
+    planner: Callable[[Episode], Callable[[np.ndarray, float], int]] | None = None,
 ) -> list[EvalEpisode]:
     """Run every episode of `episodes` to its end on `worlds` parallel worlds; one result per
     episode, in the set's order.
 
     `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0), asked for
-    every world at once (rows of worlds that are not driving are ignored). World w runs the
-    episodes `episodes.shares(worlds)[w]`, one after the other, each from its own start at
-    t = 0 with its own random streams, so the results are the same for any number of worlds.
-    `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency` (decisions)
-    are the sim-to-real probes.
+    every world at once (rows of worlds that are not driving are ignored). A `planner` instead
+    (a privileged baseline, e.g. `agent.oracle.OraclePlanner`) makes a controller per episode,
+    `planner(episode)(true pose (x, y, yaw), sim time) -> action`, asked per driving world.
+    World w runs the episodes `episodes.shares(worlds)[w]`, one after the other, each from its
+    own start at t = 0 with its own random streams, so the results are the same for any number
+    of worlds. `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency`
+    (decisions) are the sim-to-real probes.
     """
     from rnd3qn.simulator.batch import BatchWorld
 
@@ -124,7 +131,8 @@ def run_episode_set(
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
     sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
-    sim.reset()
+    sensors = sim.reset()
+    controls: list[Callable[[np.ndarray, float], int] | None] = [None] * worlds
     # Dropout draws from each episode's own stream, so a dropout run sees the same goals and
     # noise as a clean one, whichever world runs it.
     drop_rngs = [np.random.default_rng(0)] * worlds
@@ -146,6 +154,8 @@ def run_episode_set(
             running[w] = shares[w][next_of[w]]
             next_of[w] += 1
             drop_rngs[w] = np.random.default_rng([episodes.episodes[running[w]].seed, 0xD50])
+            if planner is not None:
+                controls[w] = planner(episodes.episodes[running[w]])
         sim.place(ids, [episodes.episodes[running[w]] for w in ids])
         placed = np.zeros(worlds, dtype=bool)
         placed[ids] = True
@@ -171,7 +181,12 @@ def run_episode_set(
     for _ in range(longest * (task.timeout + 2) + 10):
         stepped = (running >= 0) & ~placed
         actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
-        if stepped.any():
+        if stepped.any() and planner is not None:
+            for w in np.flatnonzero(stepped):
+                control = controls[w]
+                assert control is not None
+                actions[w] = control(sensors.true_pose[w], float(sensors.sim_time[w]))
+        elif stepped.any():
             actions = np.asarray(act(states), dtype=np.int64)
         # The state holds the action chosen, as on the robot, whatever latency delays it.
         history.record(ranges, actions, stepped)
@@ -282,10 +297,16 @@ def evaluate(
 class EvalConfig:
     """`rnd3qn eval`: greedy evaluation episodes (one goal each) of an exported model."""
 
-    model: Path
-    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train`."""
+    model: Path | None = None
+    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train` (or --planner)."""
+    planner: Literal["oracle"] | None = None
+    """Instead of a model: the oracle planner (agent/oracle.py), which knows the movers'
+    future, on the same episodes."""
+    survive: int = 0
+    """With --planner oracle: count only arrivals it can drive on from for this many decisions
+    without a collision."""
     stage: Stage | None = None
-    """Stage to evaluate on (default 1); with --world, only the reward profile (default: the
+    """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
     world's stage, else the model's)."""
     world: str | None = None
     """A world instead of a stage: stage1..stage4, corridor, warehouse, random:SEED, or a world
@@ -326,7 +347,13 @@ class EvalConfig:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         if self.worlds < 1:
             raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
-        if not self.model.is_file():
+        if (self.model is None) == (self.planner is None):
+            raise ValueError("give either --model M.onnx or --planner oracle")
+        if self.planner is not None and (self.realtime or self.trust is not None):
+            raise ValueError("--planner runs in process and has no model: drop --realtime/--trust")
+        if self.survive < 0 or (self.survive and self.planner is None):
+            raise ValueError(f"--survive N (>= 0) goes with --planner oracle, got {self.survive}")
+        if self.model is not None and not self.model.is_file():
             raise ValueError(f"model file {str(self.model)!r} does not exist")
         if self.trust is not None and not self.trust.is_file():
             raise ValueError(f"--trust {str(self.trust)!r} does not exist")
@@ -343,23 +370,32 @@ def main(argv: list[str]) -> int:
         return benchmark_main(argv)
     cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
     try:
-        if cfg.trust is not None:  # the signature, before either way of running the model
-            OnnxPolicy(cfg.model, expect_layout=None, trust=cfg.trust)
-        stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
-        if cfg.realtime:
-            from rnd3qn.agent.rehearsal import rehearse
+        if cfg.model is None:
+            from rnd3qn.agent.oracle import evaluate_oracle
 
-            summary, episodes = rehearse(
-                cfg.model, stage, cfg.episodes, cfg.zenoh, world=cfg.world, robot=cfg.robot,
-                seed=cfg.seed, first_goal=cfg.first_goal, pace=cfg.pace,
+            summary, _ = evaluate_oracle(
+                arena_of(1 if cfg.stage is None else cfg.stage, cfg.world), cfg.episodes,
+                cfg.seed, cfg.robot or "waffle_pi", survive=cfg.survive, stage=cfg.stage,
+                worlds=cfg.worlds, csv_path=cfg.csv,
             )  # fmt: skip
-            if cfg.csv is not None:
-                write_csv(episodes, cfg.csv)
         else:
-            summary, _ = evaluate(
-                cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
-                world=cfg.world, first_goal=cfg.first_goal,
-            )  # fmt: skip
+            if cfg.trust is not None:  # the signature, before either way of running the model
+                OnnxPolicy(cfg.model, expect_layout=None, trust=cfg.trust)
+            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
+            if cfg.realtime:
+                from rnd3qn.agent.rehearsal import rehearse
+
+                summary, episodes = rehearse(
+                    cfg.model, stage, cfg.episodes, cfg.zenoh, world=cfg.world,
+                    robot=cfg.robot, seed=cfg.seed, first_goal=cfg.first_goal, pace=cfg.pace,
+                )  # fmt: skip
+                if cfg.csv is not None:
+                    write_csv(episodes, cfg.csv)
+            else:
+                summary, _ = evaluate(
+                    cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
+                    world=cfg.world, first_goal=cfg.first_goal,
+                )  # fmt: skip
     except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
         print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
         return 2

@@ -159,15 +159,17 @@ def policy_task(policy: OnnxPolicy, stage: int) -> TaskConfig:
     return task
 
 
-def profile_stage(policy: OnnxPolicy, world: World | None, stage: int | None) -> int:
+def profile_stage(policy: OnnxPolicy | None, world: World | None, stage: int | None) -> int:
     """The stage whose reward profile scores an evaluation: `stage` if given, else the world's
-    own stage number, else the stage the model was trained on."""
+    own stage number, else the stage the model was trained on (stage 1 for a planner)."""
     if stage is not None:
         return stage
     # "stage3" and its variants ("stage3_ros1") score on their stage's profile.
     named = None if world is None else re.match(r"stage([1-4])(?:_|$)", world.name)
     if named:
         return int(named[1])
+    if policy is None:
+        return 1
     return int(json.loads(policy.metadata["config"])["task"].get("stage", 2))
 
 
