@@ -414,11 +414,17 @@ class RemoteSim:
         self._seq = 0
         self.num_worlds = 0
         self.num_beams = 0
+        self.nan_is_no_return = False
+        """The sim's lidar reports no return as NaN (an LDS-02 driver does): NaN ranges pass."""
 
     def connect(self) -> Any:
         """Ask the sim what it simulates (its WorldInfo); sets `num_worlds`."""
+        from rnd3qn.wire.train import world_info_dict
+
         info = self._info.call()
         self.num_worlds, self.num_beams = int(info.num_worlds), int(info.num_beams)
+        lidar = world_info_dict(info).get("lidar", {})
+        self.nan_is_no_return = isinstance(lidar, dict) and lidar.get("no_return") == "nan"
         return info
 
     def reset(self) -> SensorBatch:
@@ -457,8 +463,8 @@ class RemoteSim:
         for name in ("odom_pose", "goal", "sim_time"):
             if not np.isfinite(getattr(sensors, name)).all():
                 raise RejectedInput("non_finite", f"reply {name} holds a non-finite value")
-        if np.isnan(sensors.ranges).any():
-            raise RejectedInput("non_finite", "reply ranges hold NaN")
+        if not self.nan_is_no_return and np.isnan(sensors.ranges).any():
+            raise RejectedInput("non_finite", "reply ranges hold NaN (the sim's lidar codes none)")
         return sensors
 
 

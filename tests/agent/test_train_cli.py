@@ -360,3 +360,20 @@ def test_bad_world_and_fault_options_are_rejected(args: list[str], message: str)
     proc = _train(*args)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 2 and message in err, err
+
+
+def test_an_lds02_sim_over_zenoh_feeds_the_learner(tmp_path: Path) -> None:
+    """An LDS-02 sim reports no return as NaN, as its driver does: the actor, told so by the
+    sim's WorldInfo, passes its replies on (a sim that codes no return otherwise still may not
+    send NaN), so the learner gets transitions and the run ends normally."""
+    run = tmp_path / "run"
+    proc = _train(
+        "--world", "generated", "--steps", "1500", "--worlds", "8", "--eval-episodes", "0",
+        "--sim.faults.lds", "lds02", "--sim.faults.dropout", "0.2", "--no-record", "--quiet",
+        "--run-dir", str(run),
+    )  # fmt: skip
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
+    assert "non_finite" not in (run / "logs" / "actor-0.log").read_text()
+    rows = (run / "learner.jsonl").read_text().splitlines()
+    assert json.loads(rows[-1])["env_steps"] >= 1500
