@@ -135,12 +135,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _run(name: str, command: Command, rest: list[str]) -> int:
-    module = importlib.import_module(command.module)
     # SIGTERM unwinds like Ctrl-C, so every `finally` runs and child processes are stopped
     # (commands on a Zenoh node install their own handlers, which set their stop event).
     main_thread = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGTERM, _interrupt) if main_thread else None
     try:
+        # Imported inside: a Ctrl-C during a slow import (torch, MuJoCo) is an interruption too.
+        module = importlib.import_module(command.module)
         return int(module.main(rest) or 0)
     except KeyboardInterrupt:
         print(f"rnd3qn {name}: interrupted", file=sys.stderr)
