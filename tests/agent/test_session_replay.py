@@ -48,6 +48,23 @@ def rehearsal(
     yield folder / "drive" / "recording.mcap", model
 
 
+def test_replay_rebuilds_a_deploy_models_history(tmp_path: Path, router_endpoint: str) -> None:
+    """A rnd3qn_deploy state (range changes, previous action, sector pooling of the full scan):
+    the replay feeds the recorded messages to the drive's own Driver, so the history is rebuilt
+    as the drive built it, and every decision agrees."""
+    from rnd3qn.agent.dqn import PRESET_TABLE
+
+    model = tmp_path / "steer_deploy.onnx"
+    export_steering_model(model, "waffle_pi", stage=1, **PRESET_TABLE["rnd3qn_deploy"].task)
+    cfg = SessionConfig(
+        connect=(router_endpoint,), namespace=f"t{uuid.uuid4().hex[:12]}", connect_timeout=5.0
+    )
+    run_rehearsal(model, 1, 2, cfg, pace=4.0, seed=3, drive_run_dir=tmp_path / "drive")
+    out = run(ReplayConfig(file=tmp_path / "drive" / "recording.mcap", model=(model,)))
+    own = _model_report(out)
+    assert own["decisions"] >= 10 and own["agreement"] == 1.0, own["first_difference"]
+
+
 def _model_report(out: dict, index: int = 0) -> dict:
     return out["models"][index]
 
