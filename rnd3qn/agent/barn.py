@@ -44,7 +44,7 @@ import numpy as np
 import tyro
 
 from rnd3qn.agent.scoring import EVAL_SEED
-from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
+from rnd3qn.core.task import StateHistory, TaskConfig, TaskTracker, action_to_twist, pool_scans
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
 
@@ -243,7 +243,7 @@ def policy_control(model: Path, task: TaskConfig) -> Callable[[BarnCase], Contro
     """Greedy ONNX policy: the action with the highest Q value."""
     from rnd3qn.agent.policy import OnnxPolicy
 
-    policy = OnnxPolicy(model)
+    policy = OnnxPolicy(model, expect_layout=None)  # `BarnRun.task` checks it
 
     def make(case: BarnCase) -> Control:
         def control(state: np.ndarray, pose: np.ndarray) -> tuple[float, float, int]:
@@ -300,15 +300,17 @@ def run_case(
         robot,
         1,
         seed=int(np.random.SeedSequence([seed, case.number]).generate_state(1)[0]),
-        lidar=LidarConfig.training(),
+        lidar=LidarConfig.for_task(task),
         threads=1,
     )
     limit = math.ceil(case.time_limit / sim.decision_dt - 1e-9)
     # The task's collision and timeout rules; success is BARN's (1 m, true position).
     rules = dataclasses.replace(task, timeout=limit, goal_distance=1e-9)
     tracker = TaskTracker(rules, 1)
+    history = StateHistory(rules, 1)  # the temporal state entries of a task that has them
     sensors = sim.reset()
-    states = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, rules)
+    ranges = pool_scans(sensors.ranges, rules)
+    states = history.states(ranges, sensors.odom_pose, sensors.goal)
     tracker.reset(states)
     xy = sensors.true_pose[0, :2].copy()
     if trail is not None:
@@ -320,7 +322,9 @@ def run_case(
         steps += 1
         v, omega, action = control(states[0], sensors.true_pose[0])
         sensors = sim.step(v, omega)
-        new = build_states(sensors.ranges, sensors.odom_pose, sensors.goal, rules)
+        history.record(ranges, np.array([action]))
+        ranges = pool_scans(sensors.ranges, rules)
+        new = history.states(ranges, sensors.odom_pose, sensors.goal)
         _, collided, truncated, _, _ = tracker.step(
             states,
             new,
@@ -380,7 +384,7 @@ class BarnRun:
         from rnd3qn.agent.policy import OnnxPolicy
         from rnd3qn.agent.scoring import policy_task
 
-        return policy_task(OnnxPolicy(self.model), 4)
+        return policy_task(OnnxPolicy(self.model, expect_layout=None), 4)
 
     @property
     def v_max(self) -> float:
@@ -516,7 +520,11 @@ def main(argv: list[str]) -> int:
         if robot is None:
             from rnd3qn.agent.policy import OnnxPolicy
 
-            robot = "waffle_pi" if cfg.model is None else OnnxPolicy(cfg.model).robot
+            robot = (
+                "waffle_pi"
+                if cfg.model is None
+                else OnnxPolicy(cfg.model, expect_layout=None).robot
+            )
         run = BarnRun(folder, cfg.model, robot, cfg.seed, cfg.pictures)
         v_max = run.v_max
         results = evaluate_barn(run, numbers, cfg.jobs)

@@ -114,7 +114,7 @@ def measure_world(model: Path, world: str, cfg: GeneraliseConfig) -> dict[str, A
 
         assert cfg.barn is not None
         folder = barn_folder(cfg.barn)
-        run = BarnRun(folder, model, OnnxPolicy(model).robot, cfg.seed)
+        run = BarnRun(folder, model, OnnxPolicy(model, expect_layout=None).robot, cfg.seed)
         results = evaluate_barn(run, list(cfg.barn_only) or world_numbers(folder), cfg.barn_jobs)
         barn = summarize(results, str(model), run.robot, run.v_max, cfg.seed)
         return {**barn.to_json(), "episodes": barn.worlds}

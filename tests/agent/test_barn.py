@@ -101,12 +101,15 @@ def test_driving_straight_into_the_wall_is_a_collision(barn: Path) -> None:
     assert result.outcome == "collision" and result.time < 15.0 and result.score == 0.0
 
 
-def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("preset_name", ["rnd3qn", "rnd3qn_deploy"])
+def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path, preset_name: str) -> None:
+    """A paper-state model, and a deploy-state one (range changes, previous action, sector
+    pooling of the 360 rays the BARN sim then casts)."""
     from rnd3qn.agent.actor import task_for
     from rnd3qn.agent.dqn import Learner, preset
     from rnd3qn.agent.export import export_onnx
 
-    dqn = preset("rnd3qn", train_start=64, replay_capacity=1_000)
+    dqn = preset(preset_name, train_start=64, replay_capacity=1_000)
     learner = Learner(dqn, task_for(4, dqn))
     model = tmp_path / "model.onnx"
     export_onnx(
