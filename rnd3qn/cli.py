@@ -30,7 +30,7 @@ COMMANDS: dict[str, Command] = {
     "sim": Command(
         "rnd3qn.simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
     ),
-    "bench": Command("rnd3qn.bench", "benchmarks: sim, wire, drive, record, fuzz"),
+    "bench": Command("rnd3qn.benchmarks", "benchmarks: sim, wire, drive, record, fuzz"),
     "drive": Command(
         "rnd3qn.agent.drive",
         "the deployed ONNX policy: scan + odom + goal in, cmd_vel out",

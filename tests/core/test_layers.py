@@ -6,9 +6,10 @@ From the bottom: `rnd3qn` itself (its version) and `rnd3qn.core` (pure numpy); `
 with the infrastructure every command uses, `rnd3qn.config` (the command-line parser) and
 `rnd3qn.processes` (child processes, used by agent, the benchmarks and the tests); then
 recordings; simulator and robot_bridge beside each other (the robot's Python has no MuJoCo);
-agent, which drives the simulator and the robot alike; at the top the command modules
-`rnd3qn.cli` and `rnd3qn.bench`. A module imports its own layer's package or a lower layer,
-never a higher one nor a peer package; no two modules import each other, however indirectly.
+agent, which drives the simulator and the robot alike; at the top the command level: the
+command modules `rnd3qn.cli` and the benchmark suites `rnd3qn.benchmarks`. A module imports its
+own layer's package or a lower layer, never a higher one nor a peer package; no two modules
+import each other, however indirectly.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("rnd3qn.recordings",),
     ("rnd3qn.simulator", "rnd3qn.robot_bridge"),
     ("rnd3qn.agent",),
-    ("rnd3qn.cli", "rnd3qn.bench"),
+    ("rnd3qn.cli", "rnd3qn.benchmarks"),
 )
 """Groups of modules, bottom first; a group is a module or a package with its submodules
 (`rnd3qn` alone is only the package's `__init__`)."""
@@ -38,23 +39,9 @@ PEERS = {("rnd3qn.wire", "rnd3qn.config"), ("rnd3qn.processes", "rnd3qn.config")
 """Imports between two groups of one layer that are in order: wire's and the supervisor's
 commands parse their arguments with rnd3qn.config."""
 
-PENDING: dict[tuple[str, str], str] = {
-    # The benchmark move (issue 15, item 3: benchmarks in one place, the lead's step). The suites
-    # still live beside what they measure, so each imports the `rnd3qn bench` runner (a command
-    # module, the top layer) and, for the drive and sim suites, the agent code they exercise.
-    ("rnd3qn.simulator.bench", "rnd3qn.bench"): "sim suite: bench runner",
-    ("rnd3qn.simulator.bench", "rnd3qn.agent.env"): "sim suite: measures the training env",
-    ("rnd3qn.simulator.wire_bench", "rnd3qn.bench"): "wire suite: bench runner",
-    ("rnd3qn.recordings.bench", "rnd3qn.bench"): "record suite: bench runner",
-    ("rnd3qn.recordings.bench", "rnd3qn.simulator.worlds"): "record suite: a stage's scans",
-    ("rnd3qn.robot_bridge.bench", "rnd3qn.bench"): "drive suite: bench runner",
-    ("rnd3qn.robot_bridge.bench", "rnd3qn.agent.drive"): "drive suite: measures the drive",
-    ("rnd3qn.robot_bridge.bench", "rnd3qn.agent.dqn"): "drive suite: a random model",
-    ("rnd3qn.robot_bridge.bench", "rnd3qn.agent.export"): "drive suite: exports it",
-    ("rnd3qn.agent.fuzz", "rnd3qn.bench"): "fuzz suite: bench runner",
-}
-"""Climbs that the moves still to come remove: (importer, imported) -> why it is there. Each
-must still exist (the test says when one is gone, so the list only shrinks)."""
+PENDING: dict[tuple[str, str], str] = {}
+"""Climbs that moves still to come remove: (importer, imported) -> why it is there. Each must
+still exist (the test says when one is gone, so the list only shrinks)."""
 
 Graph = Mapping[str, set[str]]
 

@@ -15,7 +15,7 @@ import numpy as np
 from sessiondata import session, write_session
 from zenoh_testing import clean_env
 
-from rnd3qn.recordings.bench import main as bench_main
+from rnd3qn.benchmarks.record import main as bench_main
 from rnd3qn.recordings.reader import open_recording
 from rnd3qn.recordings.session import record_command, recording_path
 from rnd3qn.wire.session import SessionConfig

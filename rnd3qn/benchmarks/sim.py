@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table
+from rnd3qn.benchmarks import emit, machine, print_table
 from rnd3qn.config import parse
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.worlds import stage

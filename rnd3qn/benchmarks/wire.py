@@ -20,11 +20,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table, router_endpoint
+from rnd3qn.benchmarks import emit, machine, print_table, router_endpoint
+from rnd3qn.benchmarks.sim import batch_rate
 from rnd3qn.config import parse
 from rnd3qn.processes import Supervisor
 from rnd3qn.simulator.batch import BatchWorld
-from rnd3qn.simulator.bench import batch_rate
 from rnd3qn.simulator.worlds import stage
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from rnd3qn.bench import emit, machine, print_table, router_endpoint
+from rnd3qn.benchmarks import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
 from rnd3qn.processes import Supervisor
 from rnd3qn.recordings.mcap_writer import Schemas, SessionWriter

@@ -1,8 +1,10 @@
 """`rnd3qn bench <suite>`: benchmarks, each measured within one run and printed as a table.
 
-Suites live beside what they measure (`simulator.bench`, `simulator.wire_bench`,
-`robot_bridge.bench`, `recordings.bench`, `agent.fuzz`); this module only dispatches, so
-`bench drive` on the robot never imports MuJoCo or torch.
+Every suite is a module of this package (`sim`, `wire`, `drive`, `record`, `fuzz`), at the
+command level: a suite imports whatever it measures. This module holds what they share (the
+machine record, the table, the JSON line, a router for the run) and imports only the standard
+library, and a suite is imported only when it runs, so `bench drive` on the robot never imports
+MuJoCo or torch.
 """
 
 from __future__ import annotations
@@ -17,11 +19,11 @@ from collections.abc import Iterator, Sequence
 from typing import Any
 
 SUITES: dict[str, str] = {
-    "sim": "rnd3qn.simulator.bench",
-    "wire": "rnd3qn.simulator.wire_bench",
-    "drive": "rnd3qn.robot_bridge.bench",
-    "record": "rnd3qn.recordings.bench",
-    "fuzz": "rnd3qn.agent.fuzz",
+    "sim": "rnd3qn.benchmarks.sim",
+    "wire": "rnd3qn.benchmarks.wire",
+    "drive": "rnd3qn.benchmarks.drive",
+    "record": "rnd3qn.benchmarks.record",
+    "fuzz": "rnd3qn.benchmarks.fuzz",
 }
 
 

@@ -14,7 +14,7 @@ from polling import wait_for
 from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
-from rnd3qn.robot_bridge.bench import main
+from rnd3qn.benchmarks.drive import main
 
 
 def test_bench_drive_reports_every_latency(

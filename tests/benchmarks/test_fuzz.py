@@ -9,8 +9,8 @@ import numpy as np
 
 from rnd3qn.agent.actor import task_for
 from rnd3qn.agent.dqn import preset
-from rnd3qn.agent.fuzz import FuzzConfig, hostile_episode, hostile_transitions, run
 from rnd3qn.agent.inbound import TaskBounds, check_episode, check_transitions
+from rnd3qn.benchmarks.fuzz import FuzzConfig, hostile_episode, hostile_transitions, run
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import RejectedInput, WireError, decode
 from rnd3qn.wire.train import Transitions

@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from rnd3qn.agent.inbound import EpisodeLedger
-from rnd3qn.bench import emit, machine, print_table, router_endpoint
+from rnd3qn.benchmarks import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
 from rnd3qn.core.task import Stage
 from rnd3qn.processes import Supervisor

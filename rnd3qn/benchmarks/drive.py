@@ -41,7 +41,7 @@ import numpy as np
 import zenoh
 
 from rnd3qn.agent.drive import DEFAULT_PREWARM, Driver, command_payload, load_policy
-from rnd3qn.bench import emit, machine, print_table, router_endpoint
+from rnd3qn.benchmarks import emit, machine, print_table, router_endpoint
 from rnd3qn.config import parse
 from rnd3qn.core.task import TaskConfig
 from rnd3qn.processes import Supervisor
