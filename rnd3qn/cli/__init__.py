@@ -152,7 +152,3 @@ def _run(name: str, command: Command, rest: list[str]) -> int:
 
 def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt
-
-
-if __name__ == "__main__":
-    sys.exit(main())
