@@ -680,25 +680,3 @@ def write_report(
 
 def _seed(result: dict[str, Any]) -> int:
     return int(result["spec"]["seed"])
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn ablate`."""
-    from rnd3qn.config import parse
-
-    cfg = parse(AblateConfig, argv, "rnd3qn ablate", __doc__)
-    try:
-        if cfg.job is not None:
-            raw = json.loads(cfg.job.read_text())
-            spec = JobSpec(**{**raw, "robust": tuple(raw["robust"])})
-            run_job(spec, cfg.job.parent)
-            return 0
-        if cfg.report_only:
-            _, profile, runs, curves = plan(cfg)
-            write_report(runs, cfg.out, curves, cfg.notes, cfg.profile_text, profile)
-            print(f"rnd3qn ablate: results in {cfg.out}", file=sys.stderr)
-            return 0
-        return run_ablation(cfg)
-    except (RuntimeError, ValueError) as exc:
-        print(f"rnd3qn ablate: error: {exc}", file=sys.stderr)
-        return 1

@@ -599,7 +599,7 @@ def install_weights(actor: Actor, update: PolicyUpdate) -> None:
     )
 
 
-def _log(cfg: ActConfig, text: str) -> None:
+def actor_log(cfg: ActConfig, text: str) -> None:
     print(f"actor {cfg.actor_id}: {text}", file=sys.stderr, flush=True)
 
 
@@ -607,10 +607,10 @@ def _wait(node: Any, what: str, ready: Any, cfg: ActConfig) -> bool:
     """Block until `ready()` or the node stops (False); says once what it waits for."""
     if ready():
         return True
-    _log(cfg, f"waiting for {what}")
+    actor_log(cfg, f"waiting for {what}")
     while not node.stop.is_set():
         if ready():
-            _log(cfg, f"{what}: back")
+            actor_log(cfg, f"{what}: back")
             return True
         node.stop.wait(0.05)
     return False
@@ -652,7 +652,7 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                 node.stop.wait(0.5)
                 continue
             except (TimeoutError, RuntimeError) as exc:
-                _log(cfg, f"sim {cfg.sim_id} not ready: {exc}")
+                actor_log(cfg, f"sim {cfg.sim_id} not ready: {exc}")
                 node.stop.wait(0.5)
                 continue
             while not node.stop.is_set():
@@ -670,7 +670,7 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                             node.stop.wait(0.2)
                             continue
                         except (TimeoutError, RuntimeError) as exc:
-                            _log(cfg, f"no weights yet ({exc})")
+                            actor_log(cfg, f"no weights yet ({exc})")
                             node.stop.wait(0.2)
                             continue
                 if cfg.max_backlog is not None and slot.backlog > cfg.max_backlog:
@@ -693,7 +693,7 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                     actor.drain()
                     break
                 except (TimeoutError, RuntimeError) as exc:
-                    _log(cfg, f"lost sim {cfg.sim_id}: {exc}")
+                    actor_log(cfg, f"lost sim {cfg.sim_id}: {exc}")
                     actor.drain()  # those steps' worlds restart; their streams break cleanly
                     break
                 steps += 1
@@ -712,23 +712,3 @@ def run_actor(cfg: ActConfig, node: Any, dqn: DQNConfig) -> int:
                 transitions_pub.put(batch.to_msg())
         del declared
     return 0
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn act`."""
-    from rnd3qn.agent.dqn import preset
-    from rnd3qn.config import parse
-    from rnd3qn.wire.session import run_node
-
-    cfg = parse(ActConfig, argv, "rnd3qn act", __doc__)
-    torch.set_num_threads(1)
-    dqn = preset(cfg.preset)
-    started = time.monotonic()
-
-    def body(node: Any) -> int:
-        _log(cfg, f"driving sim {cfg.sim_id}, stage {cfg.stage}, namespace {node.keys.ns}")
-        code = run_actor(cfg, node, dqn)
-        _log(cfg, f"stopped after {time.monotonic() - started:.1f} s; {node.drops}")
-        return code
-
-    return run_node(cfg.zenoh, "actor", cfg.actor_id, body)

@@ -25,7 +25,6 @@ cannot share one batch); `--jobs` processes split the worlds, with identical res
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import multiprocessing
 import os
@@ -38,12 +37,9 @@ import tempfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
 
 import numpy as np
-import tyro
 
-from rnd3qn.agent.scoring import EVAL_SEED
 from rnd3qn.core.task import TaskConfig, TaskTracker, action_to_twist, build_states
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
@@ -446,106 +442,3 @@ def evaluate_barn(run: BarnRun, numbers: Sequence[int], jobs: int = 1) -> list[B
         parts = pool.starmap(run_worlds, shares)
     by_world = {r.world: r for part in parts for r in part}
     return [by_world[n] for n in numbers]
-
-
-@dataclass
-class BarnConfig:
-    """`rnd3qn eval --benchmark barn DIR`: the BARN worlds, one episode each."""
-
-    benchmark: Literal["barn"]
-    """The benchmark to run (only barn)."""
-    directory: Annotated[Path, tyro.conf.Positional, tyro.conf.arg(metavar="DIR")]
-    """The folder with barn-*.tar.xz (or an extracted BARN folder)."""
-    model: Path | None = None
-    """The `.onnx` model to evaluate (or --planner)."""
-    planner: bool = False
-    """Run the privileged A*-then-pure-pursuit baseline instead of a model."""
-    robot: str | None = None
-    """Robot to simulate (default: the model's, waffle_pi for the planner)."""
-    seed: int = EVAL_SEED
-    """Seed of the lidar noise (each world its own stream); `rnd3qn eval`'s default."""
-    only: tuple[int, ...] = ()
-    """Run only these world numbers (default: every world in the folder)."""
-    jobs: int = 2
-    """Processes to split the worlds over (results do not depend on it)."""
-    cache: Path | None = None
-    """Where the archive is extracted (default ~/.cache/rnd3qn/barn)."""
-    json: bool = False
-    """Print one JSON object (summary and worlds) instead of the table."""
-    csv: Path | None = None
-    """Write one CSV row per world here."""
-    pictures: Path | None = None
-    """Write a top view of each world with the driven path here (barn_N.png)."""
-
-    def validate(self) -> None:
-        """ValueError naming the first bad value."""
-        if self.planner == (self.model is not None):
-            raise ValueError("give either --model M.onnx or --planner")
-        if self.model is not None and not self.model.is_file():
-            raise ValueError(f"model file {str(self.model)!r} does not exist")
-        if not self.directory.is_dir():
-            raise ValueError(f"BARN folder {str(self.directory)!r} does not exist")
-        if self.jobs < 1:
-            raise ValueError(f"--jobs must be >= 1, got {self.jobs}")
-        if self.pictures is not None and not (
-            os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY")
-        ):
-            raise ValueError("--pictures on a headless machine needs MUJOCO_GL=egl (or osmesa)")
-        if self.robot is not None:
-            from rnd3qn.core.robots import robot_spec
-
-            robot_spec(self.robot)
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn eval --benchmark barn DIR ...`."""
-    from rnd3qn.agent.policy import PolicyError
-    from rnd3qn.config import parse
-
-    cfg = parse(BarnConfig, argv, "rnd3qn eval --benchmark", __doc__.splitlines()[0])
-    try:
-        folder = barn_folder(cfg.directory, cfg.cache)
-        available = world_numbers(folder)
-        missing = sorted(set(cfg.only) - set(available))
-        if missing:
-            raise ValueError(f"--only: no BARN world {missing} in {folder}")
-        numbers = list(cfg.only) or available
-        if not numbers:
-            raise ValueError(f"{folder}: no BARN worlds")
-        robot = cfg.robot
-        if robot is None:
-            from rnd3qn.agent.policy import OnnxPolicy
-
-            robot = "waffle_pi" if cfg.model is None else OnnxPolicy(cfg.model).robot
-        run = BarnRun(folder, cfg.model, robot, cfg.seed, cfg.pictures)
-        v_max = run.v_max
-        results = evaluate_barn(run, numbers, cfg.jobs)
-    except (PolicyError, ValueError) as exc:
-        print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
-        return 2
-    controller = "planner" if cfg.planner else str(cfg.model)
-    summary = summarize(results, controller, robot, v_max, cfg.seed)
-    if cfg.csv is not None:
-        from rnd3qn.agent.scoring import write_csv
-
-        write_csv(results, cfg.csv, BarnResult)
-    if cfg.json:
-        print(
-            json.dumps(
-                {"summary": summary.to_json(), "worlds": [dataclasses.asdict(r) for r in results]},
-                sort_keys=True,
-            )
-        )
-        return 0
-    for r in results:
-        print(
-            f"world {r.world:3d}: {r.outcome:<9} {r.time:7.1f} s (optimal {r.optimal_time:5.1f} "
-            f"s, limit {r.time_limit:6.1f} s)  score {r.score:.3f}"
-        )
-    print(
-        f"BARN, {summary.worlds} worlds, {controller} on {robot} (v_max {v_max:g} m/s): "
-        f"success {summary.success_rate:.1%}, collision {summary.collision_rate:.1%}, timeout "
-        f"{summary.timeout_rate:.1%}; mean time {summary.mean_time:.1f} s "
-        f"({summary.mean_time_ratio:.2f} x optimal) over successes; score {summary.score:.3f}"
-    )
-    return 0

@@ -38,7 +38,6 @@ import itertools
 import json
 import math
 import statistics
-import sys
 import threading
 import time
 from collections import deque
@@ -50,7 +49,6 @@ from typing import Any, Protocol
 import numpy as np
 
 from rnd3qn.agent.policy import OnnxPolicy, PolicyError
-from rnd3qn.config import parse
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from rnd3qn.core.task import (
@@ -62,13 +60,13 @@ from rnd3qn.core.task import (
     resample_scan,
     state_layout,
 )
-from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
+from rnd3qn.recordings.session import RecordArgs, RecordOptions
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import RejectedInput, decode, encode, validate_point
 from rnd3qn.wire.keys import Keys
 from rnd3qn.wire.ratelog import RateLimitedLog
-from rnd3qn.wire.session import Flow, Node, SessionArgs, SessionConfig, run_node
+from rnd3qn.wire.session import Flow, Node, SessionArgs, SessionConfig
 
 DECISION_PERIOD = 0.2
 """Seconds between decisions: the LDS scan period (5 Hz), also the rate of stop commands."""
@@ -594,42 +592,3 @@ class DriveConfig:
             )
         self.zenoh.validate()
         self.rec.validate()
-
-
-def main(argv: list[str]) -> int:
-    """Run the driver until SIGINT/SIGTERM; 2 for a bad option or a refused model."""
-    cfg = parse(DriveConfig, argv, "rnd3qn drive", __doc__.splitlines()[0])
-    try:
-        policy, task = load_policy(
-            cfg.model,
-            cfg.robot,
-            linear_speed=cfg.linear_speed,
-            angular_step=cfg.angular_step,
-            n_actions=cfg.n_actions,
-            trust=cfg.trust,
-        )
-    except PolicyError as exc:
-        print(f"rnd3qn drive: error: {exc}", file=sys.stderr)
-        return 2
-    driver = configured_driver(policy, task, cfg)
-
-    def body(node: Node) -> int:
-        # Recording starts before the drive subscribes, so that the file holds every message the
-        # drive decided on: `rnd3qn replay` rebuilds its decisions from them.
-        with recording(node, cfg.rec.recording_dir("drive"), cfg, model=cfg.model):
-            drive = DriveNode(node, driver, prewarm=cfg.prewarm)
-            drive.log(
-                f"model {cfg.model.name} ({policy.robot}, stage {policy.metadata['stage']}, "
-                f"{policy.training_steps} updates), namespace {node.keys.ns}"
-            )
-            if driver.resample != task.resample_mode:
-                drive.log(
-                    f"--resample {driver.resample}: the model was trained with "
-                    f"{task.resample_mode} (its task's {task.pooling!r} pooling); its beams now "
-                    "read otherwise than in training"
-                )
-            drive.run(node.stop)
-        drive.log(f"{driver.decisions} decisions, {drive.warm_ups} warm-ups; {node.drops}")
-        return 0
-
-    return run_node(cfg.zenoh, "drive", "0", body)

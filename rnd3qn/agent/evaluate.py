@@ -33,11 +33,9 @@ decisions).
 from __future__ import annotations
 
 import dataclasses
-import sys
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
@@ -52,9 +50,7 @@ from rnd3qn.agent.scoring import (
     summarize,
     write_csv,
 )
-from rnd3qn.core.robots import RobotName
 from rnd3qn.core.task import (
-    Stage,
     StateHistory,
     TaskConfig,
     TaskTracker,
@@ -64,7 +60,6 @@ from rnd3qn.core.task import (
 from rnd3qn.simulator.episodes import Episode, EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
-from rnd3qn.wire.session import SessionArgs, SessionConfig
 
 
 def run_episodes(
@@ -291,122 +286,3 @@ def evaluate(
     if csv_path is not None:
         write_csv(done, csv_path)
     return summarize(done, profile, str(model), chosen.world.name, chosen.seed), done
-
-
-@dataclass
-class EvalConfig:
-    """`rnd3qn eval`: greedy evaluation episodes (one goal each) of an exported model."""
-
-    model: Path | None = None
-    """The `.onnx` file written by `rnd3qn export` or `rnd3qn train` (or --planner)."""
-    planner: Literal["oracle"] | None = None
-    """Instead of a model: the oracle planner (agent/oracle.py), which knows the movers'
-    future, on the same episodes."""
-    survive: int = 0
-    """With --planner oracle: count only arrivals it can drive on from for this many decisions
-    without a collision."""
-    stage: Stage | None = None
-    """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
-    world's stage, else the model's)."""
-    world: str | None = None
-    """A world instead of a stage: stage1..stage4, corridor, warehouse, random:SEED, or a world
-    file (.yaml, e.g. one `rnd3qn world import` wrote)."""
-    episodes: int = 100
-    """Number of evaluation episodes (the fixed set drawn from world, seed and this count)."""
-    worlds: int = 16
-    """Worlds run in parallel (speed only: the results are the same for any number)."""
-    seed: int = EVAL_SEED
-    """Seed of the episode set: starts, goals and lidar noise (`rnd3qn train` uses the same)."""
-    first_goal: bool = False
-    """Make the world's fixed first goal (ROBOTIS (0.6, 0), from the spawn) episode 0."""
-    robot: RobotName | None = None
-    """Robot to simulate (default: the one in the model's metadata)."""
-    json: bool = False
-    """Print the summary as one JSON object instead of a table."""
-    csv: Path | None = None
-    """Write one CSV row per episode here."""
-    trust: Path | None = None
-    """A certificate (e.g. lab-pki/ca.pem): refuse a model not signed with its key."""
-    realtime: bool = False
-    """Rehearsal: run the same episodes with `rnd3qn drive` against `rnd3qn sim --realtime`
-    through the router (--connect), exactly over the robot's topics, instead of in process."""
-    pace: float = 1.0
-    """With --realtime: sim seconds per wall second (above 1 rehearses faster than real time)."""
-    zenoh: SessionArgs = dataclasses.field(default_factory=SessionConfig)
-
-    def validate(self) -> None:
-        """ValueError naming the first bad value."""
-        from rnd3qn.simulator.worlds import resolve_world
-
-        if not self.pace > 0:
-            raise ValueError(f"--pace must be > 0, got {self.pace}")
-        self.zenoh.validate()
-        if self.world is not None:
-            resolve_world(self.world)  # a bad name or file fails here, listing the choices
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.worlds < 1:
-            raise ValueError(f"--worlds must be >= 1, got {self.worlds}")
-        if (self.model is None) == (self.planner is None):
-            raise ValueError("give either --model M.onnx or --planner oracle")
-        if self.planner is not None and (self.realtime or self.trust is not None):
-            raise ValueError("--planner runs in process and has no model: drop --realtime/--trust")
-        if self.survive < 0 or (self.survive and self.planner is None):
-            raise ValueError(f"--survive N (>= 0) goes with --planner oracle, got {self.survive}")
-        if self.model is not None and not self.model.is_file():
-            raise ValueError(f"model file {str(self.model)!r} does not exist")
-        if self.trust is not None and not self.trust.is_file():
-            raise ValueError(f"--trust {str(self.trust)!r} does not exist")
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn eval`."""
-    from rnd3qn.agent.policy import PolicyError
-    from rnd3qn.config import parse
-
-    if any(arg == "--benchmark" or arg.startswith("--benchmark=") for arg in argv):
-        from rnd3qn.agent.barn import main as benchmark_main
-
-        return benchmark_main(argv)
-    cfg = parse(EvalConfig, argv, "rnd3qn eval", __doc__)
-    try:
-        if cfg.model is None:
-            from rnd3qn.agent.oracle import evaluate_oracle
-
-            summary, _ = evaluate_oracle(
-                arena_of(1 if cfg.stage is None else cfg.stage, cfg.world), cfg.episodes,
-                cfg.seed, cfg.robot or "waffle_pi", survive=cfg.survive, stage=cfg.stage,
-                worlds=cfg.worlds, csv_path=cfg.csv,
-            )  # fmt: skip
-        else:
-            if cfg.trust is not None:  # the signature, before either way of running the model
-                OnnxPolicy(cfg.model, expect_layout=None, trust=cfg.trust)
-            stage = 1 if cfg.stage is None and cfg.world is None else cfg.stage
-            if cfg.realtime:
-                from rnd3qn.agent.rehearsal import rehearse
-
-                summary, episodes = rehearse(
-                    cfg.model, stage, cfg.episodes, cfg.zenoh, world=cfg.world,
-                    robot=cfg.robot, seed=cfg.seed, first_goal=cfg.first_goal, pace=cfg.pace,
-                )  # fmt: skip
-                if cfg.csv is not None:
-                    write_csv(episodes, cfg.csv)
-            else:
-                summary, _ = evaluate(
-                    cfg.model, stage, cfg.episodes, cfg.worlds, cfg.seed, cfg.robot, cfg.csv,
-                    world=cfg.world, first_goal=cfg.first_goal,
-                )  # fmt: skip
-    except (PolicyError, ValueError, RuntimeError, TimeoutError) as exc:
-        print(f"rnd3qn eval: error: {exc}", file=sys.stderr)
-        return 2
-    if cfg.json:
-        print(summary.to_json())
-    else:
-        print(
-            f"{summary.episodes} episodes on {summary.world or f'stage {summary.stage}'} (seed "
-            f"{summary.seed}): success "
-            f"{summary.success_rate:.1%}, collision {summary.collision_rate:.1%}, timeout "
-            f"{summary.timeout_rate:.1%}; per reached goal {summary.mean_steps:.1f} steps, "
-            f"{summary.mean_path_length:.2f} m"
-        )
-    return 0

@@ -231,23 +231,3 @@ class GeneraliseConfig:
             from rnd3qn.agent.barn import barn_folder
 
             barn_folder(self.barn)
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn generalise`."""
-    from rnd3qn.agent.policy import PolicyError
-    from rnd3qn.config import parse
-
-    cfg = parse(GeneraliseConfig, argv, "rnd3qn generalise", __doc__)
-    try:
-        policies = parse_policies(cfg.policy)
-        store = ResultStore(cfg.results)
-        measure(cfg, policies, store)
-    except (PolicyError, ValueError) as exc:
-        print(f"rnd3qn generalise: error: {exc}", file=sys.stderr)
-        return 2
-    text = table(cfg, policies, store)
-    if cfg.markdown is not None:
-        cfg.markdown.write_text(text + "\n")
-    print(text)
-    return 0

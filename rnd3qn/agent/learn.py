@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from rnd3qn.agent.dqn import DQNConfig, Learner, training_config
 from rnd3qn.agent.inbound import (
@@ -565,20 +564,3 @@ def run_learner(cfg: LearnConfig, node: Any, learner: Learner, resumed: bool) ->
                 flush=True,
             )
     return 0
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn learn`."""
-    from rnd3qn.config import parse
-    from rnd3qn.wire.session import run_node
-
-    cfg = parse(LearnConfig, argv, "rnd3qn learn", __doc__, LearnConfig(algo=training_config(argv)))
-    torch.set_num_threads(1)
-    try:
-        learner, resumed = open_learner(cfg.algo, cfg.stage, cfg.run_dir, cfg.resume)
-    except ValueError as exc:  # CheckpointError: one line, as for a bad flag
-        print(f"rnd3qn learn: error: {exc}", file=sys.stderr, flush=True)
-        return 2
-    return run_node(
-        cfg.zenoh, "learner", cfg.learner_id, lambda node: run_learner(cfg, node, learner, resumed)
-    )

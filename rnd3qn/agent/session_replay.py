@@ -35,7 +35,6 @@ import dataclasses
 import hashlib
 import json
 import math
-import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -54,8 +53,7 @@ from rnd3qn.agent.drive import (
     load_policy,
     parse_goal,
 )
-from rnd3qn.agent.policy import OnnxPolicy, PolicyError
-from rnd3qn.config import parse
+from rnd3qn.agent.policy import OnnxPolicy
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.task import ResampleMode, TaskConfig, resample_scan
 from rnd3qn.recordings.reader import (
@@ -833,7 +831,7 @@ def run(cfg: ReplayConfig, limits: ReadLimits | None = None) -> dict[str, Any]:
     return out
 
 
-def _sensor_lines(s: dict[str, Any]) -> Iterable[str]:
+def sensor_lines(s: dict[str, Any]) -> Iterable[str]:
     yield f"sensor report against {s['reference']}: {s['json']}, {s['png']}"
     yield (
         f"  {s['scans']} scans of {s['beams']} beams, no return {100 * s['no_return_share']:.1f} %,"
@@ -851,20 +849,3 @@ def _sensor_lines(s: dict[str, Any]) -> Iterable[str]:
         yield f"  scans {scan['rate_hz']:.2f} Hz, jitter {1000 * scan['jitter_s']:.1f} ms"
     if odom["rate_hz"] is not None:
         yield f"  odometry {odom['rate_hz']:.2f} Hz"
-
-
-def main(argv: list[str]) -> int:
-    """Print the replay report; 2 for a bad option, an unreadable recording or a refused model."""
-    cfg = parse(ReplayConfig, argv, PROG, __doc__.splitlines()[0])
-    try:
-        out = run(cfg)
-    except (RecordingError, PolicyError, ValueError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
-        return 2
-    if "models" in out:
-        for line in summary_lines(out):
-            print(line)
-    if "sensor_report" in out:
-        for line in _sensor_lines(out["sensor_report"]):
-            print(line)
-    return 0

@@ -1,30 +1,20 @@
-"""`rnd3qn bench <suite>`: benchmarks, each measured within one run and printed as a table.
+"""The benchmarks of `rnd3qn bench <suite>`, each measured within one run, printed as a table.
 
 Every suite is a module of this package (`sim`, `wire`, `drive`, `record`, `fuzz`), at the
 command level: a suite imports whatever it measures. This module holds what they share (the
 machine record, the table, the JSON line, a router for the run) and imports only the standard
-library, and a suite is imported only when it runs, so `bench drive` on the robot never imports
-MuJoCo or torch.
+library; `rnd3qn.cli.bench` imports a suite only when it runs, so `bench drive` on the robot
+never imports MuJoCo or torch.
 """
 
 from __future__ import annotations
 
 import contextlib
-import importlib
 import json
 import platform
-import sys
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
-
-SUITES: dict[str, str] = {
-    "sim": "rnd3qn.benchmarks.sim",
-    "wire": "rnd3qn.benchmarks.wire",
-    "drive": "rnd3qn.benchmarks.drive",
-    "record": "rnd3qn.benchmarks.record",
-    "fuzz": "rnd3qn.benchmarks.fuzz",
-}
 
 
 def machine() -> dict[str, Any]:
@@ -88,15 +78,3 @@ def router_endpoint(connect: str | None) -> Iterator[str]:
     with Supervisor(None, "rnd3qn bench") as router:
         router.start_router(endpoint)
         yield endpoint
-
-
-def main(argv: list[str]) -> int:
-    if not argv or argv[0] in ("-h", "--help"):
-        names = ", ".join(SUITES)
-        print(f"usage: rnd3qn bench <suite> [options]   suites: {names}")
-        return 0 if argv else 2
-    name = argv[0]
-    if name not in SUITES:
-        print(f"rnd3qn bench: unknown suite {name!r}: choose {', '.join(SUITES)}", file=sys.stderr)
-        return 2
-    return int(importlib.import_module(SUITES[name]).main(argv[1:]) or 0)

@@ -1,8 +1,15 @@
-"""The `rnd3qn` console script: one subcommand per process or tool.
+"""The `rnd3qn` console script: one subcommand per process or tool, each a module of this package.
 
-Each subcommand lives in the package it belongs to and is imported only when it runs, so that
-`rnd3qn drive` on the robot never imports torch or MuJoCo. Every command module exposes
-`main(argv: list[str]) -> int` and parses its own dataclass config (tyro).
+`rnd3qn.cli.<command>` holds the command's `main(argv: list[str]) -> int`, which parses its
+config dataclass (tyro, through `rnd3qn.config.parse`) and calls the library. A module is
+imported only when its command runs, so that `rnd3qn drive` on the robot never imports torch or
+MuJoCo; `bench` dispatches to the suites of `rnd3qn.benchmarks`, the other half of the command
+level.
+
+Where a config dataclass lives: one that only `main` reads (the command line's own options) sits
+here with its `main`; one that a library function or class takes as its argument (`TrainConfig`,
+`SessionConfig`, `TaskConfig`, `DQNConfig`, a node's config) stays in the library, and the
+command module imports it.
 """
 
 from __future__ import annotations
@@ -25,54 +32,50 @@ class Command:
 
 COMMANDS: dict[str, Command] = {
     "demo": Command(
-        "rnd3qn.simulator.demo", "drive a scripted robot through every stage, write pictures", "sim"
+        "rnd3qn.cli.demo", "drive a scripted robot through every stage, write pictures", "sim"
     ),
     "sim": Command(
-        "rnd3qn.simulator.cli", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
+        "rnd3qn.cli.sim", "MuJoCo TurtleBot3 worlds: --render, --realtime, --lockstep", "sim"
     ),
-    "bench": Command("rnd3qn.benchmarks", "benchmarks: sim, wire, drive, record, fuzz"),
+    "bench": Command("rnd3qn.cli.bench", "benchmarks: sim, wire, drive, record, fuzz"),
     "drive": Command(
-        "rnd3qn.agent.drive",
+        "rnd3qn.cli.drive",
         "the deployed ONNX policy: scan + odom + goal in, cmd_vel out",
         "robot",
     ),
     "bridge": Command(
-        "rnd3qn.robot_bridge.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
+        "rnd3qn.cli.bridge", "hardware bridge with safety: --backend ros2|serial", "robot"
     ),
-    "world": Command(
-        "rnd3qn.simulator.world_cli", "world import FILE.world|model.sdf -o FILE.yaml", "sim"
-    ),
-    "router": Command("rnd3qn.wire.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
+    "world": Command("rnd3qn.cli.world", "world import FILE.world|model.sdf -o FILE.yaml", "sim"),
+    "router": Command("rnd3qn.cli.router", "embedded Zenoh router (default tcp/127.0.0.1:7447)"),
     "secure": Command(
-        "rnd3qn.wire.security", "secure init DIR: lab CA, certificates, TLS/ACL configs"
+        "rnd3qn.cli.secure", "secure init DIR: lab CA, certificates, TLS/ACL configs"
     ),
     "learn": Command(
-        "rnd3qn.agent.learn", "the learner: replay, gradient steps, weights, checkpoints", "train"
+        "rnd3qn.cli.learn", "the learner: replay, gradient steps, weights, checkpoints", "train"
     ),
     "act": Command(
-        "rnd3qn.agent.actor", "an actor: drives a lockstep sim's worlds, feeds the learner", "train"
+        "rnd3qn.cli.act", "an actor: drives a lockstep sim's worlds, feeds the learner", "train"
     ),
     "train": Command(
-        "rnd3qn.agent.train", "a whole training run (router, sims, actors, learner), eval", "train"
+        "rnd3qn.cli.train", "a whole training run (router, sims, actors, learner), eval", "train"
     ),
     "export": Command(
-        "rnd3qn.agent.export_cli", "a learner checkpoint to one ONNX file, parity-checked", "train"
+        "rnd3qn.cli.export", "a learner checkpoint to one ONNX file, parity-checked", "train"
     ),
-    "eval": Command(
-        "rnd3qn.agent.evaluate", "greedy evaluation episodes of an ONNX model", "train"
-    ),
+    "eval": Command("rnd3qn.cli.eval", "greedy evaluation episodes of an ONNX model", "train"),
     "generalise": Command(
-        "rnd3qn.agent.generalisation",
+        "rnd3qn.cli.generalise",
         "trained policies on unseen worlds and BARN: one table, spread over seeds",
         "train",
     ),
     "ablate": Command(
-        "rnd3qn.agent.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
+        "rnd3qn.cli.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
     ),
-    "record": Command("rnd3qn.recordings.recorder", "write everything under a namespace to MCAP"),
-    "view": Command("rnd3qn.recordings.view", "show an MCAP session in Rerun", "train"),
+    "record": Command("rnd3qn.cli.record", "write everything under a namespace to MCAP"),
+    "view": Command("rnd3qn.cli.view", "show an MCAP session in Rerun", "train"),
     "replay": Command(
-        "rnd3qn.agent.session_replay",
+        "rnd3qn.cli.replay",
         "a recorded session through ONNX policies: agreement, what-if, --sensor-report",
         "train",
     ),

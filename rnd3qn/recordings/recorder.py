@@ -18,9 +18,7 @@ import dataclasses
 import hashlib
 import json
 import logging
-import os
 import platform
-import re
 import subprocess
 import sys
 import threading
@@ -34,14 +32,14 @@ from typing import Annotated, Any
 import tyro
 import zenoh
 
-from rnd3qn.config import parse, to_jsonable
+from rnd3qn.config import to_jsonable
 from rnd3qn.recordings.mcap_writer import RotationPolicy, Schemas, SessionWriter, numbered_path
 from rnd3qn.recordings.reader import ReadLimits, RecordingError
 from rnd3qn.recordings.recover import recover
 from rnd3qn.wire.codec import sent_type
 from rnd3qn.wire.keys import Keys
 from rnd3qn.wire.ratelog import RateLimitedLog
-from rnd3qn.wire.session import Node, SessionArgs, SessionConfig, run_node
+from rnd3qn.wire.session import Node, SessionArgs, SessionConfig
 
 PROG = "rnd3qn record"
 log = logging.getLogger(__name__)
@@ -476,7 +474,7 @@ def record_namespace(
         recorder.close()
 
 
-def _record(cfg: RecordConfig, node: Node, node_id: str) -> int:
+def record_session(cfg: RecordConfig, node: Node, node_id: str) -> int:
     try:
         writer = SessionWriter(
             cfg.output_path(),
@@ -504,7 +502,7 @@ def _record(cfg: RecordConfig, node: Node, node_id: str) -> int:
     return 0
 
 
-def _recover(source: Path, dest: Path) -> int:
+def recover_file(source: Path, dest: Path) -> int:
     try:
         report = recover(source, dest)
     except RecordingError as exc:
@@ -517,12 +515,3 @@ def _recover(source: Path, dest: Path) -> int:
         flush=True,
     )
     return 0
-
-
-def main(argv: list[str]) -> int:
-    """Record until SIGINT/SIGTERM (or `--duration`), or `--recover IN OUT`."""
-    cfg = parse(RecordConfig, argv, prog=PROG, description=__doc__.splitlines()[0])
-    if cfg.recover is not None:
-        return _recover(*cfg.recover)
-    node_id = re.sub(r"[^A-Za-z0-9_.-]", "-", f"{platform.node() or 'host'}-{os.getpid()}")
-    return run_node(cfg.zenoh, "recorder", node_id, lambda node: _record(cfg, node, node_id))

@@ -30,8 +30,6 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
-import tempfile
 import threading
 import time
 import uuid
@@ -44,13 +42,12 @@ import rerun as rr
 import rerun.blueprint as rrb
 import tyro
 
-from rnd3qn.config import parse
 from rnd3qn.core.robots import ROBOTS, robot_spec
 from rnd3qn.recordings.reader import RecordedMessage, RecordingError, open_recording
 from rnd3qn.recordings.recorder import follow_namespace
 from rnd3qn.wire import robot, train, types
 from rnd3qn.wire.codec import DecodeError, RejectedInput, decode, sent_type
-from rnd3qn.wire.session import Node, SessionArgs, SessionConfig, run_node, stop_on_signals
+from rnd3qn.wire.session import Node, SessionArgs, SessionConfig, stop_on_signals
 
 PROG = "rnd3qn view"
 APPLICATION_ID = "rnd3qn"
@@ -649,7 +646,7 @@ def screenshot(rrd: Path, png: Path, window_size: str = "1600x900", timeout: flo
         raise RecordingError(f"the headless Rerun viewer wrote no {png}")
 
 
-def _view_file(cfg: ViewConfig) -> int:
+def view_file(cfg: ViewConfig) -> int:
     assert cfg.file is not None
     recording = open_recording(cfg.file)
     stop = threading.Event()  # Ctrl-C: stop logging (the .rrd keeps what was logged), then exit
@@ -688,7 +685,7 @@ def _view_file(cfg: ViewConfig) -> int:
     return 0
 
 
-def _view_live(cfg: ViewConfig, node: Node) -> int:
+def view_live(cfg: ViewConfig, node: Node) -> int:
     rec, proc = open_stream(cfg)
     logger = SessionLogger(rec, cfg.trail, batch_rows=1, robot=cfg.robot)  # each message at once
     lock = threading.Lock()
@@ -718,20 +715,3 @@ def _view_live(cfg: ViewConfig, node: Node) -> int:
             stop_viewer(proc)
     print(f"{PROG}: {sum(logger.logged.values())} messages drawn", flush=True)
     return 0
-
-
-def main(argv: list[str]) -> int:
-    """View a file (or --live); 2 with a one-line message for a bad recording."""
-    cfg = parse(ViewConfig, argv, prog=PROG, description=__doc__.splitlines()[0])
-    try:
-        if cfg.live:
-            return run_node(
-                cfg.zenoh, "viewer", f"view-{uuid.uuid4().hex[:8]}", lambda n: _view_live(cfg, n)
-            )
-        if cfg.screenshot is not None and cfg.save is None:
-            with tempfile.TemporaryDirectory() as tmp:  # the .rrd only feeds the screenshot
-                return _view_file(dataclasses.replace(cfg, save=Path(tmp) / "view.rrd"))
-        return _view_file(cfg)
-    except RecordingError as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr, flush=True)
-        return 2

@@ -31,9 +31,8 @@ from typing import Any, Literal
 
 import zenoh
 
-from rnd3qn.config import parse
 from rnd3qn.core.robots import robot_spec
-from rnd3qn.recordings.session import RecordArgs, RecordOptions, recording
+from rnd3qn.recordings.session import RecordArgs, RecordOptions
 from rnd3qn.robot_bridge.backend import Backend
 from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options
 from rnd3qn.robot_bridge.safety import SafetyConfig, SafetyLayer, SafetyOutput
@@ -42,7 +41,7 @@ from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import DecodeError, RejectedInput, encode
 from rnd3qn.wire.ratelog import RateLimitedLog
-from rnd3qn.wire.session import Node, SessionArgs, SessionConfig, run_node
+from rnd3qn.wire.session import Node, SessionArgs, SessionConfig
 
 WATCHDOG_LIMIT = 0.5
 """Seconds of cmd_vel silence by which the robot has been sent zero velocity, at the latest."""
@@ -256,28 +255,3 @@ def make_backend(cfg: BridgeConfig, node: Node) -> Backend:
     if cfg.backend == "ros2":
         return Ros2Backend(node, cfg.ros2)
     return SerialBackend(cfg.serial, cfg.robot)
-
-
-def main(argv: list[str]) -> int:
-    """Run the bridge until SIGINT/SIGTERM."""
-    cfg = parse(BridgeConfig, argv, "rnd3qn bridge", __doc__.splitlines()[0])
-
-    def body(node: Node) -> int:
-        safety = SafetyLayer(cfg.robot, cfg.safety)
-        try:
-            backend = make_backend(cfg, node)
-        except ValueError as exc:
-            print(f"rnd3qn bridge: error: {exc}", file=sys.stderr)
-            return 2
-        bridge = Bridge(node, safety, backend)
-        backend.start(bridge)
-        bridge.log(f"{cfg.backend} backend, robot {cfg.robot}, namespace {node.keys.ns}")
-        with (
-            keyboard_estop(safety, bridge.log),
-            recording(node, cfg.rec.recording_dir("bridge"), cfg),
-        ):
-            bridge.run(node.stop, cfg.control_rate)
-        bridge.log(f"{bridge.scans} scans, {bridge.odoms} odometry messages; {node.drops}")
-        return 0
-
-    return run_node(cfg.zenoh, "bridge", "0", body)

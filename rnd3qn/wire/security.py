@@ -41,7 +41,7 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from rnd3qn.config import check_folder, parse, subcommand_args
+from rnd3qn.config import check_folder
 from rnd3qn.wire.keys import DEFAULT_NAMESPACE, validate_namespace
 
 PROG = "rnd3qn secure"
@@ -418,24 +418,3 @@ def init(cfg: SecureInitConfig) -> list[Path]:
         # With --usrpwd it holds a password: as private as a key.
         _write(directory / f"{identity.name}.json5", _json5(client, what), secret=cfg.usrpwd)
     return [directory / name for name in output_names(cfg.usrpwd)]
-
-
-USAGE = f"""usage: {PROG} init DIR [options]   ({PROG} init --help for the options)
-
-  init  generate a lab CA, router, robot, operator and observer certificates and the matching
-        Zenoh json5 configs (TLS, mutual TLS, access control) in DIR"""
-
-
-def main(argv: list[str]) -> int:
-    """`rnd3qn secure init DIR ...`; 0 on success, 2 on a bad option."""
-    args = subcommand_args(argv, PROG, "init", USAGE)
-    if isinstance(args, int):
-        return args
-    cfg = parse(SecureInitConfig, args, f"{PROG} init", __doc__.splitlines()[0])
-    written = init(cfg)
-    print(f"{PROG}: wrote {len(written)} files to {cfg.directory}")
-    print(f"  router:   rnd3qn router --zenoh-config {cfg.directory / 'router.json5'}")
-    print(f"  robot:    rnd3qn bridge ... --zenoh-config {cfg.directory / 'robot.json5'}")
-    print(f"  operator: rnd3qn drive ... --zenoh-config {cfg.directory / 'operator.json5'}")
-    print(f"  keep {cfg.directory / 'ca.key'} on this machine only")
-    return 0

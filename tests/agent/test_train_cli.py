@@ -328,7 +328,7 @@ def test_generated_world_run_in_process_end_to_end(tmp_path: Path) -> None:
 def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path: Path) -> None:
     from rnd3qn.agent.actor import ActConfig
     from rnd3qn.agent.train import SimOptions
-    from rnd3qn.simulator.cli import SimConfig
+    from rnd3qn.cli.sim import SimConfig
     from rnd3qn.simulator.faults import SensorFaults
 
     faults = SensorFaults(dropout=0.2, lds="lds02", latency=1)

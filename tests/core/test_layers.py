@@ -178,7 +178,7 @@ def test_the_walker_catches_a_climb_in_a_function_and_a_circle(tmp_path: Path) -
     assert climbs(graph) == [("rnd3qn.core.robots", "rnd3qn.agent.dqn")]
     assert cycles(graph) == [["rnd3qn.agent.dqn", "rnd3qn.agent.evaluate", "rnd3qn.core.robots"]]
     assert climbs({"rnd3qn.simulator.batch": {"rnd3qn.robot_bridge.safety"}}), "a peer import"
-    assert not climbs({"rnd3qn.wire.router": {"rnd3qn.config", "rnd3qn.core.robots"}})
+    assert not climbs({"rnd3qn.wire.session": {"rnd3qn.config", "rnd3qn.core.robots"}})
 
 
 def _outside(path: Path, allowed: tuple[str, ...]) -> list[str]:

@@ -22,9 +22,9 @@ from mcap_ros2.decoder import DecoderFactory
 from sessiondata import assert_same, episode, fake_sim, matched_publishers, plain, session
 from zenoh_testing import ROOT, clean_env, run_cli
 
+from rnd3qn.cli.record import main as recorder_main
 from rnd3qn.recordings.reader import RecordingError, open_recording
 from rnd3qn.recordings.recorder import RecordConfig, parse_samples
-from rnd3qn.recordings.recorder import main as recorder_main
 from rnd3qn.wire import codec, robot, types
 from rnd3qn.wire.keys import Keys
 from rnd3qn.wire.session import SessionConfig, open_session

@@ -41,7 +41,7 @@ def port_is_free(port: int) -> bool:
 
 
 def test_router_is_a_cli_command() -> None:
-    assert COMMANDS["router"].module == "rnd3qn.wire.router"
+    assert COMMANDS["router"].module == "rnd3qn.cli.router"
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
