@@ -25,10 +25,10 @@ from rnd3qn.agent.drive import (
     Driver,
     ScanCadence,
     load_policy,
-    main,
     parse_goal,
 )
 from rnd3qn.agent.policy import PolicyError
+from rnd3qn.cli.drive import main
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import RejectedInput
