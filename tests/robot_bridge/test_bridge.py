@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 from polling import wait_for
 
-from rnd3qn.robot_bridge.bridge import Bridge, keyboard_estop, main
+from rnd3qn.cli.bridge import main
+from rnd3qn.robot_bridge.bridge import Bridge, keyboard_estop
 from rnd3qn.robot_bridge.ros2 import Ros2Backend, Ros2Options
 from rnd3qn.robot_bridge.safety import SafetyLayer
 from rnd3qn.wire import robot as robot_msgs
