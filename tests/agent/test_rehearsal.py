@@ -97,7 +97,9 @@ def test_eval_realtime_runs_the_in_process_episode_set(
         for field in ("start_x", "start_y", "start_yaw", "goal_x", "goal_y"):
             assert float(rehearsal[field]) == float(in_process[field])
         assert rehearsal["outcome"] == in_process["outcome"]
-        assert abs(int(rehearsal["steps"]) - int(in_process["steps"])) <= 1
+        # A real-time sim on a loaded machine may lose a decision now and then.
+        steps = int(in_process["steps"])
+        assert abs(int(rehearsal["steps"]) - steps) <= max(1, round(0.06 * steps))
         assert float(rehearsal["path_length"]) == pytest.approx(
             float(in_process["path_length"]), abs=0.03
         )

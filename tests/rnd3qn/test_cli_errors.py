@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from zenoh_testing import run_cli
 
@@ -25,7 +27,7 @@ def test_one_line_and_exit_2(argv: list[str]) -> None:
 
 STAGES = "1 2 3 4"
 ROBOTS = "burger waffle_pi"
-PRESETS = "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn"
+PRESETS = "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn rnd3qn_deploy"
 
 
 @pytest.mark.parametrize(
@@ -74,4 +76,6 @@ def test_a_choice_not_listed_is_one_line_naming_the_choices(
 def test_help_lists_the_choices(command: str, flag: str, choices: str) -> None:
     done = run_cli(command, "--help")
     assert done.returncode == 0, done.stderr
-    assert f"{flag} {{{','.join(choices.split())}}}" in done.stdout
+    # tyro wraps a long list of choices inside its box: compare without spaces and borders.
+    flat = re.sub(r"[\s│]", "", done.stdout)
+    assert f"{flag}{{{','.join(choices.split())}}}" in flat
