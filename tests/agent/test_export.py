@@ -8,6 +8,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import onnx
@@ -108,28 +109,30 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> tuple[Learner, np.ndarr
     return learner, states
 
 
+def scaled_export(
+    learner: Learner, recorded: np.ndarray, q_scale: float, folder: Path, dtype: str
+) -> tuple[Any, Path, ExportReport]:
+    """The learner's net with its output layers scaled by `q_scale` (|Q| in the hundreds, as a
+    long training's), exported in `dtype` with parity checked on `recorded`."""
+    net = copy.deepcopy(learner.online)
+    with torch.no_grad():
+        for layer in (net.advantage[-1], net.value[-1]):
+            layer.weight.mul_(q_scale)
+            layer.bias.mul_(q_scale)
+    path = folder / "policy.onnx"
+    report = export_onnx(
+        net, path, config=learner.config, task=learner.task, robot="waffle_pi",
+        training_steps=learner.updates, states=recorded, dtype=dtype,
+    )  # fmt: skip
+    return net, path, report
+
+
 @pytest.mark.parametrize("q_scale", [1.0, 40.0])
 def test_parity_within_1e_5_absolute_on_recorded_and_random_states(
     trained: tuple[Learner, np.ndarray], q_scale: float, tmp_path: Path
 ) -> None:
     learner, recorded = trained
-    net = copy.deepcopy(learner.online)
-    # Scaling the output layers makes |Q| reach the hundreds, as a long training's does.
-    with torch.no_grad():
-        for layer in (net.advantage[-1], net.value[-1]):
-            layer.weight.mul_(q_scale)
-            layer.bias.mul_(q_scale)
-    path = tmp_path / "policy.onnx"
-    report = export_onnx(
-        net,
-        path,
-        config=learner.config,
-        task=learner.task,
-        robot="waffle_pi",
-        training_steps=learner.updates,
-        states=recorded,
-        dtype="float64",
-    )
+    net, path, report = scaled_export(learner, recorded, q_scale, tmp_path, "float64")
     assert report.states_checked == 512 + 256 and report.max_abs_error <= TOLERANCE
     parity = json.loads(report.metadata["parity"])
     assert json.loads(OnnxPolicy(path).metadata["parity"]) == parity
@@ -291,22 +294,7 @@ def test_float32_export_picks_torchs_greedy_action_on_recorded_and_random_states
     trained: tuple[Learner, np.ndarray], q_scale: float, tmp_path: Path
 ) -> None:
     learner, recorded = trained
-    net = copy.deepcopy(learner.online)
-    with torch.no_grad():
-        for layer in (net.advantage[-1], net.value[-1]):
-            layer.weight.mul_(q_scale)
-            layer.bias.mul_(q_scale)
-    path = tmp_path / "policy.onnx"
-    report = export_onnx(
-        net,
-        path,
-        config=learner.config,
-        task=learner.task,
-        robot="waffle_pi",
-        training_steps=learner.updates,
-        states=recorded,
-        dtype="float32",
-    )
+    net, path, report = scaled_export(learner, recorded, q_scale, tmp_path, "float32")
     policy = OnnxPolicy(path)
     assert report.dtype == policy.dtype == policy.metadata["compute_dtype"] == "float32"
     parity = json.loads(policy.metadata["parity"])
