@@ -108,7 +108,7 @@ def test_ctrl_c_while_waiting_for_the_router_is_no_traceback(model: Path) -> Non
          "--connect", f"tcp/127.0.0.1:{free_port()}", "--connect-timeout", "60"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
     )  # fmt: skip
-    time.sleep(2.0)  # importing (on a loaded machine still), or retrying the connection
+    time.sleep(6.0)  # past the imports (seconds on a loaded machine): retrying the connection
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130 and "interrupted" in err and "Traceback" not in err, err
