@@ -22,11 +22,17 @@ commands next to the recorded ones (`plots/robot/replay/<model>`), the state of 
 a bar chart per model (`replay/<model>/state`) and the differences in the event log, on the
 session's own `log_time` and `sim_time` timelines.
 
-`--sensor-report` compares the recording's scans with the lidar the policy was trained on (or,
-for a sim recording, the sim's own lidar from its WorldInfo): range histograms, no-return share
-(per beam too: dropouts), returns below the reference's range minimum, the shortest return
-against the sensor's specified minimum, per-beam noise while the robot stands still, scan rate
-and jitter, odometry rate; `<stem>-sensors.json` and `.png` in `--report-dir`.
+`--sensor-report` compares the recording's scans with the simulator's: for a sim's recording
+(its WorldInfo names the world, the robot and the lidar) MuJoCo casts the sim's lidar in that
+world at every scan's recorded pose (the odometry of the scan's stamp; a sim's odometry starts at
+the spawn, in the world frame), so each recorded beam has the simulator's own reading beside it
+(residuals, returns only one of them has; movers are not cast: the recording does not hold the
+sim clock they follow). Any other recording is compared with the lidar the policy was trained on,
+seeing the recorded scenes (each of its beams the nearest recorded return). Both give range
+histograms, no-return share (per beam too: dropouts), returns below the reference's range
+minimum, the shortest return against the sensor's specified minimum, per-beam noise while the
+robot stands still, scan rate and jitter, odometry rate; `<stem>-sensors.json` and `.png` in
+`--report-dir`.
 """
 
 from __future__ import annotations
@@ -508,10 +514,23 @@ def _recorded_lidar(recording: Recording) -> str | None:
     return None
 
 
-def _reference_lidar(recording: Recording) -> tuple[str, Any]:
-    """The lidar to compare with: the sim's own (its WorldInfo) for a sim's recording, else the
-    one the policy was trained on."""
+@dataclass(frozen=True)
+class _Reference:
+    """What the recorded scans are compared with."""
+
+    source: str
+    lidar: Any
+    """A simulator.lidar.LidarConfig."""
+    world: Any = None
+    """The simulator.worlds.World to cast `lidar` in at the recorded poses (None: no world)."""
+    robot: str = "waffle_pi"
+
+
+def _reference(recording: Recording, world: Any = None) -> _Reference:
+    """The sim's own lidar, world and robot (its WorldInfo) for a sim's recording, else the
+    lidar the policy was trained on; `world` replaces the recording's world."""
     from rnd3qn.simulator.lidar import LidarConfig
+    from rnd3qn.simulator.worlds import world_from_dict
     from rnd3qn.wire.train import world_info_dict
 
     for message in recording.messages(
@@ -519,12 +538,33 @@ def _reference_lidar(recording: Recording) -> tuple[str, Any]:
     ):
         if message.message is None:
             continue
-        with_lidar = world_info_dict(message.message).get("lidar")
-        if isinstance(with_lidar, dict):
-            fields = {f.name for f in dataclasses.fields(LidarConfig)}
-            cfg = LidarConfig(**{k: v for k, v in with_lidar.items() if k in fields})
-            return "the simulator of this recording", cfg
-    return "the training lidar (simulator.lidar.LidarConfig.training)", LidarConfig.training()
+        info = world_info_dict(message.message)
+        with_lidar = info.get("lidar")
+        if not isinstance(with_lidar, dict):
+            continue
+        try:
+            lidar = LidarConfig.from_dict(with_lidar)
+        except ValueError as exc:
+            raise RecordingError(f"{recording.path}: its WorldInfo's {exc}") from None
+        robot = info.get("robot")
+        robot = robot if isinstance(robot, str) else session_config(recording).get("robot")
+        unreadable = ""
+        if world is None and isinstance(info.get("world"), dict):
+            try:
+                world = world_from_dict(info["world"], "its WorldInfo")
+            except ValueError as exc:
+                unreadable = f" (its world is not: {exc})"
+        if world is None:
+            return _Reference(f"the lidar of this recording's simulator{unreadable}", lidar)
+        return _Reference(
+            f"the simulator's scans of {world.name} at the recorded poses",
+            lidar,
+            world,
+            robot if isinstance(robot, str) else "waffle_pi",
+        )
+    return _Reference(
+        "the training lidar (simulator.lidar.LidarConfig.training)", LidarConfig.training()
+    )
 
 
 def _rate(times_ns: list[int]) -> dict[str, float | None]:
@@ -550,21 +590,31 @@ class _SensorData:
     scan_stamp_ns: list[int] = field(default_factory=list)
     odom_log_ns: list[int] = field(default_factory=list)
     at_rest: list[bool] = field(default_factory=list)
+    poses: list[tuple[float, float, float] | None] = field(default_factory=list)
+    """Each scan's robot pose: the odometry of its stamp (a sim stamps both alike), else the
+    one nearest in stamp within `POSE_MATCH_NS`; None without one."""
+
+
+POSE_MATCH_NS = 100_000_000
+"""Largest stamp difference between a scan and the odometry taken as its pose, ns."""
 
 
 def _sensor_data(recording: Recording) -> _SensorData:
     keys = Keys(recorded_namespace(recording))
     data = _SensorData()
     resting = False
+    # Odometry poses by stamp: a scan's may arrive after it (another publisher).
+    poses: dict[int, tuple[float, float, float]] = {}
     for message in recording.messages([keys.scan, keys.odom]):
         msg = message.message
         if msg is None:
             continue
         try:
             if message.key == keys.odom:
-                _, _, _, v, omega = robot_msgs.odometry_values(msg)
+                x, y, yaw, v, omega = robot_msgs.odometry_values(msg)
                 resting = abs(v) < REST_SPEED and abs(omega) < REST_SPEED
                 data.odom_log_ns.append(message.log_time_ns)
+                poses[robot_msgs.stamp_to_ns(msg.header.stamp)] = (x, y, yaw)
                 continue
             angle_min, angle_increment = robot_msgs.scan_geometry(msg)
         except RejectedInput:
@@ -577,6 +627,16 @@ def _sensor_data(recording: Recording) -> _SensorData:
         data.scan_log_ns.append(message.log_time_ns)
         data.scan_stamp_ns.append(robot_msgs.stamp_to_ns(msg.header.stamp))
         data.at_rest.append(resting)
+    stamps = np.array(sorted(poses), dtype=np.int64)
+    for stamp in data.scan_stamp_ns:
+        pose = poses.get(stamp)
+        if pose is None and stamps.size:
+            i = int(np.searchsorted(stamps, stamp))
+            near = stamps[max(i - 1, 0) : i + 1]
+            nearest = int(near[np.argmin(np.abs(near - stamp))])
+            if abs(nearest - stamp) <= POSE_MATCH_NS:
+                pose = poses[nearest]
+        data.poses.append(pose)
     return data
 
 
@@ -629,19 +689,110 @@ def _seen_by(lidar: Any, data: _SensorData) -> np.ndarray:
     return lidar.measure(distances, [rng] * len(distances))
 
 
-def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+AGREEMENT_SIGMAS = 3.0
+"""A recorded return within this many of the simulated lidar's noise standard deviations of
+MuJoCo's exact reading at the same pose agrees with the simulator."""
+
+
+@dataclass
+class _Cast:
+    """The simulator's readings at the recorded poses, for the scans that had one."""
+
+    rows: np.ndarray
+    """Indices of the scans cast (a pose and the reference's beam count)."""
+    recorded: np.ndarray
+    """Their recorded ranges, float64[rows, beams]."""
+    exact: np.ndarray
+    """MuJoCo's exact hit distances, -1 for a miss."""
+    measured: np.ndarray
+    """What the simulated lidar reports there (noise, limits, no-return code)."""
+
+
+def _cast(reference: _Reference, data: _SensorData) -> _Cast | None:
+    from rnd3qn.simulator.lidar import cast_at_poses
+
+    lidar = reference.lidar
+    rows = [
+        i
+        for i, (pose, r) in enumerate(zip(data.poses, data.ranges, strict=True))
+        if pose is not None and len(r) == lidar.beams
+    ]
+    if reference.world is None or not rows:
+        return None
+    poses = np.array([data.poses[i] for i in rows])
+    exact = cast_at_poses(reference.world, reference.robot, lidar, poses)
+    rng = np.random.default_rng(SENSOR_REPORT_SEED)
+    return _Cast(
+        rows=np.array(rows),
+        recorded=np.stack([data.ranges[i] for i in rows]),
+        exact=exact,
+        measured=lidar.measure(exact, [rng] * len(rows)),
+    )
+
+
+def _cast_report(
+    cast: _Cast, reference: _Reference, scans: int
+) -> tuple[dict[str, Any], np.ndarray]:
+    """Beam by beam, the recorded scans against the simulator's at the same poses, and the
+    residuals of the beams where both return in units of the simulated noise's standard
+    deviation there."""
+    lidar = reference.lidar
+    recorded, exact = cast.recorded, cast.exact
+    returned = np.isfinite(recorded) & (recorded >= lidar.range_min) & (recorded <= lidar.range_max)
+    in_range = (exact >= lidar.range_min) & (exact <= lidar.range_max)
+    both = returned & in_range
+    residual = (recorded - exact)[both]
+    sigma = np.maximum(lidar.sigma(exact), 1e-6)
+    sigmas = residual / (sigma[both] if np.ndim(sigma) else sigma)
+    # A return this far short of the world's surface (or where it has none) hit something the
+    # world does not hold: a mover, a person, an unmapped object.
+    nearer = returned & ((exact < 0) | (recorded < exact - AGREEMENT_SIGMAS * sigma))
+    beams = recorded.size
+    report = {
+        "world": reference.world.name,
+        "robot": reference.robot,
+        "pose_source": "the recorded odometry of each scan's stamp",
+        "scans_cast": len(cast.rows),
+        "scans_without_pose": scans - len(cast.rows),
+        "movers_not_cast": len(reference.world.movers),
+        "beams_both_return": len(residual),
+        "agreement_sigmas": AGREEMENT_SIGMAS,
+        "share_agreeing": None,
+        "noise_ratio": None,
+        "residual_median_m": None,
+        "residual_abs_median_m": None,
+        "residual_abs_p95_m": None,
+        "recorded_only_share": float((returned & ~in_range).sum() / beams),
+        "simulator_only_share": float((in_range & ~returned).sum() / beams),
+        "nearer_than_world_share": float(nearer.sum() / beams),
+    }
+    if residual.size:
+        size = np.abs(residual)
+        report |= {
+            "share_agreeing": float((np.abs(sigmas) <= AGREEMENT_SIGMAS).mean()),
+            # A robust standard deviation of the residuals in sigmas: 1 when the recorded
+            # scatter is the simulated lidar's noise.
+            "noise_ratio": float(1.4826 * np.median(np.abs(sigmas))),
+            "residual_median_m": float(np.median(residual)),
+            "residual_abs_median_m": float(np.median(size)),
+            "residual_abs_p95_m": float(np.percentile(size, 95)),
+        }
+    return report, sigmas
+
+
+def sensor_report(
+    recording: Recording, world: Any = None
+) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     """The sensor comparison of a recording (see the module docstring) and the arrays its
-    picture draws."""
+    picture draws; `world` (a simulator.worlds.World) is cast instead of the recording's own."""
     data = _sensor_data(recording)
     if not data.ranges:
         raise RecordingError(f"{recording.path}: holds no usable LaserScan to report on")
-    source, lidar = _reference_lidar(recording)
-    # JSON has no infinity (LidarConfig's noise_rel_from is inf when the noise is absolute).
-    reference = {
-        k: None if isinstance(v, float) and not math.isfinite(v) else v
-        for k, v in dataclasses.asdict(lidar).items()
-    }
-    seen = _seen_by(lidar, data)
+    ref = _reference(recording, world)
+    lidar = ref.lidar
+    reference = lidar.to_dict()
+    cast = _cast(ref, data)
+    seen = _seen_by(lidar, data) if cast is None else cast.measured
     seen_valid = np.isfinite(seen) & (seen >= lidar.range_min) & (seen <= lidar.range_max)
     every = np.concatenate(data.ranges)
     lows = np.concatenate(
@@ -662,7 +813,7 @@ def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.nd
     shortest = float(returns.min()) if returns.size else None
     out = {
         "recording": str(recording.path),
-        "reference": source,
+        "reference": ref.source,
         "reference_lidar": reference,
         "lidar": lidar_name,
         "scans": len(data.ranges),
@@ -685,21 +836,26 @@ def sensor_report(recording: Recording) -> tuple[dict[str, Any], dict[str, np.nd
         "scan_stamps": _rate(sorted(data.scan_stamp_ns)),
         "odometry_receive": _rate(data.odom_log_ns),
     }
-    return out, {"returns": returns, "reference_returns": seen[seen_valid], "dropout": dropout}
+    arrays = {"returns": returns, "reference_returns": seen[seen_valid], "dropout": dropout}
+    if cast is not None:
+        out["cast"], arrays["residuals"] = _cast_report(cast, ref, len(data.ranges))
+    return out, arrays
 
 
 def save_sensor_report(
     report_json: dict[str, Any], arrays: dict[str, np.ndarray], stem: Path
 ) -> tuple[Path, Path]:
     """`<stem>.json` and `<stem>.png` (range histogram against the reference's limits, dropout
-    share per beam)."""
+    share per beam and, with a cast, the residuals against the simulator's readings)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     reference = report_json["reference_lidar"]
-    fig, (hist, drop) = plt.subplots(1, 2, figsize=(12, 4.5))
+    cast = report_json.get("cast")
+    fig, axes = plt.subplots(1, 3 if cast else 2, figsize=(18 if cast else 12, 4.5))
+    hist, drop = axes[:2]
     top = max(reference["range_max"], float(arrays["returns"].max(initial=0.0)))
     bins = np.linspace(0.0, top, 80)
     # Densities: the two lidars have different beam counts.
@@ -710,7 +866,9 @@ def save_sensor_report(
         density=True,
         histtype="step",
         color="black",
-        label="the reference lidar on the same scenes",
+        label="the simulator at the recorded poses"
+        if cast
+        else "the reference lidar on the same scenes",
     )
     for value, name in (
         (reference["range_min"], "reference range_min"),
@@ -738,6 +896,22 @@ def save_sensor_report(
         ylabel="no-return share",
         title=f"No returns per beam ({report_json['beams']} beams)",
     )
+    if cast:
+        limit = 2 * AGREEMENT_SIGMAS
+        residuals = np.clip(arrays["residuals"], -limit, limit)
+        axes[2].hist(residuals, bins=np.linspace(-limit, limit, 61), color="tab:green")
+        for edge in (-AGREEMENT_SIGMAS, AGREEMENT_SIGMAS):
+            axes[2].axvline(edge, color="tab:orange", linestyle="--")
+        agreeing = cast["share_agreeing"]
+        axes[2].set(
+            xlabel=f"(recorded - MuJoCo) / simulated noise sigma (clipped to ±{limit:g})",
+            ylabel="beams",
+            title=(
+                f"Against MuJoCo at the recorded poses: "
+                f"{'-' if agreeing is None else f'{100 * agreeing:.1f}'} % within "
+                f"{AGREEMENT_SIGMAS:g} sigma"
+            ),
+        )
     fig.suptitle(
         f"{Path(report_json['recording']).name} against {report_json['reference']}", fontsize=10
     )
@@ -765,7 +939,8 @@ class ReplayConfig:
     json: Path | None = None
     """Write the whole report (every difference) as JSON."""
     sensor_report: bool = False
-    """Compare the recording's scans with the training (or the recording sim's) lidar."""
+    """Compare the recording's scans with the simulator's (MuJoCo at the recorded poses for a
+    sim's recording) or with the training lidar."""
     report_dir: Path | None = None
     """Where the sensor report's JSON and PNG go (default: next to the recording)."""
     robot: str = "waffle_pi"
@@ -844,6 +1019,17 @@ def sensor_lines(s: dict[str, Any]) -> Iterable[str]:
         + f"; {s['returns_below_reference_range_min']} returns below the reference's "
         f"{s['reference_lidar']['range_min']} m"
     )
+    cast = s.get("cast")
+    if cast and cast["share_agreeing"] is not None:
+        yield (
+            f"  against MuJoCo in {cast['world']} at {cast['scans_cast']} recorded poses: "
+            f"{100 * cast['share_agreeing']:.1f} % of {cast['beams_both_return']} returns within "
+            f"{cast['agreement_sigmas']:g} sigma of its noise (scatter {cast['noise_ratio']:.2f} "
+            f"x its noise, median |residual| {cast['residual_abs_median_m']:.4f} m);"
+            f" only recorded {100 * cast['recorded_only_share']:.1f} %, only simulated "
+            f"{100 * cast['simulator_only_share']:.1f} % of beams"
+            + (f"; {cast['movers_not_cast']} movers not cast" if cast["movers_not_cast"] else "")
+        )
     scan, odom = s["scan_receive"], s["odometry_receive"]
     if scan["rate_hz"] is not None:
         yield f"  scans {scan['rate_hz']:.2f} Hz, jitter {1000 * scan['jitter_s']:.1f} ms"

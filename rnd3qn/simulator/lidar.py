@@ -8,16 +8,21 @@ robot's own body never shadows a beam.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 import mujoco
 import numpy as np
 
 from rnd3qn.core.task import TaskConfig
-from rnd3qn.simulator.mjcf import WORLD_GROUP
+from rnd3qn.simulator.mjcf import WORLD_GROUP, build_model
+
+if TYPE_CHECKING:
+    from rnd3qn.core.robots import RobotSpec
+    from rnd3qn.simulator.worlds import World
 
 NoReturn = Literal["inf", "zero", "nan"]
 _NO_RETURN_VALUES: dict[str, float] = {"inf": math.inf, "zero": 0.0, "nan": math.nan}
@@ -97,6 +102,34 @@ class LidarConfig:
             no_return="zero",
         )
 
+    def to_dict(self) -> dict[str, object]:
+        """The fields as JSON values (an infinite ``noise_rel_from`` as None)."""
+        return {
+            k: None if isinstance(v, float) and math.isinf(v) else v
+            for k, v in dataclasses.asdict(self).items()
+        }
+
+    @classmethod
+    def from_dict(cls, values: dict[str, object]) -> LidarConfig:
+        """The config of ``to_dict``'s output; unknown keys are ignored, missing ones default
+        (an older sim's WorldInfo gave the beam layout only). ValueError on bad values."""
+        fields = {f.name for f in dataclasses.fields(cls)}
+        known: dict[str, object] = {k: v for k, v in values.items() if k in fields}
+        if known.get("noise_rel_from", 0.0) is None:
+            known["noise_rel_from"] = math.inf
+        try:
+            return cls(**known)  # type: ignore[arg-type]
+        except TypeError as exc:
+            raise ValueError(f"lidar config: {exc}") from None
+
+    def sigma(self, distances: np.ndarray) -> np.ndarray | float:
+        """Standard deviation of the range noise at exact ``distances``, m."""
+        if self.noise_rel > 0.0:
+            return np.where(
+                distances < self.noise_rel_from, self.noise_std, self.noise_rel * distances
+            )
+        return self.noise_std
+
     @property
     def angles(self) -> np.ndarray:
         """Beam angles in the sensor frame, rad."""
@@ -120,11 +153,7 @@ class LidarConfig:
         dist = np.asarray(distances, dtype=np.float64)
         hit = dist >= 0.0
         noise = np.stack([rng.standard_normal(self.beams) for rng in rngs])
-        if self.noise_rel > 0.0:
-            sigma = np.where(dist < self.noise_rel_from, self.noise_std, self.noise_rel * dist)
-        else:
-            sigma = self.noise_std
-        ranges = dist + noise * sigma
+        ranges = dist + noise * self.sigma(dist)
         valid = hit & (ranges >= self.range_min) & (ranges <= self.range_max)
         if self.dropout > 0.0:
             valid &= np.stack([rng.random(self.beams) for rng in rngs]) >= self.dropout
@@ -154,6 +183,11 @@ class Lidar:
     ) -> np.ndarray:
         """One scan (float32[beams]) from ``data``'s current kinematics (run mj_forward or
         mj_kinematics first), with noise drawn from ``rng``."""
+        return self.measure(self.distances(model, data)[None], [rng])[0]
+
+    def distances(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """Exact hit distance of every beam (float64[beams], -1 for a miss) from ``data``'s
+        current kinematics; a copy."""
         origin = data.site_xpos[self.site_id]
         rotation = data.site_xmat[self.site_id].reshape(3, 3)
         directions = self.local_directions @ rotation.T
@@ -171,10 +205,30 @@ class Lidar:
             self.config.beams,
             self.cutoff,
         )
-        return self.measure(self._dist[None], [rng])[0]
+        return self._dist.copy()
 
     def measure(self, distances: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         """Reported ranges (float32[n, beams]) from exact hit distances ([n, beams], -1 for a
         miss): Gaussian noise from ``rngs[i]`` for row i, then the limits and no-return code,
         then dropout."""
         return self.config.measure(distances, rngs)
+
+
+def cast_at_poses(
+    world: World, robot: str | RobotSpec, config: LidarConfig, poses: np.ndarray
+) -> np.ndarray:
+    """Exact hit distances (float64[n, beams], -1 for a miss) of ``config``'s beams from the
+    lidar of ``robot`` with its base_footprint at each of ``poses`` ([n, 3]: x, y, yaw) in
+    ``world``'s static geometry. Movers are left out: where they were depends on a clock a
+    caller may not know."""
+    model = build_model(dataclasses.replace(world, movers=()), robot)
+    data = mujoco.MjData(model)
+    lidar = Lidar(config, model)
+    base = int(model.joint("base").qposadr[0])
+    out = np.empty((len(poses), config.beams))
+    for row, (x, y, yaw) in enumerate(np.asarray(poses, dtype=np.float64).reshape(-1, 3)):
+        data.qpos[base : base + 2] = x, y
+        data.qpos[base + 3 : base + 7] = math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)
+        mujoco.mj_kinematics(model, data)
+        out[row] = lidar.distances(model, data)
+    return out

@@ -41,14 +41,7 @@ def world_info(sim: BatchWorld, sim_id: str, extra: dict[str, Any]) -> Any:
     info = {
         "world": world_to_dict(sim.world),
         "robot": sim.robot.name,
-        "lidar": {
-            "beams": lidar.beams,
-            "angle_min": lidar.angle_min,
-            "angle_increment": lidar.angle_increment,
-            "range_min": lidar.range_min,
-            "range_max": lidar.range_max,
-            "no_return": lidar.no_return,
-        },
+        "lidar": lidar.to_dict(),
         **extra,
     }
     return types.WorldInfo(

@@ -21,7 +21,7 @@ from rerun.chunk import RrdReader
 from zenoh_testing import ROOT, clean_env, run_cli
 
 from rnd3qn.agent.rehearsal import run_rehearsal
-from rnd3qn.agent.session_replay import ReplayConfig, run
+from rnd3qn.agent.session_replay import ReplayConfig, run, sensor_lines
 from rnd3qn.recordings.reader import open_recording
 from rnd3qn.robot_bridge.emulators.lds_emulator import Lds02Emulator, LdsFaults
 from rnd3qn.robot_bridge.emulators.opencr_emulator import (
@@ -202,6 +202,41 @@ def test_sensor_report_of_the_serial_bridge_shows_the_lds02_minimum_range_and_dr
     # 5 Hz, less the revolutions whose boundary packet was lost.
     assert 3.0 < report["scan_receive"]["rate_hz"] < 6.0
     assert report["odometry_receive"]["rate_hz"] > 10.0
+
+
+def test_sensor_report_of_a_sim_recording_casts_its_world_at_the_recorded_poses(
+    rehearsal: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """The real-time sim's scans against MuJoCo's own readings at the poses the recording holds:
+    the same world agrees beam by beam (to its 0.01 m noise), another world does not."""
+    from rnd3qn.agent.session_replay import sensor_report
+    from rnd3qn.simulator.worlds import stage
+
+    recording, _ = rehearsal
+    out = run(ReplayConfig(file=recording, sensor_report=True, report_dir=tmp_path))
+    report = out["sensor_report"]
+    cast = report["cast"]
+    assert report["reference"] == "the simulator's scans of stage1 at the recorded poses"
+    assert cast["world"] == "stage1" and cast["robot"] == "waffle_pi"
+    assert cast["scans_cast"] == report["scans"] >= 10 and cast["scans_without_pose"] == 0
+    assert cast["beams_both_return"] > 0.9 * report["scans"] * report["beams"]
+    # The sim's LDS-01 model: sigma 7.5 mm, 2.5 % of the range beyond 0.5 m (its WorldInfo).
+    assert report["reference_lidar"]["noise_rel"] == 0.025
+    assert cast["share_agreeing"] > 0.99  # 99.7 % of a normal distribution is within 3 sigma
+    assert 0.9 < cast["noise_ratio"] < 1.1
+    assert abs(cast["residual_median_m"]) < 0.003
+    assert cast["nearer_than_world_share"] < 0.005
+    assert Path(report["png"]).stat().st_size > 10_000
+    assert "against MuJoCo in stage1" in "\n".join(sensor_lines(report))
+
+    # Stage 2 is stage 1's arena with columns in it: where the robot drove, beams that met a
+    # wall in the recording meet a column in this world, nearer.
+    other, _ = sensor_report(open_recording(recording), world=stage(2))
+    assert other["cast"]["world"] == "stage2"
+    assert other["cast"]["share_agreeing"] < cast["share_agreeing"] - 0.05
+    # The recorded beams went past the columns stage 2 puts in their way: metres longer.
+    assert other["cast"]["residual_median_m"] > 0.0 and other["cast"]["residual_abs_p95_m"] > 1.0
+    assert other["cast"]["noise_ratio"] > 1.2
 
 
 def test_bad_arguments_fail_with_one_line(tmp_path: Path) -> None:

@@ -1,5 +1,6 @@
 """Simulated lidar against known geometry, its limits, no-return codes and noise."""
 
+import json
 import math
 
 import mujoco
@@ -9,7 +10,7 @@ from worlds_testing import make_world
 
 from rnd3qn.core.robots import BURGER, WAFFLE_PI
 from rnd3qn.simulator.batch import BatchWorld
-from rnd3qn.simulator.lidar import Lidar, LidarConfig
+from rnd3qn.simulator.lidar import Lidar, LidarConfig, cast_at_poses
 from rnd3qn.simulator.mjcf import build_model
 from rnd3qn.simulator.worlds import Cylinder, Pose2D
 
@@ -175,3 +176,31 @@ def test_batch_scans_equal_single_world_scans() -> None:
     for i in range(2):
         single = lidar.cast(batch.model, batch.data(i), np.random.default_rng(0))
         np.testing.assert_allclose(sensed.ranges[i], single, atol=1e-5)
+
+
+def test_cast_at_poses_reads_what_the_simulated_robot_saw_there() -> None:
+    """`cast_at_poses` (the sensor report's simulator) gives the batch sim's scans at the true
+    poses it reached, movers left out."""
+    world = make_world(cylinders=[Cylinder((0.8, 0.5), 0.2)], spawn=Pose2D(-0.3, 0.2, 2.0))
+    batch = BatchWorld(world, "burger", 2, seed=0, lidar=EXACT_360)
+    sensed = batch.reset()
+    for _ in range(4):
+        sensed = batch.step(np.array([0.2, 0.1]), np.array([0.8, -1.5]))
+    exact = cast_at_poses(world, "burger", EXACT_360, sensed.true_pose)
+    measured = EXACT_360.measure(exact, [np.random.default_rng(0)] * 2)
+    # A pose is x, y, yaw: the base's sub-millimetre settling on its casters is not in it,
+    # which a beam grazing the cylinder turns into millimetres.
+    error = np.abs(measured - sensed.ranges)
+    assert (error < 1e-3).mean() > 0.99 and error.max() < 0.01
+    assert np.abs(exact[0] - exact[1]).max() > 0.1
+
+
+@pytest.mark.parametrize("config", [LidarConfig.training(), LidarConfig.lds01()])
+def test_lidar_config_round_trips_through_json(config: LidarConfig) -> None:
+    text = json.dumps(config.to_dict(), allow_nan=False)  # no Infinity in the JSON
+    assert LidarConfig.from_dict(json.loads(text)) == config
+    # An older WorldInfo gave the beam layout only; unknown keys are ignored.
+    older = LidarConfig.from_dict({"beams": 360, "no_return": "zero", "future": 1})
+    assert (older.beams, older.no_return, older.noise_std) == (360, "zero", 0.01)
+    with pytest.raises(ValueError, match="beams"):
+        LidarConfig.from_dict({"beams": 0})
