@@ -18,8 +18,9 @@ followed here:
 DIR is the folder with `barn-*.tar.xz` (extracted at run time into a cache folder, never into
 the repository) or an extracted copy. The controller is an ONNX model (`--model`, as `rnd3qn
 eval`) or `--planner`: A* on the full map then pure pursuit (agent/planner.py), a privileged
-classical baseline for scale. Each world runs in its own `BatchWorld` (worlds differ, so they
-cannot share one batch); `--jobs` processes split the worlds, with identical results.
+classical baseline for scale. Each world is a one-episode set run by the evaluation's own loop
+(`agent.evaluate.run_episode_set`, in a sim of its own: worlds differ, so they cannot share one
+batch) with BARN's success rule; `--jobs` processes split the worlds, with identical results.
 """
 
 from __future__ import annotations
@@ -40,8 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
-from rnd3qn.core.task import StateHistory, TaskConfig, TaskTracker, action_to_twist, pool_scans
-from rnd3qn.simulator.lidar import LidarConfig
+from rnd3qn.agent.evaluate import PlannerControl
+from rnd3qn.core.task import TaskConfig
+from rnd3qn.simulator.episodes import Episode, EpisodeSet
 from rnd3qn.simulator.worlds import World
 
 START = (-2.25, 3.0, 1.57)
@@ -231,30 +233,17 @@ def summarize(
     )
 
 
-Control = Callable[[np.ndarray, np.ndarray], tuple[float, float, int]]
-"""(state [obs_dim], true pose [3]) -> (v, omega, action index for the task's bookkeeping)."""
-
-
-def policy_control(model: Path, task: TaskConfig) -> Callable[[BarnCase], Control]:
-    """Greedy ONNX policy: the action with the highest Q value."""
+def policy_act(model: Path) -> Callable[[np.ndarray], np.ndarray]:
+    """Greedy ONNX policy: states [N, obs_dim] -> the actions of the highest Q values."""
     from rnd3qn.agent.policy import OnnxPolicy
 
     policy = OnnxPolicy(model, expect_layout=None)  # `BarnRun.task` checks it
-
-    def make(case: BarnCase) -> Control:
-        def control(state: np.ndarray, pose: np.ndarray) -> tuple[float, float, int]:
-            action = int(np.argmax(policy.q_values(state[None])[0]))
-            v, omega = action_to_twist(action, task)
-            return v, omega, action
-
-        return control
-
-    return make
+    return lambda states: np.argmax(policy.q_values(states), axis=1)
 
 
-def planner_control(
+def planner(
     robot: str, task: TaskConfig, v_max: float, paths: dict[int, np.ndarray] | None = None
-) -> Callable[[BarnCase], Control]:
+) -> Callable[[BarnCase], Callable[[Episode], PlannerControl]]:
     """A* on the full map, then pure pursuit (agent/planner.py) within the robot's limits:
     v_max forward and the action set's hardest turn. `paths` collects the plans."""
     from rnd3qn.agent.planner import PurePursuit, plan
@@ -262,97 +251,62 @@ def planner_control(
 
     spec = robot_spec(robot)
     omega_max = float(np.abs(task.action_table[:, 1]).max())
-    straight = (task.n_actions - 1) // 2
 
-    def make(case: BarnCase) -> Control:
+    def of_case(case: BarnCase) -> Callable[[Episode], PlannerControl]:
         spawn = case.world.spawn
         route = plan(case.world, (spawn.x, spawn.y), GOAL, spec.footprint[1] / 2)
         if paths is not None:
             paths[case.number] = route
         follower = PurePursuit(route, v_max, omega_max)
+        return lambda _episode: lambda pose, _t: follower.twist(pose)
 
-        def control(state: np.ndarray, pose: np.ndarray) -> tuple[float, float, int]:
-            v, omega = follower.twist(pose)
-            return v, omega, straight
-
-        return control
-
-    return make
+    return of_case
 
 
 def run_case(
     case: BarnCase,
-    control: Control,
     robot: str,
     task: TaskConfig,
     seed: int,
+    *,
+    act: Callable[[np.ndarray], np.ndarray] | None = None,
+    control: Callable[[Episode], PlannerControl] | None = None,
     trail: list[np.ndarray] | None = None,
 ) -> BarnResult:
-    """One BARN episode of `control` in `case`'s world (`trail` collects the true poses)."""
-    from rnd3qn.simulator.batch import BatchWorld
+    """One BARN episode in `case`'s world, of the policy `act` or the planner `control`, run by
+    the evaluation's own loop (`agent.evaluate.run_episode_set`); `trail` collects the true
+    poses."""
+    from rnd3qn.agent.evaluate import run_episode_set
+    from rnd3qn.simulator.batch import DEFAULT_DECISION_DT
 
-    sim = BatchWorld(
-        case.world,
-        robot,
-        1,
-        seed=int(np.random.SeedSequence([seed, case.number]).generate_state(1)[0]),
-        lidar=LidarConfig.for_task(task),
-        threads=1,
-    )
-    limit = math.ceil(case.time_limit / sim.decision_dt - 1e-9)
+    limit = math.ceil(case.time_limit / DEFAULT_DECISION_DT - 1e-9)
     # The task's collision and timeout rules; success is BARN's (1 m, true position).
     rules = dataclasses.replace(task, timeout=limit, goal_distance=1e-9)
-    tracker = TaskTracker(rules, 1)
-    history = StateHistory(rules, 1)  # the temporal state entries of a task that has them
-    sensors = sim.reset()
-    ranges = pool_scans(sensors.ranges, rules)
-    states = history.states(ranges, sensors.odom_pose, sensors.goal)
-    tracker.reset(states)
-    xy = sensors.true_pose[0, :2].copy()
+    stream = int(np.random.SeedSequence([seed, case.number]).generate_state(1)[0])
+    episodes = EpisodeSet(case.world, (Episode(case.world.spawn, GOAL, stream),), seed)
+    trails: dict[int, list[np.ndarray]] = {}
+    (episode,) = run_episode_set(
+        act,
+        rules,
+        episodes,
+        robot,
+        1,
+        planner=control,
+        success_radius=SUCCESS_RADIUS,
+        trails=trails,
+    )
     if trail is not None:
-        trail.append(sensors.true_pose[0].copy())
-    driven = 0.0
-    outcome = "timeout"
-    steps = 0
-    while steps < limit:
-        steps += 1
-        v, omega, action = control(states[0], sensors.true_pose[0])
-        sensors = sim.step(v, omega)
-        history.record(ranges, np.array([action]))
-        ranges = pool_scans(sensors.ranges, rules)
-        new = history.states(ranges, sensors.odom_pose, sensors.goal)
-        _, collided, truncated, _, _ = tracker.step(
-            states,
-            new,
-            np.array([action]),
-            contact=sensors.contact,
-            physics_reset=sensors.physics_reset,
-        )
-        position = sensors.true_pose[0, :2]
-        driven += float(np.hypot(*(position - xy)))
-        xy = position.copy()
-        if trail is not None:
-            trail.append(sensors.true_pose[0].copy())
-        states = new
-        if sensors.physics_reset[0]:
-            outcome = "physics_reset"
-        elif collided[0]:
-            outcome = "collision"
-        elif math.dist(xy, GOAL) < SUCCESS_RADIUS:
-            outcome = "success"
-        elif not truncated[0]:
-            continue
-        break
-    time = steps * sim.decision_dt
+        trail.extend(trails[0])
+    time = episode.steps * DEFAULT_DECISION_DT
     return BarnResult(
         world=case.number,
-        outcome=outcome,
+        outcome=episode.outcome,
         time=time,
         optimal_time=case.optimal_time,
         time_limit=case.time_limit,
         path_length=case.path_length,
-        driven=driven,
-        score=float(score(outcome == "success", time, case.optimal_time)),
+        driven=episode.path_length,
+        score=float(score(episode.outcome == "success", time, case.optimal_time)),
     )
 
 
@@ -395,16 +349,14 @@ class BarnRun:
 def run_worlds(run: BarnRun, numbers: Sequence[int]) -> list[BarnResult]:
     """Run the BARN worlds `numbers` in order (in this process); pictures if asked."""
     task, v_max = run.task, run.v_max
-    paths: dict[int, np.ndarray] = {}
-    if run.model is None:
-        make = planner_control(run.robot, task, v_max, paths)
-    else:
-        make = policy_control(run.model, task)
+    act = None if run.model is None else policy_act(run.model)
+    of_case = planner(run.robot, task, v_max) if run.model is None else None
     results = []
     for number in numbers:
         case = load_case(run.folder, number, v_max)
         trail: list[np.ndarray] = []
-        result = run_case(case, make(case), run.robot, task, run.seed, trail)
+        control = None if of_case is None else of_case(case)
+        result = run_case(case, run.robot, task, run.seed, act=act, control=control, trail=trail)
         results.append(result)
         # Progress on stderr, so --json output stays one object; a full run takes minutes.
         print(

@@ -61,6 +61,9 @@ from rnd3qn.simulator.episodes import Episode, EpisodeSet
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import World
 
+PlannerControl = Callable[[np.ndarray, float], int | tuple[float, float]]
+"""A privileged controller: (true pose (x, y, yaw), sim time) -> action index or (v, omega)."""
+
 
 def run_episodes(
     act: Any,
@@ -96,7 +99,9 @@ def run_episode_set(
     lidar_noise: float | None = None,
     dropout: float = 0.0,
     latency: int = 0,
-    planner: Callable[[Episode], Callable[[np.ndarray, float], int]] | None = None,
+    planner: Callable[[Episode], PlannerControl] | None = None,
+    success_radius: float | None = None,
+    trails: dict[int, list[np.ndarray]] | None = None,
 ) -> list[EvalEpisode]:
     """Run every episode of `episodes` to its end on `worlds` parallel worlds; one result per
     episode, in the set's order.
@@ -104,11 +109,14 @@ def run_episode_set(
     `act(states [N, obs_dim]) -> actions int [N]` is the policy (greedy: epsilon 0), asked for
     every world at once (rows of worlds that are not driving are ignored). A `planner` instead
     (a privileged baseline, e.g. `agent.oracle.OraclePlanner`) makes a controller per episode,
-    `planner(episode)(true pose (x, y, yaw), sim time) -> action`, asked per driving world.
+    `planner(episode)(true pose (x, y, yaw), sim time) -> action or (v, omega)`, asked per
+    driving world (a twist is driven as it is, and recorded in the state as going straight).
     World w runs the episodes `episodes.shares(worlds)[w]`, one after the other, each from its
     own start at t = 0 with its own random streams, so the results are the same for any number
     of worlds. `lidar_noise` (σ, m), `dropout` (probability per beam and scan) and `latency`
-    (decisions) are the sim-to-real probes.
+    (decisions) are the sim-to-real probes. `success_radius` (m) makes success a true
+    position that near the goal (BARN's rule; give a task whose own goal distance is never
+    met); `trails[i]` collects episode i's true poses, the start's first.
     """
     from rnd3qn.simulator.batch import BatchWorld
 
@@ -120,6 +128,8 @@ def run_episode_set(
         raise ValueError(f"dropout must be a probability in [0, 1), got {dropout}")
     if latency < 0:
         raise ValueError(f"latency must be >= 0 decisions, got {latency}")
+    if success_radius is not None and not success_radius > 0:
+        raise ValueError(f"success_radius must be > 0 m, got {success_radius}")
     shares = episodes.shares(worlds)
     worlds = len(shares)
     lidar = LidarConfig.for_task(task)
@@ -173,14 +183,20 @@ def run_episode_set(
     done: dict[int, EvalEpisode] = {}
     # A hard cap in case a policy or world never ends an episode (cannot happen with a timeout).
     longest = max(len(share) for share in shares)
+    straight = (task.n_actions - 1) // 2
     for _ in range(longest * (task.timeout + 2) + 10):
         stepped = (running >= 0) & ~placed
-        actions = np.full(worlds, (task.n_actions - 1) // 2, dtype=np.int64)
+        actions = np.full(worlds, straight, dtype=np.int64)
+        twists: dict[int, tuple[float, float]] = {}
         if stepped.any() and planner is not None:
             for w in np.flatnonzero(stepped):
                 control = controls[w]
                 assert control is not None
-                actions[w] = control(sensors.true_pose[w], float(sensors.sim_time[w]))
+                chosen = control(sensors.true_pose[w], float(sensors.sim_time[w]))
+                if isinstance(chosen, tuple):
+                    twists[int(w)] = chosen
+                else:
+                    actions[w] = chosen
         elif stepped.any():
             actions = np.asarray(act(states), dtype=np.int64)
         # The state holds the action chosen, as on the robot, whatever latency delays it.
@@ -191,6 +207,8 @@ def run_episode_set(
             queue = np.concatenate([pending, actions[None]])
             actions, pending = queue[0], queue[1:]
         v, omega = action_to_twist(actions, task)
+        for w, twist in twists.items():
+            v[w], omega[w] = twist
         sensors = sim.step(v, omega, hold=~stepped)
         ranges = pool_scans(sense(sensors.ranges), task)
         new = history.states(ranges, sensors.odom_pose, sensors.goal)
@@ -201,6 +219,9 @@ def run_episode_set(
         xy = sensors.true_pose[:, :2]
         path[stepped] += np.hypot(*(xy[stepped] - last_xy[stepped]).T)
         last_xy = xy.copy()
+        if trails is not None:
+            for w in np.flatnonzero(stepped | placed):
+                trails.setdefault(int(running[w]), []).append(sensors.true_pose[w].copy())
         _, terminated, truncated, goal, info = tracker.step(
             states,
             new,
@@ -209,6 +230,8 @@ def run_episode_set(
             mask=stepped,
             physics_reset=sensors.physics_reset,
         )
+        if success_radius is not None:
+            goal = stepped & (np.hypot(*(xy - sensors.goal).T) < success_radius)
         ended = terminated | truncated | goal
         for w in np.flatnonzero(ended):
             index = int(running[w])

@@ -40,6 +40,10 @@ _CONTROL = int(mujoco.mjtState.mjSTATE_CTRL)
 _CONTROL_MOVERS = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS)
 
 
+DEFAULT_DECISION_DT = 0.2
+"""Time one decision covers, s: the TurtleBot3 learning stack's 5 Hz control."""
+
+
 class BatchWorld:
     """``num_worlds`` copies of ``world`` with ``robot``, stepped together one decision at a time.
 
@@ -70,7 +74,7 @@ class BatchWorld:
         seed: int,
         lidar: LidarConfig | None = None,
         physics_dt: float | None = None,
-        decision_dt: float = 0.2,
+        decision_dt: float = DEFAULT_DECISION_DT,
         threads: int | None = None,
         latency: int = 0,
         layouts: Iterator[World] | None = None,
@@ -454,7 +458,7 @@ class SingleWorld(BatchWorld):
         seed: int,
         lidar: LidarConfig | None = None,
         physics_dt: float | None = None,
-        decision_dt: float = 0.2,
+        decision_dt: float = DEFAULT_DECISION_DT,
     ) -> None:
         super().__init__(
             world, robot, 1, seed=seed, lidar=lidar, physics_dt=physics_dt,

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -21,13 +22,15 @@ from rnd3qn.agent.barn import (
     evaluate_barn,
     load_case,
     path_length,
-    planner_control,
-    policy_control,
+    planner,
+    policy_act,
     run_case,
     score,
     world_numbers,
 )
+from rnd3qn.agent.evaluate import PlannerControl
 from rnd3qn.core.task import TaskConfig
+from rnd3qn.simulator.episodes import Episode
 
 
 def test_score_against_hand_computed_values() -> None:
@@ -85,9 +88,14 @@ def test_case_places_start_and_goal_and_scales_time(barn: Path) -> None:
     assert case.time_limit == pytest.approx(20 * case.optimal_time)
 
 
+def _constant(v: float, omega: float) -> Callable[[Episode], PlannerControl]:
+    """A planner that drives (v, omega) whatever happens."""
+    return lambda _episode: lambda _pose, _t: (v, omega)
+
+
 def test_a_stopped_robot_times_out_at_the_limit(barn: Path) -> None:
     case = dataclasses.replace(load_case(barn, 0, 0.15), time_limit=3.0)
-    result = run_case(case, lambda state, pose: (0.0, 0.0, 2), "waffle_pi", TaskConfig(), 0)
+    result = run_case(case, "waffle_pi", TaskConfig(), 0, control=_constant(0.0, 0.0))
     assert (result.outcome, result.time, result.score) == ("timeout", pytest.approx(3.0), 0.0)
     assert result.driven < 0.01
 
@@ -97,7 +105,7 @@ def test_driving_straight_into_the_wall_is_a_collision(barn: Path) -> None:
     case = load_case(barn, 0, 0.15)
     world = dataclasses.replace(case.world, spawn=dataclasses.replace(case.world.spawn, yaw=0.0))
     case = dataclasses.replace(case, world=world)
-    result = run_case(case, lambda state, pose: (0.15, 0.0, 2), "waffle_pi", TaskConfig(), 0)
+    result = run_case(case, "waffle_pi", TaskConfig(), 0, control=_constant(0.15, 0.0))
     assert result.outcome == "collision" and result.time < 15.0 and result.score == 0.0
 
 
@@ -120,8 +128,7 @@ def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path, preset_nam
     assert run.v_max == pytest.approx(0.15) and run.task.n_actions == 5
     case = dataclasses.replace(load_case(barn, 0, run.v_max), time_limit=4.0)
     trail: list[np.ndarray] = []
-    control = policy_control(model, run.task)(case)
-    result = run_case(case, control, "waffle_pi", run.task, 0, trail)
+    result = run_case(case, "waffle_pi", run.task, 0, act=policy_act(model), trail=trail)
     # An untrained network drives somewhere for at most 4 s (20 decisions), at 0.15 m/s or less.
     assert result.outcome in ("collision", "timeout") and result.time <= 4.0
     assert len(trail) == round(result.time / 0.2) + 1
@@ -130,9 +137,8 @@ def test_an_onnx_policy_drives_an_episode(barn: Path, tmp_path: Path, preset_nam
 
 def test_planner_path_keeps_clear_of_the_cylinders(barn: Path) -> None:
     paths: dict[int, np.ndarray] = {}
-    make = planner_control("waffle_pi", TaskConfig(), 0.15, paths)
     case = load_case(barn, 3, 0.15)
-    make(case)
+    planner("waffle_pi", TaskConfig(), 0.15, paths)(case)
     route = paths[3]
     assert np.allclose(route[0], START[:2], atol=0.05) and np.allclose(route[-1], GOAL, atol=0.05)
     assert case.world.distance(route).min() >= 0.306 / 2
