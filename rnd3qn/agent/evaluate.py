@@ -118,7 +118,7 @@ def run_episode_set(
     position that near the goal (BARN's rule; give a task whose own goal distance is never
     met); `trails[i]` collects episode i's true poses, the start's first.
     """
-    from rnd3qn.simulator.batch import BatchWorld
+    from rnd3qn.simulator.batch import BatchWorld, SingleWorld
 
     if worlds < 1:
         raise ValueError(f"worlds must be >= 1, got {worlds}")
@@ -135,7 +135,10 @@ def run_episode_set(
     lidar = LidarConfig.for_task(task)
     if lidar_noise is not None:
         lidar = dataclasses.replace(lidar, noise_std=float(lidar_noise))
-    sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
+    if worlds == 1:  # the same arrays bit for bit, without the batch's per-call cost
+        sim: BatchWorld = SingleWorld(episodes.world, robot, seed=episodes.seed, lidar=lidar)
+    else:
+        sim = BatchWorld(episodes.world, robot, worlds, seed=episodes.seed, lidar=lidar, threads=1)
     sensors = sim.reset()
     controls: list[Callable[[np.ndarray, float], int] | None] = [None] * worlds
     # Dropout draws from each episode's own stream, so a dropout run sees the same goals and
