@@ -18,6 +18,7 @@ has several conftest.py files). They are re-exported here for older imports.
 
 from __future__ import annotations
 
+import signal
 import uuid
 from collections.abc import Callable, Iterator
 
@@ -27,6 +28,16 @@ from zenoh_testing import ROOT, RouterProcess, clean_env, free_port
 from rnd3qn.wire.session import SessionConfig
 
 __all__ = ["ROOT", "RouterProcess", "clean_env", "free_port"]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """Deliver SIGINT to the processes under test. A suite started in the background by a shell
+    without job control (`.ci/run &` in a script) inherits SIGINT ignored, and so would every
+    command it starts until that command installs handlers of its own: a Ctrl-C test sending
+    SIGINT earlier (the drive waiting for its router) then waited for nothing. A handler set
+    here is reset to the default in an exec'd child; an ignored signal would stay ignored."""
+    if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(scope="session")
