@@ -20,6 +20,7 @@ from collections.abc import Iterator, Sequence
 
 import mujoco
 import mujoco.batch
+import mujoco.rollout
 import numpy as np
 
 from rnd3qn.core.odometry import WheelOdometry
@@ -38,6 +39,7 @@ ODOM_PERIOD = 0.05
 
 _CONTROL = int(mujoco.mjtState.mjSTATE_CTRL)
 _CONTROL_MOVERS = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS)
+_PHYSICS_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 
 
 DEFAULT_DECISION_DT = 0.2
@@ -467,14 +469,25 @@ class SingleWorld(BatchWorld):
         if self.lidar.dropout:
             # Its fast sensing path (`_sense`) has no dropout: refuse rather than ignore it.
             raise ValueError("SingleWorld has no lidar dropout: use a BatchWorld of one world")
-        self._data = mujoco.MjData(self.model)
+        model = self.model
+        self._data = data = mujoco.MjData(model)
         # The inherited code reads and writes these as the batch's [1, ...] rows.
-        self._qpos = self._data.qpos[None]
-        self._mocap = self._data.mocap_pos[None]
-        samples = set(self._odom_samples.tolist())
-        self._sample_after = [k in samples for k in range(self.substeps)]
-        self._contact_list = self._contact_adr.tolist()
-        self._left_adr, self._right_adr = self._wheel_adr.tolist()
+        self._qpos = data.qpos[None]
+        self._mocap = data.mocap_pos[None]
+        # One decision is one rollout on this MjData, on the calling thread: the substeps' loop
+        # and the per-substep records (state, contact sensors) in C, as the batch's rollout.
+        self._rollout = mujoco.rollout.Rollout(nthread=0)
+        state_size = mujoco.mj_stateSize(model, _PHYSICS_STATE)
+        self._state0 = np.zeros((1, state_size))
+        self._warmstart = data.qacc_warmstart[None]
+        self._control = np.zeros((1, self.substeps, model.nu + 3 * len(self._movers)))
+        self._wheel_control = self._control[0, :, : model.nu]
+        self._mover_control = self._control[0, :, model.nu :]
+        self._states = np.zeros((1, self.substeps, state_size))
+        self._sensors = np.zeros((1, self.substeps, model.nsensordata))
+        # The state vector starts with the time, then qpos.
+        qpos_at = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+        self._sampled_wheels = np.ix_(self._odom_samples, qpos_at + self._wheel_adr)
         self._site_xyz = tuple(self._site_local.tolist())
         self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
         beams = self.lidar.beams
@@ -520,42 +533,32 @@ class SingleWorld(BatchWorld):
 
     def _run(self, v: float, omega: float) -> None:
         """The physics of one decision, odometry and contacts: ``BatchWorld._advance`` for one
-        world, substep by substep on the MjData as ``Batch.rollout`` runs it."""
+        world, one ``mujoco.rollout`` of the substeps on the MjData (the same mj_step calls, and
+        like ``Batch.rollout`` it clears the warning counters first and stops stepping once one
+        rises)."""
         wheels = self._wheel_speeds.get((v, omega))
         if wheels is None:
             wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
             wheels = self._wheel_speeds[(v, omega)] = (float(wl), float(wr))
-        model, data, step = self.model, self._data, mujoco.mj_step
-        data.ctrl[:] = wheels
+        model, data = self.model, self._data
+        self._wheel_control[:] = wheels
         self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])
-        sensordata, qpos, adrs = data.sensordata, data.qpos, self._contact_list
-        left, right = self._left_adr, self._right_adr
-        warnings = data.warning.number.tolist()
-        movers = None
         if self._movers:
-            movers = self._mover_positions(np.arange(steps, steps + self.substeps))
-        contact = stopped = False
-        samples = []
-        last = self.substeps - 1
-        for k, sample in enumerate(self._sample_after):
-            if k == last and last:
-                # The batch stops stepping a world whose warnings rose; only the last substep
-                # may raise one and still complete the decision.
-                stopped = data.warning.number.tolist() != warnings
-            if movers is not None:
-                data.mocap_pos[:] = movers[k]
-            step(model, data)
-            if not contact:
-                for adr in adrs:
-                    if sensordata[adr] > 0.0:
-                        contact = True
-            if sample:
-                samples.append((qpos[left], qpos[right]))
-        self._update_odometry(samples)
+            at = np.arange(steps, steps + self.substeps)
+            self._mover_control[:] = self._mover_positions(at).reshape(self.substeps, -1)
+        mujoco.mj_getState(model, data, self._state0[0], _PHYSICS_STATE)
+        self._rollout.rollout(
+            [model], [data], self._state0, self._control, control_spec=self._control_spec,
+            skip_checks=True, nstep=self.substeps, initial_warmstart=self._warmstart,
+            state=self._states, sensordata=self._sensors,
+        )  # fmt: skip
+        contact = bool((self._sensors[0][:, self._contact_adr] > 0.0).any())
+        self._update_odometry(self._states[0][self._sampled_wheels].tolist())
         steps += self.substeps
         self._steps[0] = steps
-        if stopped or round(data.time / self.physics_dt) != steps:
+        # A rollout that stopped early (a warning) or a world MuJoCo reset lags its clock.
+        if round(data.time / self.physics_dt) != steps:
             log.warning("physics warning: worlds [0] reset")
             self._reset_worlds(np.ones(1, dtype=bool))
             contact = False
@@ -563,10 +566,10 @@ class SingleWorld(BatchWorld):
             self.physics_resets += 1
             steps = 0
         self._contact[0] = self.contact = contact
-        if movers is not None:
+        if self._movers:
             self._mocap[0] = self._mover_positions(np.array([steps]))[0]
 
-    def _update_odometry(self, samples: list[tuple[float, float]]) -> None:
+    def _update_odometry(self, samples: list[list[float]]) -> None:
         """``WheelOdometry.update`` for one robot, term by term in the same order."""
         odom = self._odom
         r, separation = odom.wheel_radius, odom.wheel_separation

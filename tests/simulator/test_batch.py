@@ -202,7 +202,8 @@ def test_bad_arguments_fail_clearly() -> None:
 @pytest.mark.parametrize("number", [2, 3])
 def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
     # SingleWorld (a plain MjData, scalar odometry and pose) against BatchWorld with N = 1,
-    # through the common API: reset, step with every flag, a placed episode, the fast advance.
+    # through the common API: reset, step with every flag, a placed episode, the fast advance,
+    # and a drive into a wall (stage 3: with movers).
     batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5)
     single = SingleWorld(stage(number), "waffle_pi", seed=5)
     _assert_same(_run(batch, 40), _run(single, 40))
@@ -227,6 +228,17 @@ def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
         )
         _assert_same([sensed], [fast])
     _assert_same([batch.step(0.15, 0.3)], [single.step(0.15, 0.3)])
+    # Into the +x wall and along it: driving near it, then contacts over several decisions.
+    xmax = stage(number).bounds[1]
+    wall = Episode(start=Pose2D(xmax - 0.6, 0.3, -0.3), goal=(0.0, 0.0), seed=4)
+    for world in (batch, single):
+        world.place([0], [wall])
+    touched = 0
+    for omega in (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.75, 0.0, -0.75, 0.0, 1.5, 0.0, 0.0):
+        sensed = batch.step(0.22, omega)
+        _assert_same([sensed], [single.step(0.22, omega)])
+        touched += int(sensed.contact[0])
+    assert touched >= 3, touched
     np.testing.assert_array_equal(batch.data(0).qpos, single.data(0).qpos)
 
 
