@@ -310,8 +310,6 @@ class SingleNavWorld:
         scale = input_scale(c)
         self._scale = None if (scale == 1.0).all() else scale
         self._everyone = np.ones(1, dtype=bool)
-        self._ranges = np.zeros(c.beams)
-        self._range_max = np.array(c.range_max)
         self._index = 0
         """The beam of the smallest range in `state` (unrounded)."""
         # A temporal or sector-pooled task goes through the task module's own batch code for
@@ -342,28 +340,25 @@ class SingleNavWorld:
             state = self.history.states(self._pooled, sim.odom_pose[None], sim.goal[None])[0]
             self._index = int(state[b + 3])
             return state
-        # clean_ranges without np.clip's overhead: +inf -> range_max, -inf -> 0, NaN (which
-        # argmin finds first) -> nan_value.
-        ranges = np.maximum(sim.ranges, 0.0, out=self._ranges)
-        np.minimum(ranges, self._range_max, out=ranges)
-        index = int(ranges.argmin())
-        if math.isnan(ranges[index]):
-            ranges = clean_ranges(sim.ranges, c)
-            index = int(ranges.argmin())
+        # clean_ranges in scalar math: +inf -> range_max, -inf -> 0; a NaN (their sum shows one)
+        # takes the task module's own cleaning (NaN -> nan_value). The first smallest range is
+        # argmin's.
+        top = c.range_max
+        ranges = [min(max(r, 0.0), top) for r in sim.ranges.tolist()]
+        if math.isnan(sum(ranges)):
+            ranges = clean_ranges(sim.ranges, c).tolist()
+        nearest = min(ranges)
+        index = ranges.index(nearest)
         x, y, yaw = sim.odom_pose.tolist()
         gx, gy = sim.goal.tolist()
         dx, dy = gx - x, gy - y
         heading = float(np.arctan2(dy, dx)) - yaw
         heading = (heading + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
         distance = float(np.hypot(dx, dy))
-        nearest = float(ranges[index])
         if c.round_state:
             heading, distance, nearest = _round2(heading), _round2(distance), _round2(nearest)
-        state = np.empty(c.state_size, dtype=np.float32)
-        state[:b] = ranges
-        state[b:] = (heading, distance, nearest, index)
         self._index = index
-        return state
+        return np.array([*ranges, heading, distance, nearest, index], dtype=np.float32)
 
     def _restart_task(self, state: np.ndarray) -> None:
         """`TaskTracker.reset` for the one world."""
@@ -404,15 +399,16 @@ class SingleNavWorld:
         if self._general:
             self.history.record(self._pooled, np.array([action]))
         prev, state = self.state, self._observe()
-        heading, distance, nearest = state[b : b + 3].tolist()
+        values = state.tolist()
+        heading, distance, nearest = values[b : b + 3]
         cut = sim.physics_reset
         # A positive range below collision_distance (zeros are cleaned NaNs): the smallest
         # range decides unless it is a zero.
-        smallest = float(state[self._index])
+        smallest = values[self._index]
         if smallest > 0.0:
             too_close = smallest < c.collision_distance
         else:
-            too_close = any(0.0 < r < c.collision_distance for r in state[:b].tolist())
+            too_close = any(0.0 < r < c.collision_distance for r in values[:b])
         collision = (sim.contact and c.contact_is_collision) or too_close
         collision = collision and not cut
         goal = not cut and not collision and distance < c.goal_distance

@@ -487,7 +487,23 @@ class SingleWorld(BatchWorld):
         self._sensors = np.zeros((1, self.substeps, model.nsensordata))
         # The state vector starts with the time, then qpos.
         qpos_at = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
-        self._sampled_wheels = np.ix_(self._odom_samples, qpos_at + self._wheel_adr)
+        # (left, right) wheel angles of each odometry sample, flat indices into the records.
+        self._sampled_wheels = (
+            self._odom_samples[:, None] * state_size + qpos_at + self._wheel_adr[None, :]
+        ).ravel()
+        lo = int(self._contact_adr.min())
+        if not np.array_equal(self._contact_adr, np.arange(lo, lo + len(self._contact_adr))):
+            raise ValueError("the contact sensors must be consecutive in sensordata")
+        self._contact_records = self._sensors[0, :, lo : lo + len(self._contact_adr)]
+        # The odometry's pose, twist and last wheel angles as views of one buffer: one read
+        # and one write per decision.
+        odom = self._odom
+        self._odom_buffer = np.concatenate([odom.pose[0], odom.twist[0], odom._last_wheels[0]])
+        odom.pose = self._odom_buffer[0:3][None]
+        odom.twist = self._odom_buffer[3:5][None]
+        odom._last_wheels = self._odom_buffer[5:7][None]
+        self._headings_trig = np.zeros((2, len(self._odom_samples)))
+        self._base_qpos = data.qpos[self._base_adr : self._base_adr + 7]
         self._site_xyz = tuple(self._site_local.tolist())
         self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
         beams = self.lidar.beams
@@ -542,7 +558,8 @@ class SingleWorld(BatchWorld):
             wheels = self._wheel_speeds[(v, omega)] = (float(wl), float(wr))
         model, data = self.model, self._data
         self._wheel_control[:] = wheels
-        self._physics_reset[0] = self.physics_reset = False
+        if self.physics_reset:
+            self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])
         if self._movers:
             at = np.arange(steps, steps + self.substeps)
@@ -553,8 +570,10 @@ class SingleWorld(BatchWorld):
             skip_checks=True, nstep=self.substeps, initial_warmstart=self._warmstart,
             state=self._states, sensordata=self._sensors,
         )  # fmt: skip
-        contact = bool((self._sensors[0][:, self._contact_adr] > 0.0).any())
-        self._update_odometry(self._states[0][self._sampled_wheels].tolist())
+        # The sensors count contacts (>= 0), so "any above 0" is "any nonzero".
+        contact = np.count_nonzero(self._contact_records) > 0
+        wheels = self._states.take(self._sampled_wheels).tolist()
+        self._update_odometry(list(zip(wheels[0::2], wheels[1::2], strict=True)))
         steps += self.substeps
         self._steps[0] = steps
         # A rollout that stopped early (a warning) or a world MuJoCo reset lags its clock.
@@ -569,17 +588,16 @@ class SingleWorld(BatchWorld):
         if self._movers:
             self._mocap[0] = self._mover_positions(np.array([steps]))[0]
 
-    def _update_odometry(self, samples: list[list[float]]) -> None:
+    def _update_odometry(self, samples: list[tuple[float, float]]) -> None:
         """``WheelOdometry.update`` for one robot, term by term in the same order."""
         odom = self._odom
         r, separation = odom.wheel_radius, odom.wheel_separation
-        x, y, theta0 = odom.pose[0].tolist()
-        last_left, last_right = odom._last_wheels[0].tolist()
+        x, y, theta0, _, _, last_left, last_right = self._odom_buffer.tolist()
         ds, dtheta, heading = [], [], []
         total = 0.0
         for k, (wl, wr) in enumerate(samples):
-            d_left, d_right = float(wl) - last_left, float(wr) - last_right
-            last_left, last_right = float(wl), float(wr)
+            d_left, d_right = wl - last_left, wr - last_right
+            last_left, last_right = wl, wr
             step = r * (d_right + d_left) / 2.0
             turn = r * (d_right - d_left) / separation
             total = turn if k == 0 else total + turn  # np.cumsum
@@ -587,21 +605,21 @@ class SingleWorld(BatchWorld):
             dtheta.append(turn)
             heading.append((theta0 + total) - turn / 2.0)
         # numpy's own cos and sin (they may differ from libm's in the last bit).
-        angles = np.array(heading)
+        trig = self._headings_trig
+        np.cos(heading, out=trig[0])
+        np.sin(heading, out=trig[1])
         if len(ds) < 8:  # numpy sums fewer than 8 terms in order (pairwise from 8 on)
-            x_moves = [a * b for a, b in zip(ds, np.cos(angles).tolist(), strict=True)]
-            y_moves = [a * b for a, b in zip(ds, np.sin(angles).tolist(), strict=True)]
-            dx, dy = x_moves[0], y_moves[0]
+            cos, sin = trig.tolist()
+            dx, dy = ds[0] * cos[0], ds[0] * sin[0]
             for k in range(1, len(ds)):
-                dx, dy = dx + x_moves[k], dy + y_moves[k]
+                dx, dy = dx + ds[k] * cos[k], dy + ds[k] * sin[k]
         else:
-            moves = np.array(ds)
-            dx = float((moves * np.cos(angles)).sum())
-            dy = float((moves * np.sin(angles)).sum())
+            dx, dy = (np.array(ds) * trig).sum(axis=1).tolist()
         theta = theta0 + total
-        odom.pose[0] = (x + dx, y + dy, (theta + math.pi) % (2.0 * math.pi) - math.pi)
-        odom.twist[0] = (ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt)
-        odom._last_wheels[0] = (last_left, last_right)
+        self._odom_buffer[:] = (
+            x + dx, y + dy, (theta + math.pi) % (2.0 * math.pi) - math.pi,
+            ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt, last_left, last_right,
+        )  # fmt: skip
 
     def _sense(self) -> None:
         """The scan and true pose from the current state: ``BatchWorld._observe`` for one world
@@ -609,8 +627,7 @@ class SingleWorld(BatchWorld):
         ``Lidar.measure`` for its one row."""
         model, data, cfg = self.model, self._data, self.lidar
         mujoco.mj_kinematics(model, data)
-        a = self._base_adr
-        px, py, pz, w, x, y, z = data.qpos[a : a + 7].tolist()
+        px, py, pz, w, x, y, z = self._base_qpos.tolist()
         fx, fy, fz = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)
         lx, ly, lz = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)
         ux, uy, uz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
@@ -629,16 +646,23 @@ class SingleWorld(BatchWorld):
             model, data, origin, self._flat_directions, self._lidar.geomgroup, 1, -1,
             self._geomid, dist, None, cfg.beams, mujoco.mjMAXVAL,
         )  # fmt: skip
-        ranges = self._lidar_rngs[0].standard_normal(cfg.beams)
+        # The noise and limits of ``LidarConfig.measure`` beam by beam (+, * and comparisons
+        # round alike in Python and numpy).
+        noise = self._lidar_rngs[0].standard_normal(cfg.beams).tolist()
+        distances = dist.tolist()
+        low, high, none, std = cfg.range_min, cfg.range_max, cfg.no_return_value, cfg.noise_std
         if cfg.noise_rel > 0.0:
-            ranges *= np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
+            near, rel = cfg.noise_rel_from, cfg.noise_rel
+            noise = [
+                n * (std if d < near else rel * d) for n, d in zip(noise, distances, strict=True)
+            ]
         else:
-            ranges *= cfg.noise_std
-        ranges += dist
-        valid = dist >= 0.0
-        valid &= ranges >= cfg.range_min
-        valid &= ranges <= cfg.range_max
-        self.ranges = np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
+            noise = [n * std for n in noise]
+        ranges = [
+            r if d >= 0.0 and low <= (r := d + n) <= high else none
+            for d, n in zip(distances, noise, strict=True)
+        ]
+        self.ranges = np.array(ranges, dtype=np.float32)
         self.true_pose = (px, py, float(np.arctan2(fy, fx)))
 
     def _reset_worlds(self, mask: np.ndarray) -> None:

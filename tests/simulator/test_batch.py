@@ -8,6 +8,7 @@ import pytest
 
 from rnd3qn.simulator.batch import BatchWorld, SingleWorld
 from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import Pose2D, stage
 from rnd3qn.wire.train import SensorBatch
 
@@ -199,13 +200,20 @@ def test_bad_arguments_fail_clearly() -> None:
         world.set_goal(2, (0.0, 0.0))
 
 
-@pytest.mark.parametrize("number", [2, 3])
-def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
+@pytest.mark.parametrize(
+    ("number", "lidar", "decision_dt"),
+    [(2, None, 0.2), (3, None, 0.2), (2, LidarConfig.lds01(), 0.5)],
+    ids=["stage2", "stage3-movers", "lds01-10-odometry-samples"],
+)
+def test_single_world_equals_a_one_world_batch_bit_for_bit(
+    number: int, lidar: LidarConfig | None, decision_dt: float
+) -> None:
     # SingleWorld (a plain MjData, scalar odometry and pose) against BatchWorld with N = 1,
     # through the common API: reset, step with every flag, a placed episode, the fast advance,
-    # and a drive into a wall (stage 3: with movers).
-    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5)
-    single = SingleWorld(stage(number), "waffle_pi", seed=5)
+    # and a drive into a wall; with movers (stage 3), and with the LDS-01's range-dependent
+    # noise and zero no-return over decisions of 10 odometry samples (numpy's pairwise sums).
+    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5, lidar=lidar, decision_dt=decision_dt)
+    single = SingleWorld(stage(number), "waffle_pi", seed=5, lidar=lidar, decision_dt=decision_dt)
     _assert_same(_run(batch, 40), _run(single, 40))
     episode = Episode(start=Pose2D(0.5, -0.5, 1.0), goal=(-1.0, 1.0), seed=3)
     for world in (batch, single):
