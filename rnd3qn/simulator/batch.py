@@ -20,6 +20,7 @@ from collections.abc import Iterator, Sequence
 
 import mujoco
 import mujoco.batch
+import mujoco.rollout
 import numpy as np
 
 from rnd3qn.core.odometry import WheelOdometry
@@ -38,6 +39,7 @@ ODOM_PERIOD = 0.05
 
 _CONTROL = int(mujoco.mjtState.mjSTATE_CTRL)
 _CONTROL_MOVERS = int(mujoco.mjtState.mjSTATE_CTRL | mujoco.mjtState.mjSTATE_MOCAP_POS)
+_PHYSICS_STATE = int(mujoco.mjtState.mjSTATE_FULLPHYSICS)
 
 
 DEFAULT_DECISION_DT = 0.2
@@ -467,14 +469,41 @@ class SingleWorld(BatchWorld):
         if self.lidar.dropout:
             # Its fast sensing path (`_sense`) has no dropout: refuse rather than ignore it.
             raise ValueError("SingleWorld has no lidar dropout: use a BatchWorld of one world")
-        self._data = mujoco.MjData(self.model)
+        model = self.model
+        self._data = data = mujoco.MjData(model)
         # The inherited code reads and writes these as the batch's [1, ...] rows.
-        self._qpos = self._data.qpos[None]
-        self._mocap = self._data.mocap_pos[None]
-        samples = set(self._odom_samples.tolist())
-        self._sample_after = [k in samples for k in range(self.substeps)]
-        self._contact_list = self._contact_adr.tolist()
-        self._left_adr, self._right_adr = self._wheel_adr.tolist()
+        self._qpos = data.qpos[None]
+        self._mocap = data.mocap_pos[None]
+        # One decision is one rollout on this MjData, on the calling thread: the substeps' loop
+        # and the per-substep records (state, contact sensors) in C, as the batch's rollout.
+        self._rollout = mujoco.rollout.Rollout(nthread=0)
+        state_size = mujoco.mj_stateSize(model, _PHYSICS_STATE)
+        self._state0 = np.zeros((1, state_size))
+        self._warmstart = data.qacc_warmstart[None]
+        self._control = np.zeros((1, self.substeps, model.nu + 3 * len(self._movers)))
+        self._wheel_control = self._control[0, :, : model.nu]
+        self._mover_control = self._control[0, :, model.nu :]
+        self._states = np.zeros((1, self.substeps, state_size))
+        self._sensors = np.zeros((1, self.substeps, model.nsensordata))
+        # The state vector starts with the time, then qpos.
+        qpos_at = mujoco.mj_stateSize(model, mujoco.mjtState.mjSTATE_TIME)
+        # (left, right) wheel angles of each odometry sample, flat indices into the records.
+        self._sampled_wheels = (
+            self._odom_samples[:, None] * state_size + qpos_at + self._wheel_adr[None, :]
+        ).ravel()
+        lo = int(self._contact_adr.min())
+        if not np.array_equal(self._contact_adr, np.arange(lo, lo + len(self._contact_adr))):
+            raise ValueError("the contact sensors must be consecutive in sensordata")
+        self._contact_records = self._sensors[0, :, lo : lo + len(self._contact_adr)]
+        # The odometry's pose, twist and last wheel angles as views of one buffer: one read
+        # and one write per decision.
+        odom = self._odom
+        self._odom_buffer = np.concatenate([odom.pose[0], odom.twist[0], odom._last_wheels[0]])
+        odom.pose = self._odom_buffer[0:3][None]
+        odom.twist = self._odom_buffer[3:5][None]
+        odom._last_wheels = self._odom_buffer[5:7][None]
+        self._headings_trig = np.zeros((2, len(self._odom_samples)))
+        self._base_qpos = data.qpos[self._base_adr : self._base_adr + 7]
         self._site_xyz = tuple(self._site_local.tolist())
         self._wheel_speeds: dict[tuple[float, float], tuple[float, float]] = {}
         beams = self.lidar.beams
@@ -520,42 +549,35 @@ class SingleWorld(BatchWorld):
 
     def _run(self, v: float, omega: float) -> None:
         """The physics of one decision, odometry and contacts: ``BatchWorld._advance`` for one
-        world, substep by substep on the MjData as ``Batch.rollout`` runs it."""
+        world, one ``mujoco.rollout`` of the substeps on the MjData (the same mj_step calls, and
+        like ``Batch.rollout`` it clears the warning counters first and stops stepping once one
+        rises)."""
         wheels = self._wheel_speeds.get((v, omega))
         if wheels is None:
             wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
             wheels = self._wheel_speeds[(v, omega)] = (float(wl), float(wr))
-        model, data, step = self.model, self._data, mujoco.mj_step
-        data.ctrl[:] = wheels
-        self._physics_reset[0] = self.physics_reset = False
+        model, data = self.model, self._data
+        self._wheel_control[:] = wheels
+        if self.physics_reset:
+            self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])
-        sensordata, qpos, adrs = data.sensordata, data.qpos, self._contact_list
-        left, right = self._left_adr, self._right_adr
-        warnings = data.warning.number.tolist()
-        movers = None
         if self._movers:
-            movers = self._mover_positions(np.arange(steps, steps + self.substeps))
-        contact = stopped = False
-        samples = []
-        last = self.substeps - 1
-        for k, sample in enumerate(self._sample_after):
-            if k == last and last:
-                # The batch stops stepping a world whose warnings rose; only the last substep
-                # may raise one and still complete the decision.
-                stopped = data.warning.number.tolist() != warnings
-            if movers is not None:
-                data.mocap_pos[:] = movers[k]
-            step(model, data)
-            if not contact:
-                for adr in adrs:
-                    if sensordata[adr] > 0.0:
-                        contact = True
-            if sample:
-                samples.append((qpos[left], qpos[right]))
-        self._update_odometry(samples)
+            at = np.arange(steps, steps + self.substeps)
+            self._mover_control[:] = self._mover_positions(at).reshape(self.substeps, -1)
+        mujoco.mj_getState(model, data, self._state0[0], _PHYSICS_STATE)
+        self._rollout.rollout(
+            [model], [data], self._state0, self._control, control_spec=self._control_spec,
+            skip_checks=True, nstep=self.substeps, initial_warmstart=self._warmstart,
+            state=self._states, sensordata=self._sensors,
+        )  # fmt: skip
+        # The sensors count contacts (>= 0), so "any above 0" is "any nonzero".
+        contact = np.count_nonzero(self._contact_records) > 0
+        wheels = self._states.take(self._sampled_wheels).tolist()
+        self._update_odometry(list(zip(wheels[0::2], wheels[1::2], strict=True)))
         steps += self.substeps
         self._steps[0] = steps
-        if stopped or round(data.time / self.physics_dt) != steps:
+        # A rollout that stopped early (a warning) or a world MuJoCo reset lags its clock.
+        if round(data.time / self.physics_dt) != steps:
             log.warning("physics warning: worlds [0] reset")
             self._reset_worlds(np.ones(1, dtype=bool))
             contact = False
@@ -563,20 +585,19 @@ class SingleWorld(BatchWorld):
             self.physics_resets += 1
             steps = 0
         self._contact[0] = self.contact = contact
-        if movers is not None:
+        if self._movers:
             self._mocap[0] = self._mover_positions(np.array([steps]))[0]
 
     def _update_odometry(self, samples: list[tuple[float, float]]) -> None:
         """``WheelOdometry.update`` for one robot, term by term in the same order."""
         odom = self._odom
         r, separation = odom.wheel_radius, odom.wheel_separation
-        x, y, theta0 = odom.pose[0].tolist()
-        last_left, last_right = odom._last_wheels[0].tolist()
+        x, y, theta0, _, _, last_left, last_right = self._odom_buffer.tolist()
         ds, dtheta, heading = [], [], []
         total = 0.0
         for k, (wl, wr) in enumerate(samples):
-            d_left, d_right = float(wl) - last_left, float(wr) - last_right
-            last_left, last_right = float(wl), float(wr)
+            d_left, d_right = wl - last_left, wr - last_right
+            last_left, last_right = wl, wr
             step = r * (d_right + d_left) / 2.0
             turn = r * (d_right - d_left) / separation
             total = turn if k == 0 else total + turn  # np.cumsum
@@ -584,21 +605,21 @@ class SingleWorld(BatchWorld):
             dtheta.append(turn)
             heading.append((theta0 + total) - turn / 2.0)
         # numpy's own cos and sin (they may differ from libm's in the last bit).
-        angles = np.array(heading)
+        trig = self._headings_trig
+        np.cos(heading, out=trig[0])
+        np.sin(heading, out=trig[1])
         if len(ds) < 8:  # numpy sums fewer than 8 terms in order (pairwise from 8 on)
-            x_moves = [a * b for a, b in zip(ds, np.cos(angles).tolist(), strict=True)]
-            y_moves = [a * b for a, b in zip(ds, np.sin(angles).tolist(), strict=True)]
-            dx, dy = x_moves[0], y_moves[0]
+            cos, sin = trig.tolist()
+            dx, dy = ds[0] * cos[0], ds[0] * sin[0]
             for k in range(1, len(ds)):
-                dx, dy = dx + x_moves[k], dy + y_moves[k]
+                dx, dy = dx + ds[k] * cos[k], dy + ds[k] * sin[k]
         else:
-            moves = np.array(ds)
-            dx = float((moves * np.cos(angles)).sum())
-            dy = float((moves * np.sin(angles)).sum())
+            dx, dy = (np.array(ds) * trig).sum(axis=1).tolist()
         theta = theta0 + total
-        odom.pose[0] = (x + dx, y + dy, (theta + math.pi) % (2.0 * math.pi) - math.pi)
-        odom.twist[0] = (ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt)
-        odom._last_wheels[0] = (last_left, last_right)
+        self._odom_buffer[:] = (
+            x + dx, y + dy, (theta + math.pi) % (2.0 * math.pi) - math.pi,
+            ds[-1] / self._odom_dt, dtheta[-1] / self._odom_dt, last_left, last_right,
+        )  # fmt: skip
 
     def _sense(self) -> None:
         """The scan and true pose from the current state: ``BatchWorld._observe`` for one world
@@ -606,8 +627,7 @@ class SingleWorld(BatchWorld):
         ``Lidar.measure`` for its one row."""
         model, data, cfg = self.model, self._data, self.lidar
         mujoco.mj_kinematics(model, data)
-        a = self._base_adr
-        px, py, pz, w, x, y, z = data.qpos[a : a + 7].tolist()
+        px, py, pz, w, x, y, z = self._base_qpos.tolist()
         fx, fy, fz = 1 - 2 * (y * y + z * z), 2 * (x * y + w * z), 2 * (x * z - w * y)
         lx, ly, lz = 2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)
         ux, uy, uz = 2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)
@@ -626,16 +646,23 @@ class SingleWorld(BatchWorld):
             model, data, origin, self._flat_directions, self._lidar.geomgroup, 1, -1,
             self._geomid, dist, None, cfg.beams, mujoco.mjMAXVAL,
         )  # fmt: skip
-        ranges = self._lidar_rngs[0].standard_normal(cfg.beams)
+        # The noise and limits of ``LidarConfig.measure`` beam by beam (+, * and comparisons
+        # round alike in Python and numpy).
+        noise = self._lidar_rngs[0].standard_normal(cfg.beams).tolist()
+        distances = dist.tolist()
+        low, high, none, std = cfg.range_min, cfg.range_max, cfg.no_return_value, cfg.noise_std
         if cfg.noise_rel > 0.0:
-            ranges *= np.where(dist < cfg.noise_rel_from, cfg.noise_std, cfg.noise_rel * dist)
+            near, rel = cfg.noise_rel_from, cfg.noise_rel
+            noise = [
+                n * (std if d < near else rel * d) for n, d in zip(noise, distances, strict=True)
+            ]
         else:
-            ranges *= cfg.noise_std
-        ranges += dist
-        valid = dist >= 0.0
-        valid &= ranges >= cfg.range_min
-        valid &= ranges <= cfg.range_max
-        self.ranges = np.where(valid, ranges, cfg.no_return_value).astype(np.float32)
+            noise = [n * std for n in noise]
+        ranges = [
+            r if d >= 0.0 and low <= (r := d + n) <= high else none
+            for d, n in zip(distances, noise, strict=True)
+        ]
+        self.ranges = np.array(ranges, dtype=np.float32)
         self.true_pose = (px, py, float(np.arctan2(fy, fx)))
 
     def _reset_worlds(self, mask: np.ndarray) -> None:

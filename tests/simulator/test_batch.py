@@ -8,6 +8,7 @@ import pytest
 
 from rnd3qn.simulator.batch import BatchWorld, SingleWorld
 from rnd3qn.simulator.episodes import Episode
+from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.worlds import Pose2D, stage
 from rnd3qn.wire.train import SensorBatch
 
@@ -199,12 +200,20 @@ def test_bad_arguments_fail_clearly() -> None:
         world.set_goal(2, (0.0, 0.0))
 
 
-@pytest.mark.parametrize("number", [2, 3])
-def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
+@pytest.mark.parametrize(
+    ("number", "lidar", "decision_dt"),
+    [(2, None, 0.2), (3, None, 0.2), (2, LidarConfig.lds01(), 0.5)],
+    ids=["stage2", "stage3-movers", "lds01-10-odometry-samples"],
+)
+def test_single_world_equals_a_one_world_batch_bit_for_bit(
+    number: int, lidar: LidarConfig | None, decision_dt: float
+) -> None:
     # SingleWorld (a plain MjData, scalar odometry and pose) against BatchWorld with N = 1,
-    # through the common API: reset, step with every flag, a placed episode, the fast advance.
-    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5)
-    single = SingleWorld(stage(number), "waffle_pi", seed=5)
+    # through the common API: reset, step with every flag, a placed episode, the fast advance,
+    # and a drive into a wall; with movers (stage 3), and with the LDS-01's range-dependent
+    # noise and zero no-return over decisions of 10 odometry samples (numpy's pairwise sums).
+    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5, lidar=lidar, decision_dt=decision_dt)
+    single = SingleWorld(stage(number), "waffle_pi", seed=5, lidar=lidar, decision_dt=decision_dt)
     _assert_same(_run(batch, 40), _run(single, 40))
     episode = Episode(start=Pose2D(0.5, -0.5, 1.0), goal=(-1.0, 1.0), seed=3)
     for world in (batch, single):
@@ -227,6 +236,17 @@ def test_single_world_equals_a_one_world_batch_bit_for_bit(number: int) -> None:
         )
         _assert_same([sensed], [fast])
     _assert_same([batch.step(0.15, 0.3)], [single.step(0.15, 0.3)])
+    # Into the +x wall and along it: driving near it, then contacts over several decisions.
+    xmax = stage(number).bounds[1]
+    wall = Episode(start=Pose2D(xmax - 0.6, 0.3, -0.3), goal=(0.0, 0.0), seed=4)
+    for world in (batch, single):
+        world.place([0], [wall])
+    touched = 0
+    for omega in (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.75, 0.0, -0.75, 0.0, 1.5, 0.0, 0.0):
+        sensed = batch.step(0.22, omega)
+        _assert_same([sensed], [single.step(0.22, omega)])
+        touched += int(sensed.contact[0])
+    assert touched >= 3, touched
     np.testing.assert_array_equal(batch.data(0).qpos, single.data(0).qpos)
 
 
