@@ -4,7 +4,9 @@ It knows what no policy knows: every obstacle, the movers' whole future (their `
 robot's true pose and the sim time. It plans over the task's own discrete actions with the
 robot's real kinematics: each action is driven as the steady twist it reaches in this
 simulator (`steady_twists`, measured in MuJoCo, e.g. (0.150, 0), (0.149, +-0.751),
-(0.100, +-1.158) for the waffle_pi: the firmware's wheel clamp), one decision at a time.
+(0.100, +-1.158) for the waffle_pi: the firmware's wheel clamp), one decision at a time,
+entered with the previous decision's twist still held for the wheels' response `lag`
+(`response_lag`, 0.04 s here; the first decision from rest).
 
 The search is breadth-first over decisions in space-time: layer k holds the poses
 (x, y, heading) reachable after k decisions without coming closer than `clearance` to a static
@@ -20,9 +22,13 @@ periods of either stage-3 ring, so a crossing not found by then is not there).
 
 Executed in the simulator (`agent.evaluate.run_episode_set(..., planner=OraclePlanner(...))`),
 the plan is followed open loop while the true pose stays within `replan_distance` /
-`replan_heading` of the planned one, and replanned from the true pose and time otherwise (the
-robot starts at rest and needs a decision to reach speed, which the steady twists leave out).
-When no plan exists the robot drives straight: the episode is lost either way.
+`replan_heading` of the planned one, and replanned from the true pose, time and last action
+otherwise (the lag model leaves up to 0.04 rad of heading after a reversal of a hard turn, and
+0.09 rad without it). A plan skims its obstacles at exactly `clearance`, so the robot that leaves
+it is often a few mm inside: a search that finds nothing is therefore repeated once as a
+*rescue*, without the `margin` part of the clearance (the body itself kept clear) and with bins
+of half the size (the coarse bins thin away the few escapes from a mover coming at the robot).
+When that finds nothing either, the robot drives straight for the rest of the episode.
 """
 
 from __future__ import annotations
@@ -71,15 +77,57 @@ def steady_twists(robot: str, task: TaskConfig, seconds: float = 3.0) -> np.ndar
     return np.column_stack([arc / span, dyaw / span])
 
 
+def response_lag(robot: str, task: TaskConfig) -> float:
+    """How long the robot keeps its previous twist after a new command, s: the time its heading
+    loses turning hardest (action 0) from rest for 1 s, against the steady turn rate (waffle_pi:
+    0.040 s; per action it is 0.050 s for the gentle turns and 0.028 s of distance straight, but
+    one lag for all predicted the executed plans of stage 3's lost episodes better)."""
+    from rnd3qn.simulator.batch import BatchWorld
+
+    sim = BatchWorld(stage(1), robot, 1, seed=0, threads=1)
+    v, omega = action_to_twist(np.array([0]), task)
+    steps = round(1.0 / sim.decision_dt)
+    start = float(sim.reset().true_pose[0, 2])
+    for _ in range(steps):
+        end = float(sim.step(v, omega).true_pose[0, 2])
+    rate = steady_twists(robot, task)[0, 1]
+    return max(0.0, steps * sim.decision_dt - math.remainder(end - start, math.tau) / rate)
+
+
 def _arc(
-    x: np.ndarray, y: np.ndarray, h: np.ndarray, v: float, omega: float, dt: float
+    x: np.ndarray,
+    y: np.ndarray,
+    h: np.ndarray,
+    v: float | np.ndarray,
+    omega: float | np.ndarray,
+    dt: float,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Poses after `dt` s of the constant twist (v, omega) from (x, y, h)."""
-    if abs(omega) < 1e-9:
-        return x + v * dt * np.cos(h), y + v * dt * np.sin(h), h
+    """Poses after `dt` s of the constant twist (v, omega) (scalars or one per pose) from
+    (x, y, h)."""
+    v, omega = np.asarray(v, dtype=np.float64), np.asarray(omega, dtype=np.float64)
+    turning = np.abs(omega) >= 1e-9
     h1 = h + omega * dt
-    radius = v / omega
-    return x + radius * (np.sin(h1) - np.sin(h)), y - radius * (np.cos(h1) - np.cos(h)), h1
+    radius = v / np.where(turning, omega, 1.0)
+    straight = v * dt
+    nx = np.where(turning, x + radius * (np.sin(h1) - np.sin(h)), x + straight * np.cos(h))
+    ny = np.where(turning, y - radius * (np.cos(h1) - np.cos(h)), y + straight * np.sin(h))
+    return nx, ny, h1
+
+
+def _drive(
+    x: np.ndarray,
+    y: np.ndarray,
+    h: np.ndarray,
+    before: np.ndarray,
+    twist: np.ndarray,
+    lag: float,
+    dt: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Poses `dt` s into a decision of `twist` entered at the twists `before` [N, 2], which the
+    robot keeps for the first `lag` s."""
+    held = min(dt, lag)
+    x, y, h = _arc(x, y, h, before[:, 0], before[:, 1], held)
+    return _arc(x, y, h, twist[0], twist[1], dt - held)
 
 
 @dataclass
@@ -97,6 +145,10 @@ class OraclePlanner:
     obstacle surface, m."""
     goal_radius: float
     """Arrival: the centre within this of the goal, m (a little inside the task's rule)."""
+    lag: float = 0.0
+    """Seconds each decision still drives the previous twist (`response_lag`)."""
+    margin: float = 0.0
+    """The part of `clearance` that the rescue search gives up, m (module docstring)."""
     offset: float = 0.0
     """Where the centre of the robot's body is, m ahead of the pose (negative: behind)."""
     survive: int = 0
@@ -112,9 +164,11 @@ class OraclePlanner:
     beam: int = 2000
     """Poses kept per layer at most, those nearest the goal: the search is then not complete,
     so its ceiling is a lower bound (**choice**, a full layer holds up to ~300,000 poses)."""
-    replan_distance: float = 0.03
-    """Replan when the true position is this far from the planned one, m."""
-    replan_heading: float = 0.08
+    replan_distance: float = 0.01
+    """Replan when the true position is this far from the planned one, m (**choice**: with
+    `replan_heading` it moves the body's centre by less than `for_robot`'s 2 cm margin; the
+    3 cm of before let a plan that skims a mover at its clearance run into it)."""
+    replan_heading: float = 0.05
     """Replan when the true heading is this far from the planned one, rad."""
 
     def __post_init__(self) -> None:
@@ -134,25 +188,30 @@ class OraclePlanner:
     ) -> OraclePlanner:
         """A planner for `robot` driving `task`'s actions: clearance = the circle around its
         chassis box (centred on it) and wheels, or the task's collision range from the lidar if
-        that is more, plus 2 cm (a mover moves up to 3 cm between two checked instants at
-        0.5 rad/s); arrival 3 cm inside the task's goal distance."""
+        that is more, plus a 2 cm `margin` (a mover moves up to 3 cm between two checked
+        instants at 0.5 rad/s); arrival 3 cm inside the task's goal distance."""
         spec = robot_spec(robot)
         half_x, half_y = spec.base_box_size[0] / 2, spec.base_box_size[1] / 2
         wheel_y = spec.wheel_separation / 2 + spec.wheel_width / 2
         wheel_x = abs(spec.base_box_x) + spec.wheel_radius  # the axle is at the pose
         body = max(math.hypot(half_x, half_y), math.hypot(wheel_x, wheel_y))
         lidar = task.collision_distance + abs(spec.lidar_x - spec.base_box_x)
+        margin = 0.02
         return cls(
             world,
             steady_twists(robot, task),
             decision_dt,
-            clearance=max(body, lidar) + 0.02,
+            lag=response_lag(robot, task),
+            clearance=max(body, lidar) + margin,
+            margin=margin,
             goal_radius=task.goal_distance - 0.03,
             offset=spec.base_box_x,
             **options,  # type: ignore[arg-type]
         )
 
-    def _free(self, x: np.ndarray, y: np.ndarray, h: np.ndarray, t: float) -> np.ndarray:
+    def _free(
+        self, x: np.ndarray, y: np.ndarray, h: np.ndarray, t: float, clearance: float
+    ) -> np.ndarray:
         """Which poses keep the robot's centre `clearance` from everything at time t."""
         x = x + self.offset * np.cos(h)
         y = y + self.offset * np.sin(h)
@@ -160,20 +219,37 @@ class OraclePlanner:
                     self._static.shape[0] - 1)  # fmt: skip
         j = np.clip(np.rint((y - self._origin[1]) / self._grid_step).astype(np.int64), 0,
                     self._static.shape[1] - 1)  # fmt: skip
-        free = self._static[i, j] >= self.clearance
+        free = self._static[i, j] >= clearance
         for mover in self.world.movers:
             cx, cy = mover.position(t)
-            reach = mover.radius + self.clearance
+            reach = mover.radius + clearance
             free &= (x - cx) ** 2 + (y - cy) ** 2 >= reach * reach
         return free
 
-    def plan(self, pose: np.ndarray, t0: float, goal: tuple[float, float]) -> np.ndarray | None:
+    def plan(
+        self,
+        pose: np.ndarray,
+        t0: float,
+        goal: tuple[float, float],
+        previous: int | None = None,
+        *,
+        rescue: bool = False,
+    ) -> np.ndarray | None:
         """The planned poses [K + 1, 3] and actions: returns an array [K, 4] of (action, x, y,
-        heading after it) from `pose` at sim time `t0`, or None if none is found."""
+        heading after it) from `pose` at sim time `t0`, with the action `previous` driven just
+        before (None: at rest), or None if none is found. `rescue` searches without the
+        `margin` and with bins of half the size (module docstring)."""
+        clearance = self.clearance - self.margin if rescue else self.clearance
+        cell = self.cell / 2 if rescue else self.cell
+        heading_bins = 2 * self.heading_bins if rescue else self.heading_bins
+        y_cells = math.ceil((self.world.bounds[3] - self._origin[1]) / cell) + 1
         x = np.array([float(pose[0])])
         y = np.array([float(pose[1])])
         h = np.array([float(pose[2])])
         after = np.array([-1])  # decisions driven since arriving, -1 before arriving
+        # Each pose's last action; the extra last row of `entered` is the robot at rest.
+        entered = np.vstack([self.twists, np.zeros((1, 2))])
+        last = np.array([len(self.twists) if previous is None else previous])
         layers: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         gx, gy = goal
         n = len(self.twists)
@@ -181,12 +257,15 @@ class OraclePlanner:
         for k in range(self.horizon):
             t = t0 + k * self.decision_dt
             xs, ys, hs, parents, actions = [], [], [], [], []
-            for a, (v, omega) in enumerate(self.twists):
+            before = entered[last]
+            for a, twist in enumerate(self.twists):
                 ok = np.ones(len(x), dtype=bool)
                 for f in fractions:
-                    px, py, ph = _arc(x, y, h, v, omega, f * self.decision_dt)
-                    ok &= self._free(px, py, ph, t + f * self.decision_dt)
-                nx, ny, nh = _arc(x[ok], y[ok], h[ok], v, omega, self.decision_dt)
+                    px, py, ph = _drive(x, y, h, before, twist, self.lag, f * self.decision_dt)
+                    ok &= self._free(px, py, ph, t + f * self.decision_dt, clearance)
+                nx, ny, nh = _drive(
+                    x[ok], y[ok], h[ok], before[ok], twist, self.lag, self.decision_dt
+                )
                 xs.append(nx)
                 ys.append(ny)
                 hs.append(nh)
@@ -201,17 +280,17 @@ class OraclePlanner:
             since = np.where(since >= 0, since + 1, np.where(arrived, 0, -1))
             nh = np.remainder(nh + math.pi, math.tau) - math.pi
             # One pose per bin and layer (bins as one integer key: a 1-D unique is fast).
-            ix = np.floor((nx - self._origin[0]) / self.cell).astype(np.int64)
-            iy = np.floor((ny - self._origin[1]) / self.cell).astype(np.int64)
-            ih = np.floor((nh + math.pi) / math.tau * self.heading_bins).astype(np.int64)
-            key = ((ix * 1024 + iy) * (self.heading_bins + 1) + ih) * (self.survive + 2) + since + 1
+            ix = np.floor((nx - self._origin[0]) / cell).astype(np.int64)
+            iy = np.floor((ny - self._origin[1]) / cell).astype(np.int64)
+            ih = np.floor((nh + math.pi) / math.tau * heading_bins).astype(np.int64)
+            key = ((ix * y_cells + iy) * (heading_bins + 1) + ih) * (self.survive + 2) + since + 1
             _, keep = np.unique(key, return_index=True)
             if len(keep) > self.beam:
                 # Beyond the beam, the poses nearest the goal go on (arrived ones first).
                 distance = np.hypot(nx[keep] - gx, ny[keep] - gy)
                 score = np.where(since[keep] >= 0, -1.0 - since[keep], distance)
                 keep = keep[np.argpartition(score, self.beam)[: self.beam]]
-            x, y, h, after = nx[keep], ny[keep], nh[keep], since[keep]
+            x, y, h, after, last = nx[keep], ny[keep], nh[keep], since[keep], action[keep]
             layers.append((x, y, h, parent[keep], action[keep]))
             done = np.flatnonzero(after == self.survive)
             if len(done):
@@ -230,7 +309,7 @@ class OraclePlanner:
         """The controller of one episode (planned at its first decision, replanned as needed)."""
         goal = episode.goal
         straight = (len(self.twists) - 1) // 2
-        state: dict[str, object] = {"plan": None, "step": 0, "given_up": False}
+        state: dict[str, object] = {"plan": None, "step": 0, "given_up": False, "last": None}
 
         def control(pose: np.ndarray, t: float) -> int:
             plan = state["plan"]
@@ -244,13 +323,17 @@ class OraclePlanner:
             if plan is None or step >= len(plan):  # type: ignore[arg-type]
                 if state["given_up"]:
                     return straight
-                plan = self.plan(pose, t, goal)
+                last = state["last"]
+                plan = self.plan(pose, t, goal, last)  # type: ignore[arg-type]
+                if plan is None:
+                    plan = self.plan(pose, t, goal, last, rescue=True)  # type: ignore[arg-type]
                 step = 0
                 if plan is None:
                     state["given_up"] = True
                     return straight
             state["plan"], state["step"] = plan, step + 1
-            return int(plan[step, 0])  # type: ignore[index]
+            state["last"] = int(plan[step, 0])  # type: ignore[index]
+            return state["last"]  # type: ignore[return-value]
 
         return control
 

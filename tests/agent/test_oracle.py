@@ -1,4 +1,5 @@
-"""The oracle planner: through a rotating ring's gap to the goal behind it, executed in MuJoCo."""
+"""The oracle planner: through a rotating ring's gap to the goal behind it, executed in MuJoCo;
+its model of the wheels' response lag and its rescue search."""
 
 from __future__ import annotations
 
@@ -8,8 +9,9 @@ import numpy as np
 import pytest
 
 from rnd3qn.agent.evaluate import run_episode_set
-from rnd3qn.agent.oracle import OraclePlanner, steady_twists
-from rnd3qn.core.task import TaskConfig
+from rnd3qn.agent.oracle import OraclePlanner, _drive, response_lag, steady_twists
+from rnd3qn.core.task import TaskConfig, action_to_twist
+from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.episodes import explicit_episodes
 from rnd3qn.simulator.worlds import (
     GoalList,
@@ -18,6 +20,7 @@ from rnd3qn.simulator.worlds import (
     RotationMotion,
     World,
     arena_walls,
+    stage,
 )
 
 RING_RADIUS = 0.8
@@ -96,3 +99,63 @@ def test_oracle_gives_up_when_the_goal_is_walled_off() -> None:
     episode = explicit_episodes(world, [(Pose2D(0.0, 0.0, 0.0), (1.5, 0.0))]).episodes[0]
     control = planner(episode)
     assert control(np.zeros(3), 0.0) == (task.n_actions - 1) // 2
+
+
+@pytest.mark.parametrize("robot", ["burger", "waffle_pi"])
+def test_response_lag_predicts_the_simulated_robot_from_rest_and_through_a_reversal(
+    robot: str,
+) -> None:
+    task = TaskConfig.for_stage(3)
+    twists = steady_twists(robot, task)
+    lag = response_lag(robot, task)
+    assert 0.01 < lag < 0.1
+    # The hardest turn from rest, then the opposite one: the reversal is where the steady
+    # twists alone are furthest off (the old oracle's replans and drift).
+    sequence = [0] * 5 + [task.n_actions - 1] * 5
+    sim = BatchWorld(stage(1), robot, 1, seed=0, threads=1)
+    start = sim.reset().true_pose[0].copy()
+    true = []
+    for action in sequence:
+        v, omega = action_to_twist(np.array([action]), task)
+        true.append(sim.step(v, omega).true_pose[0].copy())
+
+    def heading_errors(model_lag: float) -> np.ndarray:
+        x, y, h = (np.array([value]) for value in start)
+        before = np.zeros((1, 2))  # at rest
+        errors = []
+        for action, pose in zip(sequence, true, strict=True):
+            x, y, h = _drive(x, y, h, before, twists[action], model_lag, 0.2)
+            before = twists[action][None]
+            errors.append(abs(math.remainder(h[0] - pose[2], math.tau)))
+        return np.array(errors)
+
+    with_lag, without = heading_errors(lag), heading_errors(0.0)
+    assert with_lag[4] < 0.01 < 0.03 < without[4]  # from rest
+    assert with_lag.max() < 0.05 < 0.07 < without.max()  # through the reversal
+
+
+def test_rescue_search_finds_the_escape_the_coarse_search_misses_and_it_is_driven() -> None:
+    # Stage 3's evaluation episode 50 (seed 1000): a cylinder of the ring comes at the robot's
+    # start. With the full 2 cm margin and 4 cm bins the search finds nothing (the old oracle
+    # drove straight into it); without the margin and with 2 cm bins it finds an escape.
+    world = stage(3)
+    task = TaskConfig.for_stage(3)
+    start, goal = Pose2D(1.1, -0.3, 3.045106605721137), (-0.6, 0.1)
+    planner = OraclePlanner.for_robot(world, "waffle_pi", task)
+    pose = np.array([start.x, start.y, start.yaw])
+    assert planner.plan(pose, 0.0, goal) is None
+    rescue = planner.plan(pose, 0.0, goal, rescue=True)
+    assert rescue is not None
+    # The rescue plan keeps the body clear of every mover at the end of each decision.
+    times = np.arange(1, len(rescue) + 1) * planner.decision_dt
+    centre = rescue[:, 1:3] + planner.offset * np.column_stack(
+        [np.cos(rescue[:, 3]), np.sin(rescue[:, 3])]
+    )
+    for mover in world.movers:
+        where = np.array([mover.position(float(t)) for t in times])
+        gap = np.hypot(*(centre - where).T) - mover.radius
+        assert gap.min() >= planner.clearance - planner.margin - 1e-9
+    (episode,) = run_episode_set(
+        None, task, explicit_episodes(world, [(start, goal)]), "waffle_pi", 1, planner=planner
+    )
+    assert episode.outcome == "success", episode
