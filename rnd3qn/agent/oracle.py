@@ -53,27 +53,31 @@ Control = Callable[[np.ndarray, float], int]
 """An episode's controller: (true pose (x, y, yaw), sim time s) -> action index."""
 
 
-def steady_twists(robot: str, task: TaskConfig, seconds: float = 3.0) -> np.ndarray:
-    """The (v, omega) each action settles at in the simulator, [n_actions, 2]: each action held
-    for `seconds` from rest in an empty stage, measured from the true pose over its last second."""
+def _held_from_rest(robot: str, task: TaskConfig, seconds: float) -> tuple[np.ndarray, float]:
+    """The true poses [steps + 1, n_actions, 3] (the start first) of each action held for
+    `seconds` from rest in an empty stage, and the seconds per step."""
     from rnd3qn.simulator.batch import BatchWorld
 
     sim = BatchWorld(stage(1), robot, task.n_actions, seed=0, threads=1)
-    actions = np.arange(task.n_actions)
-    v, omega = action_to_twist(actions, task)
-    steps = round(seconds / sim.decision_dt)
-    last = round(1.0 / sim.decision_dt)
-    sim.reset()
-    poses = []
-    for _ in range(steps):
+    v, omega = action_to_twist(np.arange(task.n_actions), task)
+    poses = [sim.reset().true_pose.copy()]
+    for _ in range(round(seconds / sim.decision_dt)):
         poses.append(sim.step(v, omega).true_pose.copy())
+    return np.array(poses), sim.decision_dt
+
+
+def steady_twists(robot: str, task: TaskConfig, seconds: float = 3.0) -> np.ndarray:
+    """The (v, omega) each action settles at in the simulator, [n_actions, 2]: each action held
+    for `seconds` from rest in an empty stage, measured from the true pose over its last second."""
+    poses, dt = _held_from_rest(robot, task, seconds)
+    last = round(1.0 / dt)
     before, after = poses[-last - 1], poses[-1]
     # Arc length of a constant-twist arc from its chord: chord = 2 R sin(dyaw / 2).
     dyaw = np.remainder(after[:, 2] - before[:, 2] + math.pi, math.tau) - math.pi
     chord = np.hypot(*(after[:, :2] - before[:, :2]).T)
     half = np.where(np.abs(dyaw) > 1e-9, dyaw / 2, 1.0)
     arc = np.where(np.abs(dyaw) > 1e-9, chord * half / np.sin(half), chord)
-    span = last * sim.decision_dt
+    span = last * dt
     return np.column_stack([arc / span, dyaw / span])
 
 
@@ -81,17 +85,11 @@ def response_lag(robot: str, task: TaskConfig) -> float:
     """How long the robot keeps its previous twist after a new command, s: the time its heading
     loses turning hardest (action 0) from rest for 1 s, against the steady turn rate (waffle_pi:
     0.040 s; per action it is 0.050 s for the gentle turns and 0.028 s of distance straight, but
-    one lag for all predicted the executed plans of stage 3's lost episodes better)."""
-    from rnd3qn.simulator.batch import BatchWorld
-
-    sim = BatchWorld(stage(1), robot, 1, seed=0, threads=1)
-    v, omega = action_to_twist(np.array([0]), task)
-    steps = round(1.0 / sim.decision_dt)
-    start = float(sim.reset().true_pose[0, 2])
-    for _ in range(steps):
-        end = float(sim.step(v, omega).true_pose[0, 2])
+    one lag for all won more of stage 3's hard episodes, 7 of the 9 against 6)."""
+    poses, dt = _held_from_rest(robot, task, 1.0)
+    turned = math.remainder(float(poses[-1, 0, 2] - poses[0, 0, 2]), math.tau)
     rate = steady_twists(robot, task)[0, 1]
-    return max(0.0, steps * sim.decision_dt - math.remainder(end - start, math.tau) / rate)
+    return max(0.0, (len(poses) - 1) * dt - turned / float(rate))
 
 
 def _arc(
