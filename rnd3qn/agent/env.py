@@ -1,7 +1,7 @@
 """Gymnasium envs of the navigation task on the MuJoCo TurtleBot3 simulator.
 
-`TurtleBot3NavEnv` is one world (`SingleNavWorld` on a `simulator.batch.SingleWorld`, scalar
-math), `TurtleBot3NavVectorEnv` N worlds stepped together through one
+`TurtleBot3NavEnv` is one world (`SingleNavWorld` on a `simulator.single.SingleWorld`, scalar
+math and numba kernels), `TurtleBot3NavVectorEnv` N worlds stepped together through one
 `simulator.batch.BatchWorld` (`NavWorlds`, next-step autoreset); the two give the same numbers
 bit for bit. Both put `core.task` on top of the
 simulator's raw sensors: the simulator knows physics, spawns and goals, the task computes state,
@@ -36,18 +36,19 @@ import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from rnd3qn.agent import env_kernels
 from rnd3qn.core.task import (
     StateHistory,
     TaskConfig,
     TaskTracker,
     action_to_twist,
-    clean_ranges,
     input_scale,
     normalize_state,
     pool_scans,
 )
-from rnd3qn.simulator.batch import BatchWorld, SingleWorld
+from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.lidar import LidarConfig
+from rnd3qn.simulator.single import SingleWorld
 from rnd3qn.simulator.worlds import World, resolve_world
 from rnd3qn.simulator.worlds import stage as stage_world
 from rnd3qn.wire.train import SensorBatch
@@ -287,7 +288,8 @@ def _round2(value: float) -> float:
 
 class SingleNavWorld:
     """The task on one `SingleWorld`: what `NavWorlds(1)` computes, bit for bit, in scalar math
-    (`build_states` and `TaskTracker.step` for one world, term by term), the single env's core.
+    and one compiled kernel (`build_states` and `TaskTracker.step` for one world, term by term),
+    the single env's core.
 
     At N = 1 numpy's per-call cost on 1-element arrays, not the arithmetic, is what `NavWorlds`
     spends; tests/agent/test_env.py checks this twin against it on seeded rollouts.
@@ -312,6 +314,8 @@ class SingleNavWorld:
         self._everyone = np.ones(1, dtype=bool)
         self._index = 0
         """The beam of the smallest range in `state` (unrounded)."""
+        self._closest = math.inf
+        """The smallest positive range in `state` (inf if none)."""
         # A temporal or sector-pooled task goes through the task module's own batch code for
         # its one world (`StateHistory`, `pool_scans`); the scalar path is the paper's state.
         self._general = c.temporal or c.pooling != "ray"
@@ -339,26 +343,19 @@ class SingleNavWorld:
             self._pooled = pool_scans(sim.ranges[None], c)
             state = self.history.states(self._pooled, sim.odom_pose[None], sim.goal[None])[0]
             self._index = int(state[b + 3])
+            self._closest = min((r for r in state[:b].tolist() if r > 0.0), default=math.inf)
             return state
-        # clean_ranges in scalar math: +inf -> range_max, -inf -> 0; a NaN (their sum shows one)
-        # takes the task module's own cleaning (NaN -> nan_value). The first smallest range is
-        # argmin's.
-        top = c.range_max
-        ranges = [min(max(r, 0.0), top) for r in sim.ranges.tolist()]
-        if math.isnan(sum(ranges)):
-            ranges = clean_ranges(sim.ranges, c).tolist()
-        nearest = min(ranges)
-        index = ranges.index(nearest)
-        x, y, yaw = sim.odom_pose.tolist()
-        gx, gy = sim.goal.tolist()
-        dx, dy = gx - x, gy - y
+        state = np.empty(b + 4, dtype=np.float32)
+        nearest, index, self._closest, dx, dy, distance, yaw = env_kernels.scan_state(
+            sim.ranges, sim.odom_pose, sim.goal, c.range_max, c.nan_value, state
+        )
         heading = float(np.arctan2(dy, dx)) - yaw
         heading = (heading + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
-        distance = float(np.hypot(dx, dy))
         if c.round_state:
             heading, distance, nearest = _round2(heading), _round2(distance), _round2(nearest)
         self._index = index
-        return np.array([*ranges, heading, distance, nearest, index], dtype=np.float32)
+        state[b:] = (heading, distance, nearest, index)
+        return state
 
     def _restart_task(self, state: np.ndarray) -> None:
         """`TaskTracker.reset` for the one world."""
@@ -377,7 +374,7 @@ class SingleNavWorld:
             if new_goal:
                 self.sim.step(0.0, 0.0, new_goal=everyone)
         else:
-            self.sim.step(0.0, 0.0, reset=everyone, new_goal=everyone & new_goal)
+            self.sim.restart(new_goal)
         self.history.restart()
         self._restart_task(self._observe())
         return self.state
@@ -399,16 +396,10 @@ class SingleNavWorld:
         if self._general:
             self.history.record(self._pooled, np.array([action]))
         prev, state = self.state, self._observe()
-        values = state.tolist()
-        heading, distance, nearest = values[b : b + 3]
+        heading, distance, nearest = state[b : b + 3].tolist()
         cut = sim.physics_reset
-        # A positive range below collision_distance (zeros are cleaned NaNs): the smallest
-        # range decides unless it is a zero.
-        smallest = values[self._index]
-        if smallest > 0.0:
-            too_close = smallest < c.collision_distance
-        else:
-            too_close = any(0.0 < r < c.collision_distance for r in values[:b])
+        # A positive range below collision_distance (zeros are cleaned NaNs).
+        too_close = self._closest < c.collision_distance
         collision = (sim.contact and c.contact_is_collision) or too_close
         collision = collision and not cut
         goal = not cut and not collision and distance < c.goal_distance
@@ -520,12 +511,10 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
             raise gym.error.ResetNeeded("call reset() before step() (and after an episode ends)")
         core = self._core
         reward, terminated, truncated, goal = core.step(_action_index(action, self.config))
-        info = {
-            "goal_reached": goal,
-            "collision": terminated,
-            "physics_reset": core.sim.physics_reset,
-            **self._info(),
-        }
+        sim = core.sim
+        info = self._info()
+        info["goal_reached"], info["collision"] = goal, terminated
+        info["physics_reset"] = sim.physics_reset
         if terminated or truncated:
             info["episode"] = {
                 "r": core.episode_return,
@@ -533,7 +522,7 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
                 "goals": core.episode_goals,
             }
             self._needs_reset = True
-        self._path.append(core.sim.true_pose[:2])
+        self._path.append(sim.true_pose[:2])
         return core.observation(), reward, terminated, truncated, info
 
     def render(self) -> np.ndarray | None:

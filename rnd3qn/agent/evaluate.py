@@ -118,7 +118,8 @@ def run_episode_set(
     position that near the goal (BARN's rule; give a task whose own goal distance is never
     met); `trails[i]` collects episode i's true poses, the start's first.
     """
-    from rnd3qn.simulator.batch import BatchWorld, SingleWorld
+    from rnd3qn.simulator.batch import BatchWorld
+    from rnd3qn.simulator.single import SingleWorld
 
     if worlds < 1:
         raise ValueError(f"worlds must be >= 1, got {worlds}")

@@ -1,60 +1,29 @@
 """BatchWorld: seeded determinism, reset/new_goal flag semantics, movers, goals, bad input."""
 
-import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
+from batch_testing import assert_same, run, script
 
-from rnd3qn.simulator.batch import BatchWorld, SingleWorld
-from rnd3qn.simulator.episodes import Episode
-from rnd3qn.simulator.lidar import LidarConfig
-from rnd3qn.simulator.worlds import Pose2D, stage
-from rnd3qn.wire.train import SensorBatch
-
-
-def _script(num_worlds: int, steps: int, seed: int = 7):
-    """Random (v, omega, reset, new_goal) per step, as an actor would send them."""
-    rng = np.random.default_rng(seed)
-    for _ in range(steps):
-        omega = (2 - rng.integers(0, 5, num_worlds)) * 0.75
-        yield (
-            np.full(num_worlds, 0.15),
-            omega,
-            rng.random(num_worlds) < 0.1,
-            rng.random(num_worlds) < 0.1,
-        )
-
-
-def _run(world: BatchWorld, steps: int = 15, seed: int | None = None) -> list[SensorBatch]:
-    out = [world.reset(seed)]
-    for v, omega, reset, new_goal in _script(world.num_worlds, steps):
-        out.append(world.step(v, omega, reset=reset, new_goal=new_goal))
-    return out
-
-
-def _assert_same(a: list[SensorBatch], b: list[SensorBatch]) -> None:
-    for x, y in zip(a, b, strict=True):
-        for field in dataclasses.fields(SensorBatch):
-            np.testing.assert_array_equal(
-                getattr(x, field.name), getattr(y, field.name), err_msg=field.name
-            )
+from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.worlds import stage
 
 
 def test_same_seed_same_arrays_at_any_thread_count() -> None:
     world = stage(3)
-    first = _run(BatchWorld(world, "burger", 4, seed=11, threads=1))
-    second = _run(BatchWorld(world, "burger", 4, seed=11, threads=2))
-    _assert_same(first, second)
+    first = run(BatchWorld(world, "burger", 4, seed=11, threads=1))
+    second = run(BatchWorld(world, "burger", 4, seed=11, threads=2))
+    assert_same(first, second)
     # reset(seed) restarts the streams exactly, whatever ran before.
     again = BatchWorld(world, "burger", 4, seed=99)
-    _run(again)
-    _assert_same(first, _run(again, seed=11))
+    run(again)
+    assert_same(first, run(again, seed=11))
 
 
 def test_different_seeds_differ_in_noise_not_in_physics() -> None:
-    a = _run(BatchWorld(stage(2), "waffle_pi", 3, seed=1))
-    b = _run(BatchWorld(stage(2), "waffle_pi", 3, seed=2))
+    a = run(BatchWorld(stage(2), "waffle_pi", 3, seed=1))
+    b = run(BatchWorld(stage(2), "waffle_pi", 3, seed=2))
     assert not np.array_equal(a[-1].ranges, b[-1].ranges)
     np.testing.assert_array_equal(a[-1].true_pose, b[-1].true_pose)
 
@@ -63,7 +32,7 @@ def test_a_world_does_not_depend_on_the_batch_size() -> None:
     alone = BatchWorld(stage(3), "burger", 1, seed=5)
     batch = BatchWorld(stage(3), "burger", 3, seed=5)
     one, many = alone.reset(), batch.reset()
-    for v, omega, _, _ in _script(3, 10):
+    for v, omega, _, _ in script(3, 10):
         one = alone.step(v[:1], omega[:1])
         many = batch.step(v, omega)
     np.testing.assert_array_equal(one.ranges[0], many.ranges[0])
@@ -198,69 +167,3 @@ def test_bad_arguments_fail_clearly() -> None:
         world.step(0.0, 0.0, reset=np.array([0, 1]))
     with pytest.raises(ValueError, match="out of range"):
         world.set_goal(2, (0.0, 0.0))
-
-
-@pytest.mark.parametrize(
-    ("number", "lidar", "decision_dt"),
-    [(2, None, 0.2), (3, None, 0.2), (2, LidarConfig.lds01(), 0.5)],
-    ids=["stage2", "stage3-movers", "lds01-10-odometry-samples"],
-)
-def test_single_world_equals_a_one_world_batch_bit_for_bit(
-    number: int, lidar: LidarConfig | None, decision_dt: float
-) -> None:
-    # SingleWorld (a plain MjData, scalar odometry and pose) against BatchWorld with N = 1,
-    # through the common API: reset, step with every flag, a placed episode, the fast advance,
-    # and a drive into a wall; with movers (stage 3), and with the LDS-01's range-dependent
-    # noise and zero no-return over decisions of 10 odometry samples (numpy's pairwise sums).
-    batch = BatchWorld(stage(number), "waffle_pi", 1, seed=5, lidar=lidar, decision_dt=decision_dt)
-    single = SingleWorld(stage(number), "waffle_pi", seed=5, lidar=lidar, decision_dt=decision_dt)
-    _assert_same(_run(batch, 40), _run(single, 40))
-    episode = Episode(start=Pose2D(0.5, -0.5, 1.0), goal=(-1.0, 1.0), seed=3)
-    for world in (batch, single):
-        world.place([0], [episode])
-    hold = np.ones(1, dtype=bool)
-    _assert_same([batch.step(0.0, 0.0, hold=hold)], [single.step(0.0, 0.0, hold=hold)])
-    for omega in (1.5, 0.75, 0.0, -0.75, -1.5, 0.0):
-        sensed = batch.step(0.15, omega)
-        single.advance(0.15, omega)
-        fast = SensorBatch(
-            ranges=single.ranges[None],
-            odom_pose=single.odom_pose[None],
-            odom_twist=single._odom.twist,
-            true_pose=np.array([single.true_pose]),
-            goal=single.goal[None],
-            contact=np.array([single.contact]),
-            sim_time=np.array([single.sim_time]),
-            mover_xy=single._mocap[:, single._mocap_ids, :2],
-            physics_reset=np.array([single.physics_reset]),
-        )
-        _assert_same([sensed], [fast])
-    _assert_same([batch.step(0.15, 0.3)], [single.step(0.15, 0.3)])
-    # Into the +x wall and along it: driving near it, then contacts over several decisions.
-    xmax = stage(number).bounds[1]
-    wall = Episode(start=Pose2D(xmax - 0.6, 0.3, -0.3), goal=(0.0, 0.0), seed=4)
-    for world in (batch, single):
-        world.place([0], [wall])
-    touched = 0
-    for omega in (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.75, 0.0, -0.75, 0.0, 1.5, 0.0, 0.0):
-        sensed = batch.step(0.22, omega)
-        _assert_same([sensed], [single.step(0.22, omega)])
-        touched += int(sensed.contact[0])
-    assert touched >= 3, touched
-    np.testing.assert_array_equal(batch.data(0).qpos, single.data(0).qpos)
-
-
-def test_single_world_resets_unstable_physics(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.chdir(tmp_path)  # MuJoCo writes its warning to MUJOCO_LOG.TXT here
-    single = SingleWorld(stage(3), "burger", seed=4)
-    single.reset()
-    single.advance(0.15, 0.75)
-    single._data.qvel[:] = 1e30
-    hit = single.step(0.15, 0.0)
-    assert hit.physics_reset[0] and single.physics_resets == 1 and hit.sim_time[0] == 0.0
-    spawn = stage(3).spawn
-    np.testing.assert_array_equal(hit.odom_pose[0], [spawn.x, spawn.y, spawn.yaw])
-    single.advance(0.15, 0.0)
-    assert not single.physics_reset and single.sim_time == pytest.approx(0.2)
