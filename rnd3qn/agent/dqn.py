@@ -121,9 +121,16 @@ PRESET_TABLE: dict[str, Preset] = {
             "normalize_inputs": True,
         },
     ),
+    # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
+    # the temporal state is worth, measured against it (docs/results.md).
+    "rnd3qn_deploy_memoryless": Preset(
+        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
+        ladder=False,
+        task={"pooling": "min_sector", "normalize_inputs": True},
+    ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
-the paper (rnd3qn_deploy: not the paper's RND3QN)."""
+the paper (rnd3qn_deploy and rnd3qn_deploy_memoryless: not the paper's RND3QN)."""
 
 HPARAMS: dict[str, dict[str, Any]] = {
     "paper": {},  # the DQNConfig defaults are the paper's values

@@ -21,7 +21,8 @@ return) is `--stage`'s, else the world's stage, else the model's training stage.
 Sim-to-real probes (keyword arguments of `run_episode_set` / `evaluate`, off by default): the
 lidar's range noise σ, lidar dropout (each beam of each scan reported as a no-return with that
 probability) and action latency (the action chosen at decision t is applied at decision t + k;
-an episode applies its first choice at once).
+an episode starts at rest, standing still for its first k decisions, as the training sim's
+latency queue; the reward scores the action chosen, as the actor's does).
 
 `rnd3qn eval --benchmark barn DIR (--model M | --planner)` runs the BARN benchmark instead
 (agent/barn.py; `rnd3qn eval --benchmark barn --help` for its options). `rnd3qn eval --planner
@@ -182,8 +183,9 @@ def run_episode_set(
     # its first decision (`fresh`) in the one after.
     placed = place(np.ones(worlds, dtype=bool))
     fresh = np.zeros(worlds, dtype=bool)
-    # Chosen actions not applied yet, oldest first; a world starting an episode has none.
-    pending = np.zeros((latency, worlds), dtype=np.int64)
+    # Chosen actions not applied yet, oldest first; -1 is "at rest": a world starting an
+    # episode has nothing queued and stands still meanwhile, as the training sim's queue.
+    pending = np.full((latency, worlds), -1, dtype=np.int64)
     done: dict[int, EvalEpisode] = {}
     # A hard cap in case a policy or world never ends an episode (cannot happen with a timeout).
     longest = max(len(share) for share in shares)
@@ -206,11 +208,14 @@ def run_episode_set(
         # The state holds the action chosen, as on the robot, whatever latency delays it.
         history.record(ranges, actions, stepped)
         history.restart(placed)
+        applied = actions
         if latency:
-            pending[:, fresh] = actions[fresh]
+            pending[:, fresh] = -1
             queue = np.concatenate([pending, actions[None]])
-            actions, pending = queue[0], queue[1:]
-        v, omega = action_to_twist(actions, task)
+            applied, pending = queue[0], queue[1:]
+        at_rest = applied < 0
+        v, omega = action_to_twist(np.where(at_rest, straight, applied), task)
+        v[at_rest] = omega[at_rest] = 0.0
         for w, twist in twists.items():
             v[w], omega[w] = twist
         sensors = sim.step(v, omega, hold=~stepped)

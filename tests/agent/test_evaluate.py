@@ -42,6 +42,20 @@ def test_straight_policy_reaches_the_first_goal_when_asked() -> None:
     assert summary.mean_steps == np.mean(reached)
 
 
+def test_latency_starts_an_episode_at_rest() -> None:
+    # As in the training sim's queue: with k decisions of latency nothing is applied for an
+    # episode's first k decisions, so driving straight to the first goal takes k more.
+    task = TaskConfig.for_stage(1)
+    straight = lambda s: np.full(len(s), 2)  # noqa: E731
+    plain, delayed = (
+        run_episodes(straight, task, 1, "waffle_pi", 1, worlds=1, first_goal=True, latency=k)[0]
+        for k in (0, 3)
+    )
+    assert plain.outcome == delayed.outcome == "success"
+    assert delayed.steps == plain.steps + 3
+    assert delayed.path_length == pytest.approx(plain.path_length, abs=0.01)
+
+
 def test_spinning_policy_times_out_per_episode() -> None:
     task = TaskConfig.for_stage(1, timeout=30)
     episodes = run_episodes(lambda s: np.zeros(len(s), int), task, 1, "waffle_pi", 5, worlds=2)
