@@ -147,8 +147,9 @@ def test_dropout_blanks_that_share_of_beams() -> None:
 
 
 def test_latency_applies_each_action_one_decision_late() -> None:
-    # Time-indexed policies: p with one step of latency drives exactly as p delayed by one
-    # decision (its first choice repeated) without latency, and differently from p itself.
+    # A time-indexed policy p with one step of latency: the robot stands still for the
+    # episode's first decision (nothing queued yet, as in the training sim), then makes p's
+    # moves one decision late, so its true poses are p's shifted by one decision.
     task = TaskConfig.for_stage(1, timeout=60)
 
     def policy(turns: int) -> Callable[[np.ndarray], np.ndarray]:
@@ -160,11 +161,15 @@ def test_latency_applies_each_action_one_decision_late() -> None:
 
         return act
 
-    late = run_episodes(policy(3), task, 1, "waffle_pi", 1, worlds=1, latency=1)
-    delayed = run_episodes(policy(4), task, 1, "waffle_pi", 1, worlds=1)
-    prompt = run_episodes(policy(3), task, 1, "waffle_pi", 1, worlds=1)
-    assert late == delayed
-    assert late[0].path_length != prompt[0].path_length or late[0].steps != prompt[0].steps
+    late_trails: dict[int, list[np.ndarray]] = {}
+    prompt_trails: dict[int, list[np.ndarray]] = {}
+    run_episodes(policy(3), task, 1, "waffle_pi", 1, worlds=1, latency=1, trails=late_trails)
+    run_episodes(policy(3), task, 1, "waffle_pi", 1, worlds=1, trails=prompt_trails)
+    late, prompt = np.array(late_trails[0]), np.array(prompt_trails[0])
+    np.testing.assert_allclose(late[1], late[0], atol=1e-3)  # at rest
+    n = min(len(late) - 1, len(prompt))
+    np.testing.assert_allclose(late[1 : n + 1], prompt[:n], atol=2e-3)
+    assert np.abs(late[1 : n + 1] - late[:n]).max() > 0.01  # and it does move
 
 
 def test_another_world_is_evaluated() -> None:
