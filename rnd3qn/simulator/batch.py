@@ -20,7 +20,6 @@ from collections.abc import Iterator, Sequence
 
 import mujoco
 import mujoco.batch
-import mujoco.rollout
 import numpy as np
 
 from rnd3qn.core.odometry import WheelOdometry
