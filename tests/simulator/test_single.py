@@ -1,6 +1,8 @@
 """SingleWorld against a one-world BatchWorld, bit for bit, and its own physics resets."""
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -96,3 +98,14 @@ def test_single_world_resets_unstable_physics(
     np.testing.assert_array_equal(hit.odom_pose[0], [spawn.x, spawn.y, spawn.yaw])
     single.advance(0.15, 0.0)
     assert not single.physics_reset and single.sim_time == pytest.approx(0.2)
+
+
+def test_only_the_one_world_path_loads_numba() -> None:
+    # The batch sims (training, the robot-plane sim) do not pay numba's import; SingleWorld does.
+    code = (
+        "import sys, rnd3qn.simulator.node, rnd3qn.simulator.batch; "
+        "assert 'numba' not in sys.modules, 'the batch path imported numba'; "
+        "import rnd3qn.simulator.single; assert 'numba' in sys.modules"
+    )
+    done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True)
+    assert done.returncode == 0, done.stderr.decode()
