@@ -312,8 +312,6 @@ class SingleNavWorld:
         scale = input_scale(c)
         self._scale = None if (scale == 1.0).all() else scale
         self._everyone = np.ones(1, dtype=bool)
-        self._index = 0
-        """The beam of the smallest range in `state` (unrounded)."""
         self._closest = math.inf
         """The smallest positive range in `state` (inf if none)."""
         # A temporal or sector-pooled task goes through the task module's own batch code for
@@ -342,7 +340,6 @@ class SingleNavWorld:
         if self._general:
             self._pooled = pool_scans(sim.ranges[None], c)
             state = self.history.states(self._pooled, sim.odom_pose[None], sim.goal[None])[0]
-            self._index = int(state[b + 3])
             self._closest = min((r for r in state[:b].tolist() if r > 0.0), default=math.inf)
             return state
         state = np.empty(b + 4, dtype=np.float32)
@@ -353,7 +350,6 @@ class SingleNavWorld:
         heading = (heading + math.pi) % (2.0 * math.pi) - math.pi  # wrap_angle
         if c.round_state:
             heading, distance, nearest = _round2(heading), _round2(distance), _round2(nearest)
-        self._index = index
         state[b:] = (heading, distance, nearest, index)
         return state
 
