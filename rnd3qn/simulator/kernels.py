@@ -63,19 +63,13 @@ def odometry_integrate(
     increments: np.ndarray, trig: np.ndarray, odom: np.ndarray, dt: float
 ) -> None:
     """The rest of `WheelOdometry.update`: ``trig`` holds cos and sin of ``increments[2]``;
-    moves ``odom``'s pose along the steps and sets its twist. numpy sums fewer than 8 terms in
-    order, and pairwise from 8 on, which this follows."""
+    moves ``odom``'s pose along the steps (summed as numpy sums them) and sets its twist."""
     ds, dtheta = increments[0], increments[1]
     n = ds.size
     total = dtheta[0]
     for k in range(1, n):
         total = total + dtheta[k]
-    if n < 8:
-        dx, dy = ds[0] * trig[0, 0], ds[0] * trig[1, 0]
-        for k in range(1, n):
-            dx, dy = dx + ds[k] * trig[0, k], dy + ds[k] * trig[1, k]
-    else:
-        dx, dy = _pairwise_sum(ds * trig[0]), _pairwise_sum(ds * trig[1])
+    dx, dy = _pairwise_sum(ds * trig[0]), _pairwise_sum(ds * trig[1])
     theta = odom[2] + total
     odom[0] = odom[0] + dx
     odom[1] = odom[1] + dy
@@ -86,7 +80,8 @@ def odometry_integrate(
 
 @jit
 def _pairwise_sum(a: np.ndarray) -> float:
-    """numpy's pairwise summation of a contiguous float64 array (``np.add.reduce``)."""
+    """numpy's summation of a contiguous float64 array (``np.add.reduce``): in order below 8
+    terms, pairwise from 8 on."""
     n = a.size
     if n < 8:
         s = 0.0 if n == 0 else a[0]

@@ -24,6 +24,9 @@ from rnd3qn.wire.train import SensorBatch
 
 log = logging.getLogger(__name__)
 
+_CACHED_TWISTS = 32
+"""Distinct twists whose rollout controls `SingleWorld` keeps (the task has 5 actions)."""
+
 
 class SingleWorld(BatchWorld):
     """One world on a plain ``MjData``: the results of a one-world ``BatchWorld`` bit for bit
@@ -156,7 +159,10 @@ class SingleWorld(BatchWorld):
             wheels = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
             control = np.zeros((1, self.substeps, model.nu + 3 * len(self._movers)))
             control[0, :, : model.nu] = wheels
-            self._controls[(v, omega)] = control
+            # The task's few action twists are kept; a planner's continuous twists are not
+            # (one array per decision would grow without bound over a BARN run).
+            if len(self._controls) < _CACHED_TWISTS:
+                self._controls[(v, omega)] = control
         if self.physics_reset:
             self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])

@@ -109,3 +109,12 @@ def test_only_the_one_world_path_loads_numba() -> None:
     )
     done = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True)
     assert done.returncode == 0, done.stderr.decode()
+
+
+def test_a_planner_s_continuous_twists_are_not_all_kept() -> None:
+    # A pure-pursuit planner sends a new twist every decision: the control cache stays bounded.
+    single = SingleWorld(stage(2), "waffle_pi", seed=1)
+    single.reset()
+    for k in range(100):
+        single.advance(0.1, -0.5 + k / 100)
+    assert len(single._controls) <= 32
