@@ -225,6 +225,10 @@ class Motion(Protocol):
         """World xy (2,) at sim time t, s."""
         ...
 
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """World xy (T, 2) at the sim times (T,), s."""
+        ...
+
 
 @dataclass(frozen=True)
 class RotationMotion:
@@ -254,8 +258,12 @@ class RotationMotion:
 
     def position(self, t: float) -> np.ndarray:
         """World xy (2,) at sim time t."""
-        angle = self.phase + self.angular_speed * t
-        return np.array(self.center) + self.radius * np.array([math.cos(angle), math.sin(angle)])
+        return self.positions(np.array([float(t)]))[0]
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """World xy (T, 2) at the sim times (T,)."""
+        angle = self.phase + self.angular_speed * np.asarray(times, dtype=np.float64)
+        return np.array(self.center) + self.radius * np.stack([np.cos(angle), np.sin(angle)], 1)
 
 
 @dataclass(frozen=True)
@@ -296,14 +304,19 @@ class WaypointMotion:
 
     def position(self, t: float) -> np.ndarray:
         """World xy (2,) at sim time t."""
-        arc = (self.speed * t) % self.length
+        return self.positions(np.array([float(t)]))[0]
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """World xy (T, 2) at the sim times (T,)."""
+        arc = (self.speed * np.asarray(times, dtype=np.float64)) % self.length
         # side="right" picks the segment with cumulative[i] <= arc < cumulative[i+1], which has
         # positive length even where two consecutive waypoints coincide.
-        i = min(int(np.searchsorted(self._cumulative, arc, side="right")) - 1, len(self.points) - 1)
-        a = np.array(self.points[i])
-        b = np.array(self.points[(i + 1) % len(self.points)])
+        count = len(self.points)
+        i = np.minimum(np.searchsorted(self._cumulative, arc, side="right") - 1, count - 1)
+        points = np.array(self.points)
+        a, b = points[i], points[(i + 1) % count]
         fraction = (arc - self._cumulative[i]) / (self._cumulative[i + 1] - self._cumulative[i])
-        return a + fraction * (b - a)
+        return a + fraction[:, None] * (b - a)
 
 
 @dataclass(frozen=True)
@@ -326,6 +339,10 @@ class MovingCylinder:
     def position(self, t: float) -> np.ndarray:
         """World xy (2,) of the centre at sim time t."""
         return self.motion.position(t)
+
+    def positions(self, times: np.ndarray) -> np.ndarray:
+        """World xy (T, 2) of the centre at the sim times (T,)."""
+        return self.motion.positions(times)
 
 
 @dataclass(frozen=True)
