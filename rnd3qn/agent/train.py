@@ -1,9 +1,10 @@
 """`rnd3qn train --stage N` (or `--world W`): a whole training run, then export and evaluation.
 
-`--world` trains on generated layouts (`generated[:FAMILY][:SEED]`, a new one per sim every
-`--sim.layout-every` decisions), a stage or a world file, never on a world evaluation holds out
-(`simulator.world_generator.training_world`); `--sim.faults.*` adds lidar faults and action
-latency (`simulator.faults`). docs/worlds.md describes both.
+`--world` trains on generated layouts (`generated[:FAMILY][:SEED]`, one per world, each moving
+on to a new one between its episodes every `--sim.layout-every` decisions), a stage or a world
+file, never on a world evaluation holds out (`simulator.world_generator.training_world`);
+`--sim.faults.*` adds lidar faults and action latency (`simulator.faults`). docs/worlds.md
+describes both.
 
 By default it starts a router (unless `--connect` names one), `--sims` lockstep sims, one actor
 per sim, the learner and (unless `--no-record`) the MCAP recorder as child processes of the same
@@ -71,8 +72,9 @@ class SimOptions:
     """The simulated worlds' layouts and faults (`--sim.*`)."""
 
     layout_every: int = 500
-    """With a generated --world: every sim moves on to its next generated layout every this
-    many decisions (0: keep one layout per sim); the episodes running then are cut."""
+    """With a generated --world: every world runs a layout of its own and moves on to its
+    sim's next generated layout at its first episode end after this many decisions in it (0:
+    all worlds of a sim keep its first layout)."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lidar faults and action latency the policy trains under (default: none)."""
 
@@ -446,7 +448,7 @@ def train_in_process(cfg: TrainConfig, run_dir: Path | None = None) -> dict[str,
         "train_success_rate_100": progress.success_rate,
         "epsilon": learner.epsilon,
         **sim_summary(cfg),
-        "layouts_seen": sum(sim.batch.layout_switches + 1 for sim in sims),
+        "layouts_seen": sum(sim.batch.layouts_seen for sim in sims),
     }
     return finish(cfg, run_dir, summary)
 

@@ -48,8 +48,9 @@ class SimConfig:
     threads: int | None = None
     """Physics threads in lockstep mode (default: one per core, at most one per world)."""
     layout_every: int = 0
-    """Lockstep mode, generated world: move to the next generated layout every this many
-    decisions (0: keep the first)."""
+    """Lockstep mode, generated world: a layout per world, each world moving on to the next
+    generated layout at its first reset after this many decisions in it (0: every world keeps
+    the first)."""
     layout_stride: int = 1
     """Lockstep mode: the next layout's seed is this much higher (the number of sims, so
     parallel sims never share a layout)."""

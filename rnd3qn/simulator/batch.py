@@ -27,7 +27,7 @@ from rnd3qn.core.robots import RobotSpec, robot_spec
 from rnd3qn.simulator.episodes import Episode
 from rnd3qn.simulator.faults import SensorFaults
 from rnd3qn.simulator.lidar import Lidar, LidarConfig
-from rnd3qn.simulator.mjcf import DEFAULT_PHYSICS_DT, build_model
+from rnd3qn.simulator.mjcf import DEFAULT_PHYSICS_DT, PARK_Z, ModelCapacity, build_model
 from rnd3qn.simulator.worlds import World
 from rnd3qn.wire.train import SensorBatch
 
@@ -63,7 +63,10 @@ class BatchWorld:
     ``DEFAULT_PHYSICS_DT``, 0.01 s); ``decision_dt`` the time one step covers, a whole multiple of
     ``physics_dt``; ``threads`` for the physics (default: one per CPU, at most one per world);
     ``latency`` decisions between a command and its application (a world starts at rest);
-    ``layouts`` worlds to move on to, one every ``layout_every`` steps (`step` explains how).
+    ``layouts`` with ``layout_capacity``: a layout per world, world 0 starting on ``world`` and
+    each other on the next of ``layouts``, every model padded to ``layout_capacity`` (so one
+    batch runs them all); a world moves on to the next layout of ``layouts`` at its first reset
+    after ``layout_every`` decisions in its layout (`step` explains how).
     """
 
     def __init__(
@@ -80,6 +83,7 @@ class BatchWorld:
         latency: int = 0,
         layouts: Iterator[World] | None = None,
         layout_every: int = 0,
+        layout_capacity: ModelCapacity | None = None,
     ) -> None:
         if (
             isinstance(num_worlds, bool)
@@ -107,6 +111,8 @@ class BatchWorld:
             raise ValueError(f"latency must be an integer >= 0 decisions, got {latency!r}")
         if layouts is not None and layout_every < 1:
             raise ValueError(f"layout_every must be >= 1 decision, got {layout_every}")
+        if layouts is not None and layout_capacity is None:
+            raise ValueError("layouts need a layout_capacity (every model padded to it)")
 
         self.num_worlds = int(num_worlds)
         self.robot = robot_spec(robot)
@@ -120,8 +126,9 @@ class BatchWorld:
         self._layouts = layouts
         self.layout_every = layout_every
         self.layout_switches = 0
-        """Times the worlds moved to the next layout of ``layouts``."""
-        self._decisions = 0
+        """Times a world moved on to the next layout of ``layouts``."""
+        self._capacity = layout_capacity if layouts is not None else None
+        self._layout_age = np.zeros(self.num_worlds, dtype=np.int64)
         self._odom = WheelOdometry(
             self.num_worlds, self.robot.wheel_radius, self.robot.wheel_separation
         )
@@ -133,15 +140,18 @@ class BatchWorld:
         """Worlds MuJoCo has reset for unstable physics since construction."""
         # Commands chosen but not applied yet, oldest first: (v, omega) per world.
         self._queue = np.zeros((latency, self.num_worlds, 2))
-        self._load(world)
+        self._build(world)
         self._seed(seed)
 
-    def _load(self, world: World) -> None:
-        """Build the model and the batch of ``world`` (every world at the spawn, t = 0)."""
-        self.world = world
-        self.model = build_model(world, self.robot, self.physics_dt)
+    def _build(self, world: World) -> None:
+        """The batch with every world on ``world`` (with ``layouts``, every world but the first
+        on the next one), at its spawn, t = 0."""
+        self.model = build_model(world, self.robot, self.physics_dt, self._capacity)
         self._batch = mujoco.batch.Batch(self.model, self.num_worlds, nthread=self.threads)
         self._lidar = Lidar(self.lidar, self.model)
+        self.worlds = [world] * self.num_worlds
+        """The layout each world runs."""
+        self._models = [self.model] * self.num_worlds
 
         model = self.model
         base = model.joint("base")
@@ -178,25 +188,58 @@ class BatchWorld:
         self._odom_samples = np.arange(1, updates + 1) * (substeps // updates) - 1
         self._odom_dt = self.decision_dt / updates
 
-        # Movers: positions on the substep grid, shared by all worlds and extended on demand to
-        # the longest time since a reset (16 bytes per mover per substep).
-        self._movers = tuple(world.movers)
+        # Movers: positions on the substep grid per layout slot (one slot for all worlds, or one
+        # per world with ``layouts``), extended on demand to the longest time since a reset
+        # (24 bytes per mover slot per substep); a slot's unused movers stay parked.
+        slots = self.num_worlds if self._layouts is not None else 1
+        self._slot = np.arange(self.num_worlds) % slots
         self._mocap_ids = np.array(
-            [int(model.body(f"mover{i}").mocapid[0]) for i in range(len(self._movers))],
+            [int(model.body(f"mover{i}").mocapid[0]) for i in range(model.nmocap)],
             dtype=np.int64,
         )
-        self._mover_table = np.zeros((0, len(self._movers), 3))
-        self._control_spec = _CONTROL_MOVERS if self._movers else _CONTROL
+        self._movers = [world.movers] * slots
+        self._present = np.tile(np.arange(model.nmocap) < len(world.movers), (self.num_worlds, 1))
+        self._mover_table = np.zeros((slots, 0, model.nmocap, 3))
+        self._control_spec = _CONTROL_MOVERS if model.nmocap else _CONTROL
         self._substep_offsets = np.arange(substeps)
 
         self._qpos = self._batch.bind("qpos")
         self._time = self._batch.bind("time")
         self._mocap = self._batch.bind("mocap_pos")
-        self._spawn = np.array([world.spawn.x, world.spawn.y, world.spawn.yaw], dtype=np.float64)
+        self._spawn = np.tile([world.spawn.x, world.spawn.y, world.spawn.yaw], (self.num_worlds, 1))
+        if self._layouts is not None:
+            for i in range(1, self.num_worlds):
+                self._set_layout(i, next(self._layouts))
+            self._batch.set_models(self._models)
         everyone = np.ones(self.num_worlds, dtype=bool)
         self._steps[:] = 0
         self._odom.reset(everyone, self._spawn, 0.0)
         self._queue[:] = 0.0
+
+    @property
+    def world(self) -> World:
+        """The layout of world 0 (of every world without ``layouts``; see `worlds`)."""
+        return self.worlds[0]
+
+    @property
+    def layouts_seen(self) -> int:
+        """Layouts the worlds have run since construction."""
+        return self.layout_switches + (self.num_worlds if self._layouts is not None else 1)
+
+    @property
+    def num_movers(self) -> int:
+        """Mover slots of every world (`SensorBatch.mover_xy` is NaN where a layout has none)."""
+        return len(self._mocap_ids)
+
+    def _set_layout(self, index: int, world: World) -> None:
+        """World ``index`` runs ``world`` from its next reset on (set_models is the caller's)."""
+        self.worlds[index] = world
+        self._models[index] = build_model(world, self.robot, self.physics_dt, self._capacity)
+        self._spawn[index] = (world.spawn.x, world.spawn.y, world.spawn.yaw)
+        slot = int(self._slot[index])
+        self._movers[slot] = world.movers
+        self._present[index] = np.arange(len(self._mocap_ids)) < len(world.movers)
+        self._fill_movers(slot, 0)
 
     # ----------------------------------------------------------------------------------------
     def reset(self, seed: int | None = None) -> SensorBatch:
@@ -205,7 +248,7 @@ class BatchWorld:
         if seed is not None:
             self._seed(seed)
         self._reset_worlds(np.ones(self.num_worlds, dtype=bool))
-        self._goal[:] = self.world.goals.first
+        self._goal[:] = [world.goals.first for world in self.worlds]
         self._contact[:] = False
         self._physics_reset[:] = False
         return self._observe()
@@ -223,11 +266,9 @@ class BatchWorld:
         ``hold`` worlds stay as they are (a world just `place`d, or one with nothing to do).
 
         With ``latency``, a stepped world applies the command given ``latency`` steps before
-        and queues this one. With ``layouts``, every ``layout_every``-th step moves all worlds
-        to the next layout instead of stepping: each starts at its spawn at t = 0 with a goal
-        drawn from its own stream, and every world not flagged ``reset`` is reported as
-        ``physics_reset`` (its episode cut by the simulator, as for unstable physics), so an
-        actor ends those episodes without learning from the jump.
+        and queues this one. With ``layouts``, a ``reset`` world that has run ``layout_every``
+        decisions in its layout starts on the next layout instead, at its spawn with a goal
+        drawn from its own stream: layouts change between episodes, never during one.
         """
         v = self._per_world(v, "v")
         omega = self._per_world(omega, "omega")
@@ -236,9 +277,6 @@ class BatchWorld:
         run = ~(reset | new_goal | self._flags(hold, "hold"))
         self._contact[:] = False
         self._physics_reset[:] = False
-        self._decisions += 1
-        if self._layouts is not None and self._decisions % self.layout_every == 0:
-            return self._next_layout(~reset)
         if self.latency:
             queued = np.concatenate([self._queue, np.stack([v, omega], axis=1)[None]])
             v, omega = np.where(run, queued[0, :, 0], v), np.where(run, queued[0, :, 1], omega)
@@ -248,27 +286,35 @@ class BatchWorld:
         elif run.any():
             ids = np.flatnonzero(run)
             self._advance(ids, ids, v[ids], omega[ids])
+        self._layout_age[run] += 1
         if reset.any():
+            switch = self._switch_layouts(reset)
             self._reset_worlds(reset)
+            for i in np.flatnonzero(switch):
+                spawn = (float(self._spawn[i, 0]), float(self._spawn[i, 1]))
+                self._goal[i] = self.worlds[i].goals.sample(self._goal_rngs[i], spawn)
         self.draw_goals(new_goal)
         return self._observe()
 
-    def _next_layout(self, cut: np.ndarray) -> SensorBatch:
-        assert self._layouts is not None
-        self._load(next(self._layouts))
-        self.layout_switches += 1
-        spawn = (self.world.spawn.x, self.world.spawn.y)
-        for i in range(self.num_worlds):
-            self._goal[i] = self.world.goals.sample(self._goal_rngs[i], spawn)
-        self._physics_reset[:] = cut
-        return self._observe()
+    def _switch_layouts(self, reset: np.ndarray) -> np.ndarray:
+        """Moves the ``reset`` worlds due a new layout onto the next ones; returns which."""
+        if self._layouts is None:
+            return np.zeros(self.num_worlds, dtype=bool)
+        switch = reset & (self._layout_age >= self.layout_every)
+        for i in np.flatnonzero(switch):
+            self._set_layout(int(i), next(self._layouts))
+        if switch.any():
+            self._batch.set_models(self._models)
+            self.layout_switches += int(switch.sum())
+            self._layout_age[switch] = 0
+        return switch
 
     def draw_goals(self, mask: np.ndarray) -> np.ndarray:
         """Draw the next goal of the worlds in `mask` from their own streams (nothing is
         stepped or sensed: the goal changes in the same instant); returns all goals [N, 2]."""
         for i in np.flatnonzero(self._flags(mask, "mask")):
             previous = (float(self._goal[i, 0]), float(self._goal[i, 1]))
-            self._goal[i] = self.world.goals.sample(self._goal_rngs[i], previous)
+            self._goal[i] = self.worlds[i].goals.sample(self._goal_rngs[i], previous)
         return self._goal.copy()
 
     def place(self, ids: Sequence[int], episodes: Sequence[Episode]) -> None:
@@ -311,7 +357,7 @@ class BatchWorld:
         if not 0 <= index < self.num_worlds:
             raise ValueError(f"world index {index} out of range [0, {self.num_worlds})")
         data = self._batch.get_data(index)
-        mujoco.mj_forward(self.model, data)
+        mujoco.mj_forward(self._models[index], data)
         return data
 
     # ----------------------------------------------------------------------------------------
@@ -343,19 +389,28 @@ class BatchWorld:
             )
         return array
 
-    def _mover_positions(self, steps: np.ndarray) -> np.ndarray:
-        """Mocap positions (..., nmocap, 3) of the movers at substep counts ``steps``."""
-        need = int(steps.max()) + 1
-        have = len(self._mover_table)
+    def _mover_positions(self, slots: np.ndarray | int, steps: np.ndarray) -> np.ndarray:
+        """Mocap positions (..., nmocap, 3) of layout slots ``slots`` at substep counts
+        ``steps`` (broadcast together)."""
+        need = int(np.max(steps)) + 1
+        have = self._mover_table.shape[1]
         if need > have:
             size = max(need, 2 * have, 64)
-            extra = np.zeros((size - have, len(self._movers), 3))
-            for row, k in enumerate(range(have, size)):
-                t = k * self.physics_dt
-                for mocap, mover in zip(self._mocap_ids, self._movers, strict=True):
-                    extra[row, mocap, :2] = mover.position(t)
-            self._mover_table = np.concatenate([self._mover_table, extra])
-        return self._mover_table[steps]
+            table = np.zeros((len(self._movers), size, len(self._mocap_ids), 3))
+            table[:, :have] = self._mover_table
+            self._mover_table = table
+            for slot in range(len(self._movers)):
+                self._fill_movers(slot, have)
+        return self._mover_table[slots, steps]
+
+    def _fill_movers(self, slot: int, start: int) -> None:
+        """Rows ``start`` on of a slot's table: its layout's movers, the other mocaps parked."""
+        rows = self._mover_table[slot, start:]
+        rows[:] = (0.0, 0.0, PARK_Z)
+        times = np.arange(start, start + len(rows)) * self.physics_dt
+        for mocap, mover in zip(self._mocap_ids, self._movers[slot], strict=False):
+            rows[:, mocap, :2] = mover.positions(times)
+            rows[:, mocap, 2] = 0.0
 
     def _advance(
         self, rows: slice | np.ndarray, ids: np.ndarray | None, v: np.ndarray, omega: np.ndarray
@@ -364,14 +419,16 @@ class BatchWorld:
         count = len(v)
         wl, wr = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
         nu = self.model.nu
-        control = np.empty((count, self.substeps, nu + 3 * len(self._movers)))
+        control = np.empty((count, self.substeps, nu + 3 * len(self._mocap_ids)))
         control[:, :, 0] = wl[:, None]
         control[:, :, 1] = wr[:, None]
         steps = self._steps[rows]
-        if self._movers:
+        slots = self._slot[rows]
+        if len(self._mocap_ids):
             # Each substep sees the movers where they are at its start time.
             at = steps[:, None] + self._substep_offsets[None, :]
-            control[:, :, nu:] = self._mover_positions(at).reshape(count, self.substeps, -1)
+            movers = self._mover_positions(slots[:, None], at)
+            control[:, :, nu:] = movers.reshape(count, self.substeps, -1)
         out = self._batch.rollout(
             self.substeps,
             control,
@@ -401,15 +458,15 @@ class BatchWorld:
             self._physics_reset |= faulted
             self.physics_resets += int(faulted.sum())
             steps = self._steps[rows]
-        if self._movers:
+        if len(self._mocap_ids):
             # The state after the last substep: movers at the worlds' new time.
-            self._mocap[rows] = self._mover_positions(steps)
+            self._mocap[rows] = self._mover_positions(slots, steps)
 
     def _reset_worlds(self, mask: np.ndarray) -> None:
         # The model's defaults are the spawn: robot pose, zero wheel angles, movers at t = 0.
         self._batch.reset(mask, stage=mujoco.mjtStage.mjSTAGE_NONE)
         self._steps[mask] = 0
-        self._odom.reset(mask, self._spawn, 0.0)
+        self._odom.reset(mask, self._spawn[mask], 0.0)
         self._queue[:, mask] = 0.0  # at rest: nothing queued
 
     def _observe(self) -> SensorBatch:
@@ -427,6 +484,7 @@ class BatchWorld:
                       + self._beam_sin[:, None] * left[:, None, :])  # fmt: skip
         dist, _ = self._batch.ray(origin[:, None, :], directions, geomgroup=self._lidar.geomgroup)
         yaw = np.arctan2(forward[:, 1], forward[:, 0])
+        movers = self._mocap[:, self._mocap_ids, :2]
         return SensorBatch(
             ranges=self._lidar.measure(dist, self._lidar_rngs),
             odom_pose=self._odom.pose.copy(),
@@ -436,7 +494,7 @@ class BatchWorld:
             contact=self._contact.copy(),
             physics_reset=self._physics_reset.copy(),
             sim_time=self._steps * self.physics_dt,
-            mover_xy=self._mocap[:, self._mocap_ids, :2].copy(),
+            mover_xy=np.where(self._present[..., None], movers, math.nan),
         )
 
 
@@ -454,10 +512,16 @@ def lockstep_batch(
     lidar: LidarConfig | None = None,
 ) -> BatchWorld:
     """The worlds `rnd3qn sim --lockstep` serves and the in-process `LocalSim` steps: `world`
-    (a name `world_generator.world_by_name` knows; None: stage `stage`) with `faults`. A
-    generated world moves on to the next layout of its sequence (seed + stride, + 2 * stride,
-    ...) every `layout_every` decisions (0: never)."""
-    from rnd3qn.simulator.world_generator import layout_sequence, parse_generated, world_by_name
+    (a name `world_generator.world_by_name` knows; None: stage `stage`) with `faults`. With a
+    generated world and `layout_every` > 0, each world runs its own layout of the sequence
+    (seed, seed + stride, + 2 * stride, ...) and moves on to the next one at its first reset
+    after `layout_every` decisions in it (0: every world keeps the first)."""
+    from rnd3qn.simulator.world_generator import (
+        CAPACITY,
+        layout_sequence,
+        parse_generated,
+        world_by_name,
+    )
     from rnd3qn.simulator.worlds import stage as stage_world
 
     faults = SensorFaults() if faults is None else faults
@@ -479,4 +543,5 @@ def lockstep_batch(
         latency=faults.latency,
         layouts=layouts if layout_every else None,
         layout_every=layout_every,
+        layout_capacity=CAPACITY,
     )

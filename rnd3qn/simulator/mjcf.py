@@ -11,6 +11,11 @@ Layout of the model (names the rest of the simulator relies on):
   ``base_scan`` position. Every robot geom is in geom group ``ROBOT_GROUP``.
 - Sensors: ``contact_walls`` and ``contact_mover{i}`` count contacts between the robot and the
   world (sensordata, "found" data).
+- With a `ModelCapacity`, ``walls`` is filled up to ``capacity.static`` geoms and the movers up
+  to ``capacity.movers`` with spare geoms in ``SPARE_GROUP``: parked 10 m under the floor at
+  distinct points (so the bounding-volume tree always has one leaf per geom), colliding with
+  nothing, unseen by the lidar. Every layout padded to one capacity gives MjData
+  the same layout, which `mujoco.batch.Batch.set_models` needs to run a layout per world.
 
 Physics choices (docs/spec/task.md §1 notes, re-measured here): sphere wheel geoms for traction
 (they touch only the floor) plus thin cylinders with the real wheel width for hitting walls; wheel
@@ -21,6 +26,7 @@ integration at ``DEFAULT_PHYSICS_DT``.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import TYPE_CHECKING
 from xml.sax.saxutils import quoteattr
 
@@ -37,6 +43,10 @@ WORLD_GROUP = 0
 """Geom group of everything the lidar can see."""
 ROBOT_GROUP = 1
 """Geom group of the robot's own geoms, hidden from the lidar."""
+SPARE_GROUP = 5
+"""Geom group of a padded model's spare geoms (not drawn, not cast, no collisions)."""
+PARK_Z = -10.0
+"""Height of a spare geom or an unused mover slot, m (far under the floor)."""
 WHEEL_ARMATURE = 0.005
 """Reflected rotor inertia of each wheel, kg m²: without it the velocity servo goes unstable."""
 WHEEL_KV = 0.3
@@ -54,6 +64,26 @@ the sphere on the floor surface instead."""
 # and movers pair with the chassis and the wheel cylinders.
 _FLOOR_BIT = 1
 _WALL_BIT = 2
+_SPARE_BIT = 4
+
+
+@dataclass(frozen=True)
+class ModelCapacity:
+    """Geom and mover counts every padded model has, whatever its layout holds."""
+
+    static: int
+    """Boxes and static cylinders (the outer walls included)."""
+    movers: int
+    """Moving cylinders."""
+
+    def check(self, world: World) -> None:
+        """ValueError if `world` holds more than this capacity."""
+        static = len(world.boxes) + len(world.cylinders)
+        if static > self.static or len(world.movers) > self.movers:
+            raise ValueError(
+                f"world {world.name} has {static} static geoms and {len(world.movers)} movers: "
+                f"more than the capacity of {self.static} and {self.movers}"
+            )
 
 
 def _el(tag: str, indent: int = 0, **attrs: object) -> str:
@@ -74,9 +104,16 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0))
 
 
-def _world(world: World) -> list[str]:
-    """The static body ``walls`` with every box and cylinder, then one mocap body per mover."""
+def _world(world: World, capacity: ModelCapacity | None) -> list[str]:
+    """The static body ``walls`` with every box and cylinder, then one mocap body per mover
+    (each padded with spare geoms up to `capacity`)."""
     seen = {"group": WORLD_GROUP, "contype": _WALL_BIT, "conaffinity": _WALL_BIT}
+    # A spare's contype bit pairs with no conaffinity: it collides with nothing, yet MuJoCo
+    # counts it in the body's bounding-volume tree (MjData sizes that tree's nodes).
+    spare = {"group": SPARE_GROUP, "contype": _SPARE_BIT, "conaffinity": 0, "rgba": (0, 0, 0, 0)}
+    static = len(world.boxes) + len(world.cylinders)
+    if capacity is not None:
+        capacity.check(world)
     lines = ['<body name="walls">']
     for i, box in enumerate(world.boxes):
         (x, y), (sx, sy), hz = box.center, box.size, box.height / 2.0
@@ -87,6 +124,9 @@ def _world(world: World) -> list[str]:
         (x, y), hz = cyl.center, cyl.height / 2.0
         lines.append(_el("geom", 2, name=f"cylinder{i}", type="cylinder", pos=(x, y, hz),
                          size=(cyl.radius, hz), material="obstacle", **seen))  # fmt: skip
+    for i in range(static, static if capacity is None else capacity.static):
+        lines.append(_el("geom", 2, name=f"spare{i}", type="sphere", pos=(0.001 * i, 0.0, PARK_Z),
+                         size=(0.0005,), **spare))  # fmt: skip
     lines.append("</body>")
     for i, mover in enumerate(world.movers):
         x, y = (float(c) for c in mover.position(0.0))
@@ -97,7 +137,18 @@ def _world(world: World) -> list[str]:
                 size=(mover.radius, hz), material="mover", **seen),
             "</body>",
         ]  # fmt: skip
+    for i in range(len(world.movers), _movers(world, capacity)):
+        lines += [
+            f'<body name="mover{i}" mocap="true" pos="0 0 {PARK_Z!r}">',
+            _el("geom", 2, name=f"mover{i}", type="sphere", size=(0.01,), **spare),
+            "</body>",
+        ]
     return lines
+
+
+def _movers(world: World, capacity: ModelCapacity | None) -> int:
+    """Mover bodies of the model: the world's, or the capacity's when padded."""
+    return len(world.movers) if capacity is None else capacity.movers
 
 
 def _robot(world: World, spec: RobotSpec) -> list[str]:
@@ -152,8 +203,14 @@ def _robot(world: World, spec: RobotSpec) -> list[str]:
     return lines
 
 
-def build_mjcf(world: World, robot: str | RobotSpec, physics_dt: float = DEFAULT_PHYSICS_DT) -> str:
-    """MJCF text of ``world`` with ``robot`` at its spawn pose, stepping at ``physics_dt`` s."""
+def build_mjcf(
+    world: World,
+    robot: str | RobotSpec,
+    physics_dt: float = DEFAULT_PHYSICS_DT,
+    capacity: ModelCapacity | None = None,
+) -> str:
+    """MJCF text of ``world`` with ``robot`` at its spawn pose, stepping at ``physics_dt`` s,
+    padded to ``capacity`` if given."""
     if not physics_dt > 0:
         raise ValueError(f"physics_dt must be positive, got {physics_dt}")
     spec = robot_spec(robot)
@@ -163,10 +220,10 @@ def build_mjcf(world: World, robot: str | RobotSpec, physics_dt: float = DEFAULT
     floor = _el("geom", name="floor", type="plane", pos=centre, size=(half, half, 0.05),
                 material="floor", group=WORLD_GROUP, contype=_FLOOR_BIT,
                 conaffinity=_FLOOR_BIT)  # fmt: skip
-    bodies = "\n    ".join([floor, *_world(world), *_robot(world, spec)])
+    bodies = "\n    ".join([floor, *_world(world, capacity), *_robot(world, spec)])
     contacts = [_el("contact", name="contact_walls", subtree1="base", body2="walls")]
     contacts += [_el("contact", name=f"contact_mover{i}", subtree1="base", body2=f"mover{i}")
-                 for i in range(len(world.movers))]  # fmt: skip
+                 for i in range(_movers(world, capacity))]  # fmt: skip
     sensors = "\n    ".join(contacts)
     servo = f'kv="{WHEEL_KV!r}" forcerange="{-WHEEL_TORQUE_LIMIT!r} {WHEEL_TORQUE_LIMIT!r}"'
     return f"""<mujoco model={quoteattr(f"{world.name}-{spec.name}")}>
@@ -200,7 +257,10 @@ def build_mjcf(world: World, robot: str | RobotSpec, physics_dt: float = DEFAULT
 
 
 def build_model(
-    world: World, robot: str | RobotSpec, physics_dt: float = DEFAULT_PHYSICS_DT
+    world: World,
+    robot: str | RobotSpec,
+    physics_dt: float = DEFAULT_PHYSICS_DT,
+    capacity: ModelCapacity | None = None,
 ) -> mujoco.MjModel:
     """Compiled MjModel of ``world`` with ``robot`` (see ``build_mjcf``)."""
-    return mujoco.MjModel.from_xml_string(build_mjcf(world, robot, physics_dt))
+    return mujoco.MjModel.from_xml_string(build_mjcf(world, robot, physics_dt, capacity))

@@ -48,7 +48,7 @@ def world_info(sim: BatchWorld, sim_id: str, extra: dict[str, Any]) -> Any:
         sim_id=sim_id,
         num_worlds=sim.num_worlds,
         num_beams=lidar.beams,
-        num_movers=len(sim.world.movers),
+        num_movers=sim.num_movers,
         control_period=sim.decision_dt,
         info_json=json.dumps(info),
     )
@@ -71,7 +71,7 @@ class LockstepSim:
         ]
 
     def info(self, _request: Any) -> Any:
-        """The WorldInfo reply, of the layout in force (a generated world's changes)."""
+        """The WorldInfo reply, of world 0's layout in force (generated layouts change)."""
         with self._lock:
             return world_info(self.sim, self.sim_id, self._extra)
 

@@ -124,19 +124,14 @@ class SingleWorld(BatchWorld):
         self._run(v, omega)
         # Without movers the world's geoms stand where the substeps' own kinematics put them
         # (the beams are aimed from qpos): mj_kinematics only after a physics reset.
-        self._sense(kinematics=bool(self._movers) or self.physics_reset)
+        self._sense(kinematics=len(self._mocap_ids) > 0 or self.physics_reset)
 
     def restart(self, new_goal: bool = False) -> None:
         """The world back at its spawn at t = 0, the goal kept or the next one drawn, then a new
         scan: ``step(0, 0, reset=[True], new_goal=[new_goal])`` without building a
         SensorBatch."""
-        if self._layouts is not None:  # a reset can be a layout switch: the general path
-            flag = np.ones(1, dtype=bool)
-            self.step(0.0, 0.0, reset=flag, new_goal=flag & new_goal)
-            return
         self._contact[0] = self.contact = False
         self._physics_reset[0] = self.physics_reset = False
-        self._decisions += 1
         self._reset_worlds(np.ones(1, dtype=bool))
         if new_goal:
             self.draw_goals(np.ones(1, dtype=bool))
@@ -157,7 +152,7 @@ class SingleWorld(BatchWorld):
         control = self._controls.get((v, omega))
         if control is None:
             wheels = self.robot.wheel_speeds(*self.robot.clamp_twist(v, omega))
-            control = np.zeros((1, self.substeps, model.nu + 3 * len(self._movers)))
+            control = np.zeros((1, self.substeps, model.nu + 3 * len(self._mocap_ids)))
             control[0, :, : model.nu] = wheels
             # The task's few action twists are kept; a planner's continuous twists are not
             # (one array per decision would grow without bound over a BARN run).
@@ -166,9 +161,9 @@ class SingleWorld(BatchWorld):
         if self.physics_reset:
             self._physics_reset[0] = self.physics_reset = False
         steps = int(self._steps[0])
-        if self._movers:
+        if len(self._mocap_ids):
             at = np.arange(steps, steps + self.substeps)
-            control[0, :, model.nu :] = self._mover_positions(at).reshape(self.substeps, -1)
+            control[0, :, model.nu :] = self._mover_positions(0, at).reshape(self.substeps, -1)
         mujoco.mj_getState(model, data, self._state0[0], _PHYSICS_STATE)
         self._rollout.rollout(
             [model], [data], self._state0, control, control_spec=self._control_spec,
@@ -187,8 +182,8 @@ class SingleWorld(BatchWorld):
             self.physics_resets += 1
             steps = 0
         self._contact[0] = self.contact = contact
-        if self._movers:
-            self._mocap[0] = self._mover_positions(np.array([steps]))[0]
+        if len(self._mocap_ids):
+            self._mocap[0] = self._mover_positions(0, steps)
 
     def _read_records(self) -> bool:
         """Reads the rollout's records: returns whether the robot touched anything, and runs
@@ -253,7 +248,7 @@ class SingleWorld(BatchWorld):
         if mask[0]:
             mujoco.mj_resetData(self.model, self._data)
             self._steps[0] = 0
-            self._odom.reset(0, self._spawn, 0.0)
+            self._odom.reset(0, self._spawn[0], 0.0)
 
     def _observe(self) -> SensorBatch:
         self._sense()

@@ -315,14 +315,14 @@ def test_generated_world_run_in_process_end_to_end(tmp_path: Path) -> None:
     summary = train_in_process(cfg, tmp_path / "run")
     assert summary["env_steps"] >= 3_000 and summary["profile_stage"] == 4
     assert summary["sim_worlds"] == ["generated:300000", "generated:300001"]
-    # 3,000 steps on 2 x 8 worlds are ~190 decisions per sim: 3 layouts each at 60.
-    assert summary["layouts_seen"] == 2 * 4
+    # Each of the 2 x 8 worlds starts on its own layout and moves on between its episodes.
+    assert summary["layouts_seen"] > 2 * 8
     assert summary["faults"] == dataclasses.asdict(faults)
     assert summary["eval"]["world"] == "stage4"  # never a generated (trained-on) world
     saved = json.loads((tmp_path / "run" / "config.json").read_text())
     assert saved["world"] == "generated" and saved["sim"]["faults"]["lds"] == "lds01"
-    cut = [e for e in map(json.loads, (tmp_path / "run" / "episodes.jsonl").open())]
-    assert any(e["outcome"] == "physics_reset" for e in cut)  # episodes cut by a new layout
+    episodes = [e for e in map(json.loads, (tmp_path / "run" / "episodes.jsonl").open())]
+    assert episodes and not any(e["outcome"] == "physics_reset" for e in episodes)  # none cut
 
 
 def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path: Path) -> None:

@@ -6,7 +6,10 @@ import numpy as np
 import pytest
 from batch_testing import assert_same, run, script
 
-from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.batch import BatchWorld, lockstep_batch
+from rnd3qn.simulator.lidar import LidarConfig
+from rnd3qn.simulator.mjcf import ModelCapacity
+from rnd3qn.simulator.world_generator import CAPACITY, FAMILIES, generated_world
 from rnd3qn.simulator.worlds import stage
 
 
@@ -134,6 +137,77 @@ def test_movers_follow_their_motion_per_world() -> None:
         np.testing.assert_allclose(sensed.mover_xy[i], expected, atol=1e-12)
     assert sensed.sim_time[0] == pytest.approx(0.6) and sensed.sim_time[1] == pytest.approx(1.6)
     assert BatchWorld(stage(1), "burger", 2, seed=0).reset().mover_xy.shape == (2, 0, 2)
+
+
+_EXACT = LidarConfig(noise_std=0.0)
+
+
+def _layouts() -> BatchWorld:
+    return lockstep_batch(
+        "generated:0", 4, "waffle_pi", 4, seed=2, threads=2, layout_every=3, layout_stride=2,
+        lidar=_EXACT,
+    )  # fmt: skip
+
+
+def test_generated_layouts_run_one_per_world_in_one_batch() -> None:
+    sim = _layouts()
+    assert sim.worlds == [generated_world(seed) for seed in (0, 2, 4, 6)]
+    assert sim.layouts_seen == 4 and sim.num_movers == CAPACITY.movers
+    sensed = sim.reset()
+    for _ in range(3):
+        sensed = sim.step(0.15, 0.4)
+    # Each world sees its own layout, and its padding sees nothing: the scan and the pose are
+    # those of the layout alone in a batch of its own (unpadded).
+    for i, world in enumerate(sim.worlds):
+        alone = BatchWorld(world, "waffle_pi", 1, seed=0, lidar=_EXACT)
+        alone.reset()
+        for _ in range(3):
+            mine = alone.step(0.15, 0.4)
+        np.testing.assert_allclose(sensed.true_pose[i], mine.true_pose[0], atol=1e-9)
+        np.testing.assert_allclose(sensed.ranges[i], mine.ranges[0], atol=1e-5)
+        # Movers where their motion puts them; a layout's unused mover slots are NaN.
+        movers = len(world.movers)
+        expected = [m.position(sensed.sim_time[i]) for m in world.movers]
+        np.testing.assert_allclose(sensed.mover_xy[i, :movers], np.reshape(expected, (-1, 2)))
+        assert np.isnan(sensed.mover_xy[i, movers:]).all()
+    assert FAMILIES[4 % len(FAMILIES)] == "movers" and len(sim.worlds[2].movers) > 0
+
+
+def test_a_world_moves_to_its_next_layout_only_at_a_reset_after_layout_every() -> None:
+    sim = _layouts()
+    sim.reset()
+    first = list(sim.worlds)
+    sim.step(0.1, 0.0)
+    sim.step(0.1, 0.0, reset=np.array([True, False, False, False]))  # world 0 ran 1 decision
+    assert sim.worlds == first and sim.layout_switches == 0
+    for _ in range(3):
+        sim.step(0.1, 0.0)
+    # World 1 has run 4 decisions (>= 3): its reset starts the next layout of the sequence
+    # (seeds 0, 2, 4, 6 were dealt out, 8 is next); the other worlds' episodes go on.
+    sensed = sim.step(0.1, 0.0, reset=np.array([False, True, False, False]))
+    new = generated_world(8)
+    assert sim.worlds == [first[0], new, first[2], first[3]] and sim.layout_switches == 1
+    assert not sensed.physics_reset.any()
+    assert sensed.sim_time[1] == 0.0 and (sensed.sim_time[[0, 2, 3]] > 0).all()
+    np.testing.assert_allclose(sensed.true_pose[1, :2], [new.spawn.x, new.spawn.y], atol=1e-9)
+    assert tuple(sensed.goal[1]) in {tuple(p) for p in new.goals.candidates.tolist()}
+    # The same seed and actions give the same layouts and arrays.
+    again = _layouts()
+    again.reset()
+    for flags in ([0, 0, 0, 0], [1, 0, 0, 0], *[[0, 0, 0, 0]] * 3):
+        again.step(0.1, 0.0, reset=np.array(flags, dtype=bool))
+    same = again.step(0.1, 0.0, reset=np.array([False, True, False, False]))
+    assert again.worlds == sim.worlds
+    np.testing.assert_array_equal(same.ranges, sensed.ranges)
+    np.testing.assert_array_equal(same.goal, sensed.goal)
+
+
+def test_a_layout_beyond_the_capacity_fails_clearly() -> None:
+    with pytest.raises(ValueError, match="more than the capacity of 3 and 0"):
+        BatchWorld(
+            stage(1), "burger", 2, seed=0, layouts=iter([stage(2)]), layout_every=5,
+            layout_capacity=ModelCapacity(static=3, movers=0),
+        )  # fmt: skip
 
 
 def test_sensor_batch_shapes_and_types() -> None:

@@ -12,7 +12,6 @@ from rnd3qn.simulator.batch import BatchWorld, lockstep_batch
 from rnd3qn.simulator.faults import SensorFaults
 from rnd3qn.simulator.lidar import Lidar, LidarConfig
 from rnd3qn.simulator.mjcf import build_model
-from rnd3qn.simulator.world_generator import generated_world
 from rnd3qn.simulator.worlds import stage
 
 
@@ -100,28 +99,6 @@ def test_latency_applies_each_command_one_decision_later() -> None:
     assert np.linalg.norm(after.true_pose[1, :2] - spawn) > 0.05
 
 
-def test_generated_layouts_rotate_and_cut_the_running_episodes() -> None:
-    sim = lockstep_batch(
-        "generated:0", 4, "waffle_pi", 4, seed=2, threads=1, layout_every=3, layout_stride=2
-    )
-    assert sim.world == generated_world(0)
-    sim.reset()
-    sim.step(0.1, 0.0)
-    sim.step(0.1, 0.0)
-    reset = np.array([True, False, False, False])
-    sensors = sim.step(0.1, 0.0, reset=reset)  # the third decision: the next layout
-    assert sim.world == generated_world(2) and sim.layout_switches == 1
-    np.testing.assert_array_equal(sensors.physics_reset, ~reset)
-    np.testing.assert_array_equal(sensors.sim_time, 0.0)
-    goals = {tuple(p) for p in sim.world.goals.candidates.tolist()}
-    assert all(tuple(g) in goals for g in sensors.goal.tolist())
-    np.testing.assert_allclose(
-        sensors.true_pose[:, :2], [[sim.world.spawn.x, sim.world.spawn.y]] * 4
-    )
-    assert not sim.step(0.1, 0.0).physics_reset.any()
-    assert sim.physics_resets == 0  # a layout change is no physics fault
-
-
 def test_bad_faults_fail_clearly() -> None:
     for faults, message in [
         (SensorFaults(dropout=1.0), "dropout must be in"),
@@ -133,3 +110,5 @@ def test_bad_faults_fail_clearly() -> None:
             faults.validate()
     with pytest.raises(ValueError, match="layout_every must be >= 1"):
         BatchWorld(stage(1), "burger", 1, seed=0, layouts=iter([stage(2)]), layout_every=0)
+    with pytest.raises(ValueError, match="layouts need a layout_capacity"):
+        BatchWorld(stage(1), "burger", 1, seed=0, layouts=iter([stage(2)]), layout_every=5)
