@@ -8,7 +8,10 @@
 - one env: `TurtleBot3NavEnv` steps per second (what SB3 and CleanRL users run: random actions,
   `reset()` at every episode end), and that rate over the raw physics' decisions per second;
   the raw physics and the one env take turns, repeat by repeat, so load from other jobs slows
-  both alike.
+  both alike;
+- with ``--padding N``: N worlds of one generated layout of each family, in a plain batch and
+  in one padded to the generator's capacity (what per-world layouts run), taking turns; the
+  padded batch's world-steps/s over the plain one's.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 from rnd3qn.benchmarks import emit, machine, print_table
 from rnd3qn.config import parse
 from rnd3qn.simulator.batch import BatchWorld
+from rnd3qn.simulator.world_generator import CAPACITY
 from rnd3qn.simulator.worlds import stage
 
 if TYPE_CHECKING:
@@ -44,12 +48,17 @@ class SimBenchConfig:
     """Wall time per measurement; each figure is the median of `repeats` measurements."""
     repeats: int = 3
     """Measurements per figure."""
+    padding: int = 0
+    """Also measure this many worlds of a generated layout per family, padded to the
+    generator's capacity against plain (0: skip)."""
     json: bool = False
     """Print the result as one JSON object too."""
 
     def validate(self) -> None:
         if not self.worlds or min(self.worlds) < 1:
             raise ValueError(f"--worlds must be positive integers, got {self.worlds}")
+        if self.padding < 0:
+            raise ValueError(f"--padding must be >= 0 worlds, got {self.padding}")
         if self.seconds <= 0 or self.repeats < 1:
             raise ValueError("--seconds must be > 0 and --repeats >= 1")
 
@@ -90,6 +99,12 @@ def raw_steps(model: mujoco.MjModel) -> Callable[[float], int]:
 
 def batch_rate(sim: BatchWorld, seconds: float, repeats: int, seed: int = 0) -> float:
     """World-decisions per second: N worlds x decisions, random turn rates, resets on contact."""
+    return _median_rate(batch_steps(sim, seed), seconds, repeats)
+
+
+def batch_steps(sim: BatchWorld, seed: int = 0) -> Callable[[float], int]:
+    """A run of decisions of all N worlds (counting world-decisions): random turn rates, a
+    reset on contact or after 100 s."""
     rng = np.random.default_rng(seed)
     n = sim.num_worlds
     sim.reset()
@@ -104,7 +119,42 @@ def batch_rate(sim: BatchWorld, seconds: float, repeats: int, seed: int = 0) -> 
             decisions += n
         return decisions
 
-    return _median_rate(run, seconds, repeats)
+    return run
+
+
+def padding_rows(cfg: SimBenchConfig) -> tuple[list[list], list[dict]]:
+    """Plain against padded batches of `cfg.padding` worlds on generated:FAMILY:0 (table rows,
+    results)."""
+    from rnd3qn.simulator.world_generator import FAMILIES, generated_world
+
+    rows, results = [], []
+    for family in FAMILIES:
+        world = generated_world(0, cfg.robot, family)
+        n = cfg.padding
+        plain = BatchWorld(world, cfg.robot, n, seed=0)
+        padded = BatchWorld(
+            world, cfg.robot, n, seed=0, layouts=iter([world] * (n - 1)), layout_every=2**62,
+            layout_capacity=CAPACITY,
+        )  # fmt: skip
+        plain_rates, padded_rates = _rates(
+            [batch_steps(plain), batch_steps(padded)], cfg.seconds, cfg.repeats
+        )
+        ratios = [b / a for a, b in zip(plain_rates, padded_rates, strict=True)]
+        static = len(world.boxes) + len(world.cylinders)
+        results.append(
+            {
+                "world": world.name,
+                "static_geoms": static,
+                "movers": len(world.movers),
+                "plain_world_steps_per_s": float(np.median(plain_rates)),
+                "padded_world_steps_per_s": float(np.median(padded_rates)),
+                "padded_over_plain": float(np.median(ratios)),
+                "padded_over_plain_per_repeat": ratios,
+            }
+        )
+        rows.append([world.name, f"{static} + {len(world.movers)}", float(np.median(plain_rates)),
+                     float(np.median(padded_rates)), f"{np.median(ratios):.2f}"])  # fmt: skip
+    return rows, results
 
 
 def vector_env_rate(stage_number: int, robot: str, n: int, seconds: float, repeats: int) -> float:
@@ -212,5 +262,14 @@ def main(argv: list[str]) -> int:
         ["worlds", "batch steps/s", "vector env steps/s", "raw physics dec/s", "batch/raw cost"],
         rows,
     )
+    if cfg.padding:
+        rows, result["padding"] = padding_rows(cfg)
+        print_table(
+            f"{cfg.padding} worlds of one generated layout, plain and padded to "
+            f"{CAPACITY.static} static geoms + {CAPACITY.movers} movers (median of "
+            f"{cfg.repeats} x {cfg.seconds:g} s, taking turns)",
+            ["layout", "static + movers", "plain steps/s", "padded steps/s", "padded/plain"],
+            rows,
+        )
     emit(result, cfg.json)
     return 0

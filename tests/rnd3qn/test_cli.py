@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from rnd3qn.cli import COMMANDS, main
+from rnd3qn.simulator.world_generator import FAMILIES
 
 ENV = {**os.environ, "MUJOCO_GL": "egl"}
 
@@ -93,6 +94,21 @@ def test_bench_sim_json_has_every_batch_size() -> None:
     assert report["one_env_over_raw_physics"] == report["one_env_steps_per_s"] / raw_decisions
     assert "one env (TurtleBot3NavEnv)" in result.stdout
     assert report["machine"]["cores"] >= 1
+    assert "padding" not in report  # only with --padding
+
+
+def test_bench_sim_padding_measures_each_family_plain_and_padded() -> None:
+    result = run(
+        "bench", "sim", "--worlds", "1", "--seconds", "0.1", "--repeats", "1", "--padding", "2",
+        "--json",
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+    rows = json.loads(result.stdout.strip().splitlines()[-1])["padding"]
+    assert [r["world"].split(":")[1] for r in rows] == list(FAMILIES)
+    for row in rows:
+        assert row["plain_world_steps_per_s"] > 0 and row["padded_world_steps_per_s"] > 0
+        assert row["padded_over_plain"] == row["padded_over_plain_per_repeat"][0]
+    assert "plain and padded to 96 static geoms + 6 movers" in result.stdout
 
 
 @pytest.mark.parametrize(
