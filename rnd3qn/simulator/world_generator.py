@@ -9,12 +9,21 @@
 - ``office``: rooms furnished with desks, chair legs (thin cylinders), cabinets and plants;
 - ``movers``: a sparse field with 2-5 moving cylinders, circling or patrolling at speeds drawn
   uniformly from 0 to the robot's top speed (0.22 m/s Burger, 0.26 m/s Waffle Pi); one drawn
-  slower than 5 mm/s stands still.
+  slower than 5 mm/s stands still. Half of these layouts have a ring instead: 3-6 cylinders
+  evenly spaced on one orbit around the spawn, turning together (people or trolleys circling
+  the robot), with gaps of at least `RING_GAP`.
+
+The four static families also get 0-3 movers patrolling a straight beat between two goal points
+(people down a corridor or across a room), drawn from a stream of their own after the layout, so
+the static layout of a seed is what it was without them.
 
 The family is ``FAMILIES[seed % 5]`` unless named, so consecutive seeds cycle through all five.
 Every layout is checked before it is returned: the goal grid (0.3 m clear of obstacles, outside
 the 0.8 m square around the spawn) must be connected to the spawn for a disc of
 `REACH_RADIUS`; a layout that fails is drawn again from the same stream.
+
+Every layout fits `CAPACITY` (a draw that does not is drawn again), so a batch can pad every
+model to it and run a layout per world.
 
 Evaluation is kept out structurally: generated worlds are named ``generated:FAMILY:SEED``, a
 prefix no evaluation world uses, their random streams are keyed apart from `random_world`'s, and
@@ -23,6 +32,7 @@ prefix no evaluation world uses, their random streams are keyed apart from `rand
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import re
@@ -32,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rnd3qn.core.robots import robot_spec
+from rnd3qn.simulator.mjcf import ModelCapacity
 from rnd3qn.simulator.worlds import (
     WALL_THICKNESS,
     Box,
@@ -61,9 +72,18 @@ MIN_GOAL_SEPARATION = 1.0
 """A new goal is at least this far from the previous one along x or y, m (as the stages)."""
 STILL_SPEED = 0.005
 """A mover drawn slower than this (m/s) is a static cylinder instead."""
+CAPACITY = ModelCapacity(static=96, movers=6)
+"""Static geoms (walls included) and movers of a generated layout at most (6,000 layouts of
+both robots hold up to 87 and 6)."""
+RING_GAP = 0.55
+"""Narrowest gap between two neighbours of a ring of movers, m (a Waffle Pi is 0.31 m wide)."""
+PATROL_CLEARANCE = 0.35
+"""Free floor a patrolling mover leaves on either side of it, m: a robot can pass it."""
 
 _STREAM_KEY = 0x6E17  # keys the generator's rng apart from random_world's default_rng(seed)
 _LAYOUT_TRIES = 50
+_PATROL_TRIES = 30  # beats drawn per patrolling mover before it is left out
+_PATROL_STREAM = 1  # keys the patrols' rng apart from the layout's
 _REACH_CELL = 0.1  # occupancy-grid cell of the reachability check, m (the goal grid's step)
 _STAGE_NAMES = re.compile(r"(stage)?[1-4]|stage3_ros1")
 _EVALUATION_PATTERNS = (
@@ -348,6 +368,33 @@ def _mover(
     return MovingCylinder(radius, motion)
 
 
+def _ring(rng: np.random.Generator, top_speed: float) -> list[MovingCylinder | Cylinder]:
+    """3-6 cylinders evenly spaced on one orbit, turning together at a rim speed from 0 to
+    `top_speed`, the spawn (the origin) inside the ring and clear of the cylinders' path."""
+    count = int(rng.integers(3, 7))
+    radius = _round(rng.uniform(0.1, 0.2))
+    lowest = max(0.6, (RING_GAP + 2 * radius) / (2 * math.sin(math.pi / count)))
+    orbit = _round(rng.uniform(lowest, lowest + 0.6))
+    offset = rng.uniform(0.0, max(0.0, orbit - radius - 0.45))
+    direction = rng.uniform(-math.pi, math.pi)
+    centre = offset * np.array([math.cos(direction), math.sin(direction)])
+    speed = float(rng.uniform(0.0, top_speed))
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    phase = rng.uniform(-math.pi, math.pi)
+    cylinders: list[MovingCylinder | Cylinder] = []
+    for k in range(count):
+        angle = phase + 2 * math.pi * k / count
+        start = centre + orbit * np.array([math.cos(angle), math.sin(angle)])
+        xy = (_round(start[0]), _round(start[1]))
+        if speed < STILL_SPEED:
+            cylinders.append(Cylinder(xy, radius))
+        else:
+            centre_xy = (_round(centre[0]), _round(centre[1]))
+            motion = RotationMotion(centre_xy, xy, round(sign * speed / orbit, 4))
+            cylinders.append(MovingCylinder(radius, motion))
+    return cylinders
+
+
 def _movers(rng: np.random.Generator, top_speed: float) -> _Layout:
     size = _size(rng, 5.0, 6.5)
     shapes = _scatter_shapes(
@@ -355,9 +402,13 @@ def _movers(rng: np.random.Generator, top_speed: float) -> _Layout:
     )
     placed = _scattered(rng, size, shapes, min_gap=0.6)
     spawn = Pose2D(0.0, 0.0, _round(rng.uniform(-math.pi, math.pi)))
-    moving = [
-        _mover(rng, _inner(size), np.zeros(2), top_speed) for _ in range(int(rng.integers(2, 6)))
-    ]
+    if rng.random() < 0.5:
+        moving = _ring(rng, top_speed)
+    else:
+        moving = [
+            _mover(rng, _inner(size), np.zeros(2), top_speed)
+            for _ in range(int(rng.integers(2, 6)))
+        ]
     return _Layout(
         size,
         [o for o in placed if isinstance(o, Box)],
@@ -409,7 +460,8 @@ def reachable(world: World, points: np.ndarray, radius: float = REACH_RADIUS) ->
 
 def _assemble(name: str, layout: _Layout, rng: np.random.Generator) -> World | None:
     """The World of a layout, its first goal drawn from the goal pool with `rng`; None if the
-    spawn is not clear, the pool is empty or a goal is unreachable from the spawn."""
+    spawn is not clear, the pool is empty, a goal is unreachable from the spawn or the layout
+    exceeds `CAPACITY`."""
     boxes = (*arena_walls(layout.size), *layout.inner_boxes)
     spawn = layout.spawn
     obstacles = (*boxes, *layout.cylinders)
@@ -437,7 +489,56 @@ def _assemble(name: str, layout: _Layout, rng: np.random.Generator) -> World | N
         return None
     if not reachable(world, goals.candidates).all():
         return None
+    try:
+        CAPACITY.check(world)
+    except ValueError:
+        return None
     return world
+
+
+def _segment_distance(point: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """Distance from `point` to the segment a-b."""
+    ab = b - a
+    t = float(np.clip(np.dot(point - a, ab) / float(np.dot(ab, ab)), 0.0, 1.0))
+    return float(np.linalg.norm(point - (a + t * ab)))
+
+
+def _with_patrols(world: World, rng: np.random.Generator, top_speed: float) -> World:
+    """`world` with 0-3 movers (r 0.08-0.15) walking to and fro between two goal points at least
+    0.6 m apart on one line of the goal grid (along x or y, as lanes and rooms run), at a speed
+    from `STILL_SPEED` to `top_speed`. Every grid point of a beat is a goal point (so no wall
+    crosses it) with `PATROL_CLEARANCE` beside the mover to every static obstacle, and the beat
+    stays 0.45 m off the spawn; a mover without such a beat in `_PATROL_TRIES` draws is left
+    out."""
+    count = int(rng.integers(0, 4))
+    if count == 0:
+        return world  # no clearance map to compute
+    points = world.goals.candidates
+    clear = world.distance(points)
+    spawn = np.array([world.spawn.x, world.spawn.y])
+    movers = []
+    for _ in range(count):
+        for _ in range(_PATROL_TRIES):
+            radius = _round(rng.uniform(0.08, 0.15))
+            a = points[rng.integers(len(points))]
+            axis = int(rng.integers(2))
+            on_line = np.flatnonzero(np.abs(points[:, axis] - a[axis]) < 1e-6)
+            b = points[on_line[rng.integers(len(on_line))]]
+            length = float(np.abs(b - a).max())
+            if length < 0.6 or _segment_distance(spawn, a, b) < radius + 0.45:
+                continue
+            along = points[on_line, 1 - axis]
+            lo, hi = sorted((a[1 - axis], b[1 - axis]))
+            beat = on_line[(along > lo - 1e-6) & (along < hi + 1e-6)]
+            if len(beat) != round(length / _REACH_CELL) + 1:
+                continue  # a gap in the goal grid: a wall or obstacle crosses the beat
+            if clear[beat].min() < radius + PATROL_CLEARANCE:
+                continue
+            ends = ((_round(a[0]), _round(a[1])), (_round(b[0]), _round(b[1])))
+            speed = float(rng.uniform(STILL_SPEED, top_speed))
+            movers.append(MovingCylinder(radius, WaypointMotion(ends, speed)))
+            break
+    return dataclasses.replace(world, movers=(*world.movers, *movers))
 
 
 def generated_world(seed: int, robot: str = "waffle_pi", family: str | None = None) -> World:
@@ -453,6 +554,9 @@ def generated_world(seed: int, robot: str = "waffle_pi", family: str | None = No
     name = f"{PREFIX}:{family}:{int(seed)}"
     for _ in range(_LAYOUT_TRIES):
         world = _assemble(name, _BUILDERS[family](rng, top_speed), rng)
+        if world is not None and family != "movers":
+            keys = [int(seed), _STREAM_KEY, FAMILIES.index(family), _PATROL_STREAM]
+            world = _with_patrols(world, np.random.default_rng(keys), top_speed)
         if world is not None:
             return world
     raise RuntimeError(f"{name}: no valid layout in {_LAYOUT_TRIES} draws")

@@ -11,11 +11,14 @@ import numpy as np
 import pytest
 
 from rnd3qn.core.robots import robot_spec
+from rnd3qn.simulator import world_generator
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.world_generator import (
     FAMILIES,
     GOAL_CLEARANCE,
+    PATROL_CLEARANCE,
     REACH_RADIUS,
+    RING_GAP,
     generated_world,
     is_evaluation_world,
     layout_sequence,
@@ -118,6 +121,57 @@ def test_movers_are_no_faster_than_the_robot(robot: str) -> None:
     assert len(speeds) > 20
     assert min(speeds) > 0.0 and max(speeds) <= top + 1e-3
     assert max(speeds) > 0.6 * top  # the draw covers the range up to the robot's speed
+
+
+def test_half_the_movers_layouts_are_rings_the_robot_can_leave() -> None:
+    rings = 0
+    for seed in range(60):
+        movers = generated_world(seed, family="movers").movers
+        motions = [m.motion for m in movers]
+        centres = {getattr(m, "center", None) for m in motions}
+        if len(movers) < 3 or len(centres) != 1 or None in centres:
+            continue
+        rings += 1
+        assert all(isinstance(m, RotationMotion) for m in motions)
+        assert len({m.angular_speed for m in motions}) == 1  # turning together
+        (centre,) = centres
+        orbit, radius = motions[0].radius, movers[0].radius
+        assert all(abs(m.radius - orbit) < 2e-3 for m in motions)
+        starts = np.array([m.start for m in motions])
+        gaps = np.linalg.norm(starts - np.roll(starts, 1, axis=0), axis=1) - 2 * radius
+        assert gaps.min() >= RING_GAP - 5e-3
+        # The spawn (the origin) is inside the ring and off the cylinders' path.
+        assert math.hypot(*centre) <= orbit - radius - 0.45 + 2e-3
+    assert 20 <= rings <= 40  # 100 of seeds 0-199
+
+
+def test_static_families_get_patrols_a_robot_can_pass_and_keep_their_layout(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    patrolled = 0
+    for seed in range(20):
+        family = FAMILIES[seed % 4]  # field, corridors, rooms, office
+        world = generated_world(seed, family=family)
+        spawn = np.array([world.spawn.x, world.spawn.y])
+        for mover in world.movers:
+            patrolled += 1
+            a, b = (np.array(p) for p in mover.motion.points)
+            assert 0.08 <= mover.radius <= 0.15 and np.abs(b - a).max() >= 0.6 - 1e-9
+            assert np.count_nonzero(a != b) == 1  # along x or y
+            beat = a + np.linspace(0, 1, 50)[:, None] * (b - a)
+            assert world.distance(beat).min() >= mover.radius + PATROL_CLEARANCE - 1e-3
+            assert np.linalg.norm(beat - spawn, axis=1).min() >= mover.radius + 0.45 - 1e-3
+    assert patrolled >= 10
+    # The patrols come from their own stream: without them a seed's layout is the same.
+    with_patrols = [generated_world(seed) for seed in range(4)]
+    monkeypatch.setattr(world_generator, "_with_patrols", lambda world, rng, speed: world)
+    for seed, world in enumerate(with_patrols):
+        alone = generated_world(seed)
+        assert (world.boxes, world.cylinders, world.goals) == (
+            alone.boxes,
+            alone.cylinders,
+            alone.goals,
+        )
 
 
 def test_generated_names_are_never_evaluation_names() -> None:
