@@ -48,16 +48,20 @@ def export_steering_model(
     stage: int = 1,
     sign: Path | None = None,
     dtype: str = "float32",
+    stop_at: float | None = None,
     **task: object,
 ):
     """Export the hand-set goal-seeking network (task overrides go into its metadata), signed
-    with the `sign` key if given, computing in `dtype`."""
+    with the `sign` key if given, computing in `dtype`. A task with a stop action stands still
+    at the heading `stop_at` as its target (so for good once there), never if None."""
     import torch
 
     from rnd3qn.core.task import HEADING
 
     def steer(net: Any, n_actions: int) -> None:
         targets = (2 - torch.arange(n_actions, dtype=torch.float32)) * TARGET_STEP
+        if n_actions > 5:  # the stop action
+            targets[5] = 100.0 if stop_at is None else stop_at
         first, hidden, out = net.trunk[0], net.advantage[0], net.advantage[2]
         # relu(h), relu(-h) of the raw heading, whatever input scale the network applies.
         unscale = 1.0 / net.input_scale[HEADING]
@@ -99,14 +103,14 @@ def _export_hand_set(
     task_config = TaskConfig.for_stage(stage, **task)
     net = QNetwork(
         task_config.state_size,
-        task_config.n_actions,
+        task_config.num_actions,
         dueling=False,
         input_scale=input_scale(task_config),
     )
     with torch.no_grad():
         for p in net.parameters():
             p.zero_()
-        set_weights(net, task_config.n_actions)
+        set_weights(net, task_config.num_actions)
     return export_onnx(
         net,
         path,

@@ -121,6 +121,19 @@ PRESET_TABLE: dict[str, Preset] = {
             "normalize_inputs": True,
         },
     ),
+    # rnd3qn_deploy with a sixth action that stands still, so the robot can let a mover pass
+    # instead of out-driving it at 0.15 m/s (docs/training.md).
+    "rnd3qn_deploy_stop": Preset(
+        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
+        ladder=False,
+        task={
+            "history": 1,
+            "previous_action": True,
+            "pooling": "min_sector",
+            "normalize_inputs": True,
+            "stop_action": True,
+        },
+    ),
     # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
     # the temporal state is worth, measured against it (docs/results.md).
     "rnd3qn_deploy_memoryless": Preset(
@@ -130,7 +143,8 @@ PRESET_TABLE: dict[str, Preset] = {
     ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
-the paper (rnd3qn_deploy and rnd3qn_deploy_memoryless: not the paper's RND3QN)."""
+the paper (rnd3qn_deploy, rnd3qn_deploy_stop and rnd3qn_deploy_memoryless: not the paper's
+RND3QN)."""
 
 HPARAMS: dict[str, dict[str, Any]] = {
     "paper": {},  # the DQNConfig defaults are the paper's values
@@ -335,7 +349,7 @@ def build_network(config: DQNConfig, task: TaskConfig = DEFAULT_TASK) -> QNetwor
     """The Q network a config and task call for (also what an actor loads weights into)."""
     return QNetwork(
         obs_dim=task.state_size,
-        n_actions=task.n_actions,
+        n_actions=task.num_actions,
         trunk=config.trunk,
         advantage=config.advantage_hidden,
         value=config.value_hidden,

@@ -135,20 +135,34 @@ def load_policy(
     linear_speed: float = 0.15,
     angular_step: float = 0.75,
     n_actions: int = 5,
+    stop_action: bool | None = False,
     trust: Path | None = None,
 ) -> tuple[OnnxPolicy, TaskConfig]:
     """Open a model for `robot` whose actions must be the table of (linear_speed, angular_step,
-    n_actions), signed with the key of the `trust` certificate if given; returns the policy and
-    its task. PolicyError for any mismatch."""
+    n_actions, stop_action), signed with the key of the `trust` certificate if given; returns
+    the policy and its task. `stop_action` None accepts the model's own choice (for tools that
+    replay a model, not a robot that must move as told). PolicyError for any mismatch."""
     spec = robot_spec(robot)
-    mapped = TaskConfig(linear_speed=linear_speed, angular_step=angular_step, n_actions=n_actions)
+    mapped = TaskConfig(
+        linear_speed=linear_speed,
+        angular_step=angular_step,
+        n_actions=n_actions,
+        stop_action=bool(stop_action),
+    )
     policy = OnnxPolicy(  # the layout is checked against the model's own task config below
         model,
         expect_robot=spec.name,
         expect_layout=None,
-        expect_actions=mapped.action_table,
+        expect_actions=None if stop_action is None else mapped.action_table,
         trust=trust,
     )
+    if stop_action is None:
+        table = dataclasses.replace(mapped, stop_action=bool(policy.action_table[-1, 0] == 0.0))
+        if not np.array_equal(policy.action_table, table.action_table):
+            raise PolicyError(
+                f"{model} was trained with actions (v, omega) {policy.action_table.tolist()}, "
+                f"the caller maps {table.action_table.tolist()}"
+            )
     task = task_from_metadata(policy)
     if not np.array_equal(task.action_table, policy.action_table):
         raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
@@ -554,7 +568,9 @@ class DriveConfig:
     angular_step: float = 0.75
     """Turn-rate step of the actions, rad/s (omega = (2 - a) * step): must match the model."""
     n_actions: int = 5
-    """Number of actions: must match the model."""
+    """Number of turning actions: must match the model."""
+    stop_action: bool = False
+    """The model has a last action that stands still (v = 0, omega = 0): must match the model."""
     stop_distance: float = DEFAULT_STOP_DISTANCE
     """Stop when a return lies within this distance ahead of the lidar, m (>= 0.2 for LDS-02)."""
     scan_timeout: float = 0.5

@@ -128,7 +128,7 @@ def observation_space(config: TaskConfig, world: World) -> gym.spaces.Box:
     high[b + 3] = b - 1
     low[b + 4 : b + 4 + config.history * b] = -config.range_max  # range changes
     if config.previous_action:
-        high[config.state_size - config.n_actions :] = 1.0
+        high[config.state_size - config.num_actions :] = 1.0
     # Scaled with the very float32 arithmetic `normalize_state` applies to observations.
     return gym.spaces.Box(normalize_state(low, config), normalize_state(high, config))
 
@@ -263,11 +263,11 @@ class NavWorlds:
 
 
 def _action_index(action: Any, config: TaskConfig) -> int:
-    """One action as an int in 0..n_actions - 1, or the error `action_to_twist` gives."""
+    """One action as an int in 0..num_actions - 1, or the error `action_to_twist` gives."""
     if (
         isinstance(action, int | np.integer)
         and not isinstance(action, bool)
-        and 0 <= action < config.n_actions
+        and 0 <= action < config.num_actions
     ):
         return int(action)
     a = np.asarray(action)
@@ -307,7 +307,7 @@ class SingleNavWorld:
         self.world, self.config, self.lidar = world, config, lidar
         self.sim = SingleWorld(world, robot, seed=0, lidar=lidar, physics_dt=physics_dt)
         c = config
-        v, omega = action_to_twist(np.arange(c.n_actions), c)
+        v, omega = action_to_twist(np.arange(c.num_actions), c)
         self._twists = list(zip(v.tolist(), omega.tolist(), strict=True))
         scale = input_scale(c)
         self._scale = None if (scale == 1.0).all() else scale
@@ -399,7 +399,9 @@ class SingleNavWorld:
         collision = (sim.contact and c.contact_is_collision) or too_close
         collision = collision and not cut
         goal = not cut and not collision and distance < c.goal_distance
-        if c.reward == "robotis":
+        if c.reward == "robotis" and action >= c.n_actions:
+            shaped = 0.0  # the stop action earns nothing
+        elif c.reward == "robotis":
             shifted = heading + (action - (c.n_actions - 1) // 2) * math.pi / 8
             angle = 1.0 - 2.0 * abs((shifted + math.pi) % (2.0 * math.pi) - math.pi) / math.pi
             shaped = _round2(c.angle_scale * angle) * float(np.exp2(distance / self.d0))
@@ -432,7 +434,8 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
     """One TurtleBot3 navigating one world (stage 1-4 or any world `resolve_world` knows).
 
     Observation: the state (`core.task.state_layout(config)`, 28 numbers by default), float32,
-    normalised only if the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right.
+    normalised only if the task says so. Action: Discrete(5), 0 = hard left ... 4 = hard right
+    (Discrete(6) with the stop action, 5 = stand still).
     Info: 'goal_reached', 'collision', 'physics_reset' (the simulator reset the world for
     unstable physics: the episode is truncated), 'pose' (odometry x, y, yaw), 'true_pose',
     'goal', 'sim_time', and 'episode' ({'r', 'l', 'goals'}) when the episode ends.
@@ -467,7 +470,7 @@ class TurtleBot3NavEnv(gym.Env[np.ndarray, np.int64]):
         self.robot = self._core.sim.robot
         """The robot's description."""
         self.observation_space = observation_space(self.config, self.world)
-        self.action_space = gym.spaces.Discrete(self.config.n_actions)
+        self.action_space = gym.spaces.Discrete(self.config.num_actions)
         self.render_mode = render_mode
         self.new_goal_on_reset = new_goal_on_reset
         """Draw a fresh goal at every reset instead of keeping the last one."""
@@ -582,7 +585,7 @@ class TurtleBot3NavVectorEnv(VectorEnv):
         self.world = self._core.world
         """The world every robot drives in."""
         self.single_observation_space = observation_space(self.config, self.world)
-        self.single_action_space = gym.spaces.Discrete(self.config.n_actions)
+        self.single_action_space = gym.spaces.Discrete(self.config.num_actions)
         self.observation_space = batch_space(self.single_observation_space, num_envs)
         self.action_space = batch_space(self.single_action_space, num_envs)
         self.render_mode = None

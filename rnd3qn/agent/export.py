@@ -149,8 +149,8 @@ def random_states(count: int, task: TaskConfig, rng: np.random.Generator) -> np.
         top = task.range_max
         states[:, b + 4 : b + 4 + changes] = rng.uniform(-top, top, size=(count, changes))
     if task.previous_action:
-        taken = rng.integers(0, task.n_actions, size=count)
-        states[:, b + 4 + changes :] = np.eye(task.n_actions)[taken]
+        taken = rng.integers(0, task.num_actions, size=count)
+        states[:, b + 4 + changes :] = np.eye(task.num_actions)[taken]
     return states
 
 

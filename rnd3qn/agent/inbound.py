@@ -83,7 +83,7 @@ class TaskBounds:
         high[t.beams + 3] = t.beams - 1
         high[t.beams + 4 :] = t.range_max  # range changes
         if t.previous_action:
-            high[t.state_size - t.n_actions :] = 1.0
+            high[t.state_size - t.num_actions :] = 1.0
         return high
 
     def max_steps(self, goals: int) -> int:
@@ -165,7 +165,7 @@ def check_transitions(batch: Transitions, bounds: TaskBounds) -> None:
     """RejectedInput (reason for the drop counters) unless the whole batch is usable."""
     if batch.count == 0 or batch.count > MAX_BATCH_ROWS:
         raise _reject("batch_size", f"{batch.count} transitions (1..{MAX_BATCH_ROWS} accepted)")
-    n_actions = bounds.task.n_actions
+    n_actions = bounds.task.num_actions
     if ((batch.action < 0) | (batch.action >= n_actions)).any():
         bad = int(batch.action[(batch.action < 0) | (batch.action >= n_actions)][0])
         raise _reject("bad_action", f"action {bad} is not in the task's 0..{n_actions - 1}")
@@ -213,7 +213,7 @@ def check_replay(replay: Any, bounds: TaskBounds) -> None:
     state = replay.state_dict()
     action = np.asarray(state["action"])
     frames = action >= 0  # tail frames (the state after a truncation) carry action -1
-    if (action[frames] >= bounds.task.n_actions).any() or (action < -1).any():
+    if (action[frames] >= bounds.task.num_actions).any() or (action < -1).any():
         raise _reject("bad_action", "the replay holds an action outside the task's table")
     obs = np.asarray(state["obs"])
     check_states(obs, bounds, "replay obs")

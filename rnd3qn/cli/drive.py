@@ -22,6 +22,7 @@ def main(argv: list[str]) -> int:
             linear_speed=cfg.linear_speed,
             angular_step=cfg.angular_step,
             n_actions=cfg.n_actions,
+            stop_action=cfg.stop_action,
             trust=cfg.trust,
         )
     except PolicyError as exc:

@@ -43,7 +43,7 @@ def state_layout(config: int | TaskConfig = 24) -> tuple[str, ...]:
         beams, history, actions = config, 0, 0
     else:
         beams, history = config.beams, config.history
-        actions = config.n_actions if config.previous_action else 0
+        actions = config.num_actions if config.previous_action else 0
     return (
         *(f"range_{k:02d}" for k in range(beams)),
         "heading",
@@ -87,7 +87,11 @@ class TaskConfig:
     angular_step: float = 0.75
     """Turn-rate step: omega = (2 - a) * angular_step rad/s, so action 0 = +1.5 (hard left)."""
     n_actions: int = 5
-    """Number of discrete actions (odd, so that the middle action drives straight)."""
+    """Number of turning actions (odd, so that the middle action drives straight)."""
+    stop_action: bool = False
+    """Add one more action, the last, that stands still (v = 0, omega = 0), so the robot can let
+    a moving obstacle pass. Its shaped reward is 0 (standing still earns no angle reward, so
+    waiting costs the progress it forgoes); the proximity penalty still applies."""
     beams: int = 24
     """Number of lidar ranges in the state, spread over [0, 2*pi]: beam k at k*2*pi/(beams-1)."""
     range_max: float = 3.5
@@ -202,7 +206,12 @@ class TaskConfig:
     def state_size(self) -> int:
         """Length of the state: the ranges, then heading, distance, smallest range, its index,
         then the temporal entries if any."""
-        return self.beams + 4 + self.history * self.beams + self.previous_action * self.n_actions
+        return self.beams + 4 + self.history * self.beams + self.previous_action * self.num_actions
+
+    @property
+    def num_actions(self) -> int:
+        """Number of actions: the turning ones, then the stop action if any."""
+        return self.n_actions + self.stop_action
 
     @property
     def temporal(self) -> bool:
@@ -221,8 +230,8 @@ class TaskConfig:
 
     @property
     def action_table(self) -> np.ndarray:
-        """float64[n_actions, 2]: (v, omega) of every action."""
-        return np.stack(action_to_twist(np.arange(self.n_actions), self), axis=1)
+        """float64[num_actions, 2]: (v, omega) of every action."""
+        return np.stack(action_to_twist(np.arange(self.num_actions), self), axis=1)
 
 
 DEFAULT = TaskConfig()
@@ -234,10 +243,12 @@ def action_to_twist(action: int | np.ndarray, config: TaskConfig = DEFAULT) -> t
     a = np.asarray(action)
     if not np.issubdtype(a.dtype, np.integer):
         raise ValueError(f"actions must be integers, got dtype {a.dtype}")
-    if a.size and (a.min() < 0 or a.max() >= config.n_actions):
-        raise ValueError(f"actions must be in 0..{config.n_actions - 1}, got {a.min()}..{a.max()}")
-    omega = ((config.n_actions - 1) // 2 - a) * config.angular_step
-    v = np.full(a.shape, config.linear_speed)
+    last = config.num_actions - 1
+    if a.size and (a.min() < 0 or a.max() > last):
+        raise ValueError(f"actions must be in 0..{last}, got {a.min()}..{a.max()}")
+    turning = a < config.n_actions
+    omega = np.where(turning, ((config.n_actions - 1) // 2 - a) * config.angular_step, 0.0)
+    v = np.where(turning, config.linear_speed, 0.0)
     if a.ndim == 0:
         return float(v), float(omega)
     return v, omega.astype(np.float64)
@@ -423,7 +434,7 @@ def build_states(
                 f"previous_action must be integers of shape [{n}] (-1: none), got "
                 f"{None if a is None else (a.dtype, a.shape)}"
             )
-        one_hot = states[:, config.state_size - config.n_actions :]
+        one_hot = states[:, config.state_size - config.num_actions :]
         one_hot[:] = 0.0
         taken = a >= 0
         one_hot[np.flatnonzero(taken), a[taken]] = 1.0
@@ -679,6 +690,7 @@ class TaskTracker:
             shaped = np.round(c.angle_scale * angle_reward(heading, a, c), 2) * distance_rate(
                 distance, self.d0
             )
+            shaped = np.where(a < c.n_actions, shaped, 0.0)  # the stop action earns nothing
         elif c.reward == "potential":
             shaped = c.gamma * potential(heading, distance, self.d0, c) - potential(
                 prev[:, b], prev[:, b + 1], self.d0, c

@@ -228,19 +228,27 @@ def test_warm_up_runs_the_policy_and_changes_nothing(model: Path) -> None:
     assert driver.decisions == 1
 
 
-def test_driver_builds_the_training_states_of_a_recorded_sim_run(tmp_path: Path) -> None:
+@pytest.mark.parametrize("preset", ["rnd3qn_deploy", "rnd3qn_deploy_stop"])
+def test_driver_builds_the_training_states_of_a_recorded_sim_run(
+    tmp_path: Path, preset: str
+) -> None:
     """The drive of a deploy-preset model, fed the scans (the sim's 360 rays, as the LDS
     publishes them) and odometry of a stage-2 run that its own actions drive, builds exactly
     the states the training env (`agent.env.NavWorlds`) builds for that run: the sector
-    pooling, the range changes and the previous action included. A stop restarts its history,
-    as an episode start does in training."""
+    pooling, the range changes and the previous action (the stop action's included) included.
+    A stop restarts its history, as an episode start does in training."""
     from rnd3qn.agent.dqn import PRESET_TABLE
     from rnd3qn.agent.env import NavWorlds
 
     path = tmp_path / "deploy.onnx"
-    export_steering_model(path, "waffle_pi", stage=2, **PRESET_TABLE["rnd3qn_deploy"].task)
-    policy, task = load_policy(path, "waffle_pi")
-    assert task.temporal and task.pooling == "min_sector"
+    task_fields = PRESET_TABLE[preset].task
+    stopping = bool(task_fields.get("stop_action"))
+    export_steering_model(path, "waffle_pi", stage=2, stop_at=0.2, **task_fields)
+    policy, task = load_policy(path, "waffle_pi", stop_action=stopping)
+    assert task.temporal and task.pooling == "min_sector" and task.stop_action == stopping
+    if stopping:
+        with pytest.raises(PolicyError, match="actions"):
+            load_policy(path, "waffle_pi")  # the operator did not say --stop-action
     sim = NavWorlds(1, world="stage2", robot="waffle_pi", task=task)
     clock = Clock()
     driver = Driver(policy, task, "waffle_pi", stop_distance=1e-3, clock=clock)
@@ -273,6 +281,9 @@ def test_driver_builds_the_training_states_of_a_recorded_sim_run(tmp_path: Path)
         states = out.states
     assert compared >= 10
     assert np.any(decision.state[28:52] != 0.0)  # range changes were compared, not only zeros
+    # The stop-action model stood still at the heading 0.2 rad (its target), and its drive
+    # sent the zero twist for it.
+    assert (decision.action == 5) == stopping and (decision.v == 0.0) == stopping
     driver.set_estop(True)
     assert driver.decide().status == "estop"
     driver.set_estop(False)

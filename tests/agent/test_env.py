@@ -279,7 +279,7 @@ def test_vector_of_one_matches_single_env() -> None:
 def seeking_action(obs: np.ndarray, config: TaskConfig, rng: np.random.Generator) -> int:
     """Turn towards the goal (so that goals are reached too), with a random action now and then."""
     if rng.random() < 0.6:
-        return int(rng.integers(5))
+        return int(rng.integers(config.num_actions))
     heading = float(obs[config.beams]) * (math.pi if config.normalize_inputs else 1.0)
     return int(np.clip(round(2 - heading / 0.4), 0, 4))
 
@@ -291,6 +291,7 @@ def seeking_action(obs: np.ndarray, config: TaskConfig, rng: np.random.Generator
         (2, "waffle_pi", {"reward": "potential", "normalize_inputs": True}),
         (3, "burger", {"reward": "sparse", "round_state": False, "timeout": 40}),
         (4, "waffle_pi", {"timeout_resets_on_goal": False, "timeout": 60}),
+        (2, "burger", {"stop_action": True, "proximity_penalty": -1.0, "timeout": 60}),
     ],
 )
 def test_single_env_equals_the_batch_path_bit_for_bit(

@@ -280,3 +280,25 @@ def test_only_weights_that_fit_the_network_are_installed() -> None:
     with pytest.raises(RejectedInput) as refused:
         PolicyUpdate.from_msg(weights_msg(good, epsilon=3.0), expected)
     assert refused.value.reason == "bad_epsilon"
+
+
+def test_a_stop_action_actor_passes_and_its_bounds_end_at_the_stop_action() -> None:
+    # The deploy preset with the stop action: six actions, a 58-entry state; what its actor
+    # sends under a random policy (stops included) passes, an action past the stop is refused.
+    dqn = preset("rnd3qn_deploy_stop")
+    task = task_for(2, dqn)
+    bounds = TaskBounds.for_task(task)
+    sim = LocalSim(2, "waffle_pi", 4, seed=5, task=task)
+    actor = Actor(task, dqn, 4, actor_id="a1", seed=2)
+    actor.set_policy(None, 1, epsilon=1.0)
+    actor.start(sim.reset())
+    for _ in range(60):
+        actor.run_step(sim)
+    batch = actor.drain()
+    assert batch is not None and (batch.action == 5).any() and batch.obs.shape[1] == 58
+    check_transitions(
+        Transitions.from_msg(wire_copy(batch.to_msg(), types.TRANSITION_BATCH)), bounds
+    )
+    with pytest.raises(RejectedInput) as refused:
+        check_transitions(with_(batch, action=_set(0, 6)), bounds)
+    assert refused.value.reason == "bad_action"

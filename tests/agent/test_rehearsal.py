@@ -59,14 +59,17 @@ def realtime_args(session_config: SessionConfig, episodes: int) -> list[str]:
             "--connect", cfg.connect[0], "--namespace", cfg.namespace]  # fmt: skip
 
 
-@pytest.mark.parametrize("task", [{}, PRESET_TABLE["rnd3qn_deploy"].task], ids=["paper", "deploy"])
+@pytest.mark.parametrize(
+    "task", [{}, PRESET_TABLE["rnd3qn_deploy_stop"].task], ids=["paper", "deploy_stop"]
+)
 def test_eval_realtime_matches_in_process_eval(
     tmp_path: Path, session_config: SessionConfig, task: dict[str, object]
 ) -> None:
     """`rnd3qn eval --realtime` (drive + real-time sim over the router) and the in-process eval of
     the same model agree within statistical noise: of the paper's state, and of the deploy
-    preset's (history, previous action, sector pooling of the full scan, scaled inputs), which
-    the drive builds from the metadata alone."""
+    preset's with the stop action (history, previous action, sector pooling of the full scan,
+    scaled inputs, six actions), which the drive builds from the metadata alone (the rehearsal
+    passes `--stop-action`, or the drive refuses the model)."""
     model = tmp_path / "steer.onnx"
     export_steering_model(model, "waffle_pi", stage=1, **task)
     in_process = run_eval(model, "--episodes", "40")

@@ -196,6 +196,28 @@ def test_a_physics_reset_truncates_with_nothing_scored() -> None:
     assert info["episode_length"][1] == 1 and info["episode_return"][1] == 0.0
 
 
+def test_stop_action_stands_still_and_earns_only_the_proximity_penalty() -> None:
+    stop = TaskConfig.for_stage(4, stop_action=True, previous_action=True)
+    assert stop.num_actions == 6 and stop.n_actions == 5
+    assert stop.action_table.tolist() == [*ACTION_TABLE.tolist(), [0.0, 0.0]]
+    assert action_to_twist(5, stop) == (0.0, 0.0)
+    with pytest.raises(ValueError, match=r"actions must be in 0\.\.5"):
+        action_to_twist(6, stop)
+    assert stop.state_size == 28 + 6
+    assert task.state_layout(stop)[-1] == "previous_action_5"
+    states = build_states(
+        np.full((1, 24), 2.0), np.zeros((1, 3)), np.ones((1, 2)), stop, None, np.array([5])
+    )
+    assert states[0, -6:].tolist() == [0, 0, 0, 0, 0, 1]
+    near = np.full(24, 2.0)
+    near[3] = 0.45
+    tracker = TaskTracker(dataclasses.replace(stop, previous_action=False), 2)
+    tracker.reset(np.concatenate([state(0.0, 1.0)] * 2))
+    after = np.concatenate([state(0.0, 1.0), state(0.0, 1.0, near)])
+    r, *_ = tracker.step(after, after, np.array([5, 5]))
+    assert r.tolist() == [0.0, -5.0]  # the straight action would score 10 and 10 - 5
+
+
 def test_stage4_proximity_penalty() -> None:
     near = np.full(24, 2.0)
     near[10] = 0.45

@@ -28,7 +28,8 @@ def test_one_line_and_exit_2(argv: list[str]) -> None:
 STAGES = "1 2 3 4"
 ROBOTS = "burger waffle_pi"
 PRESETS = (
-    "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn rnd3qn_deploy rnd3qn_deploy_memoryless"
+    "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn rnd3qn_deploy rnd3qn_deploy_stop "
+    "rnd3qn_deploy_memoryless"
 )
 
 
