@@ -134,6 +134,19 @@ PRESET_TABLE: dict[str, Preset] = {
             "stop_action": True,
         },
     ),
+    # rnd3qn_deploy_stop with four decisions of range changes: a mover at 0.15 m/s changes a
+    # range by 3 cm per decision, about the noise of a one-decision change (docs/training.md).
+    "rnd3qn_deploy_stop_h4": Preset(
+        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
+        ladder=False,
+        task={
+            "history": 4,
+            "previous_action": True,
+            "pooling": "min_sector",
+            "normalize_inputs": True,
+            "stop_action": True,
+        },
+    ),
     # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
     # the temporal state is worth, measured against it (docs/results.md).
     "rnd3qn_deploy_memoryless": Preset(
@@ -143,8 +156,7 @@ PRESET_TABLE: dict[str, Preset] = {
     ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
-the paper (rnd3qn_deploy, rnd3qn_deploy_stop and rnd3qn_deploy_memoryless: not the paper's
-RND3QN)."""
+the paper (rnd3qn_deploy and its variants: not the paper's RND3QN)."""
 
 HPARAMS: dict[str, dict[str, Any]] = {
     "paper": {},  # the DQNConfig defaults are the paper's values
