@@ -91,6 +91,16 @@ class Preset:
     paper's task."""
 
 
+_RND3QN = {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True}
+"""The switches of RND3QN, which the deployment presets share."""
+_DEPLOY_TASK = {
+    "history": 1,
+    "previous_action": True,
+    "pooling": "min_sector",
+    "normalize_inputs": True,
+}
+"""The task of rnd3qn_deploy, which its variants extend."""
+
 PRESET_TABLE: dict[str, Preset] = {
     "dqn_sparse": Preset(
         {
@@ -106,53 +116,24 @@ PRESET_TABLE: dict[str, Preset] = {
     "dueling_dqn": Preset({"dueling": True, "double": False, "n_step": 1, "reward_epsilon": False}),
     "d3qn": Preset({"dueling": True, "double": True, "n_step": 1, "reward_epsilon": False}),
     "nd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": False}),
-    "rnd3qn": Preset({"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True}),
+    "rnd3qn": Preset(_RND3QN),
     # RND3QN's algorithm on a richer state for the robot (docs/training.md, "The deploy state"):
     # one decision of range changes and the previous action, so a moving obstacle's direction is
     # observable; beams pooled by sector minimum over the full scan; inputs scaled to about
     # [-1, 1], as the state then mixes metres, radians and one-hot entries.
-    "rnd3qn_deploy": Preset(
-        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
-        ladder=False,
-        task={
-            "history": 1,
-            "previous_action": True,
-            "pooling": "min_sector",
-            "normalize_inputs": True,
-        },
-    ),
+    "rnd3qn_deploy": Preset(_RND3QN, ladder=False, task=_DEPLOY_TASK),
     # rnd3qn_deploy with a sixth action that stands still, so the robot can let a mover pass
     # instead of out-driving it at 0.15 m/s (docs/training.md).
-    "rnd3qn_deploy_stop": Preset(
-        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
-        ladder=False,
-        task={
-            "history": 1,
-            "previous_action": True,
-            "pooling": "min_sector",
-            "normalize_inputs": True,
-            "stop_action": True,
-        },
-    ),
+    "rnd3qn_deploy_stop": Preset(_RND3QN, ladder=False, task={**_DEPLOY_TASK, "stop_action": True}),
     # rnd3qn_deploy_stop with four decisions of range changes: a mover at 0.15 m/s changes a
     # range by 3 cm per decision, about the noise of a one-decision change (docs/training.md).
     "rnd3qn_deploy_stop_h4": Preset(
-        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
-        ladder=False,
-        task={
-            "history": 4,
-            "previous_action": True,
-            "pooling": "min_sector",
-            "normalize_inputs": True,
-            "stop_action": True,
-        },
+        _RND3QN, ladder=False, task={**_DEPLOY_TASK, "stop_action": True, "history": 4}
     ),
     # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
     # the temporal state is worth, measured against it (docs/results.md).
     "rnd3qn_deploy_memoryless": Preset(
-        {"dueling": True, "double": True, "n_step": 3, "reward_epsilon": True},
-        ladder=False,
-        task={"pooling": "min_sector", "normalize_inputs": True},
+        _RND3QN, ladder=False, task={"pooling": "min_sector", "normalize_inputs": True}
     ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
