@@ -6,7 +6,15 @@ import json
 import sys
 
 from rnd3qn.agent import ablate as library
-from rnd3qn.agent.ablate import AblateConfig, JobSpec, plan, run_ablation, run_job, write_report
+from rnd3qn.agent.ablate import (
+    AblateConfig,
+    JobSpec,
+    load_results,
+    plan,
+    run_ablation,
+    run_job,
+    write_report,
+)
 
 
 def main(argv: list[str]) -> int:
@@ -22,6 +30,12 @@ def main(argv: list[str]) -> int:
             return 0
         if cfg.report_only:
             _, profile, runs, curves = plan(cfg)
+            if not load_results(runs):
+                # A report of nothing would overwrite the results of jobs run elsewhere.
+                raise ValueError(
+                    f"no finished job in {runs}: nothing to report, {cfg.out} left as it is "
+                    "(--runs names the folder of the jobs)"
+                )
             write_report(runs, cfg.out, curves, cfg.notes, cfg.profile_text, profile)
             print(f"rnd3qn ablate: results in {cfg.out}", file=sys.stderr)
             return 0

@@ -116,6 +116,18 @@ def test_bad_values_are_rejected(changes: dict[str, object], message: str) -> No
         AblateConfig(**changes).validate()  # type: ignore[arg-type]
 
 
+def test_report_only_without_finished_jobs_keeps_the_results_file(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from rnd3qn.cli.ablate import main
+
+    out = tmp_path / "results.md"
+    out.write_text("the ablation of another machine\n")
+    assert main(["--report-only", "--runs", str(tmp_path / "runs"), "--out", str(out)]) == 1
+    assert "no finished job" in capsys.readouterr().err
+    assert out.read_text() == "the ablation of another machine\n"
+
+
 def test_probe_arguments() -> None:
     assert probe("noise:0.05") == {"lidar_noise": 0.05}
     assert probe("dropout:0.1") == {"dropout": 0.1}
