@@ -156,14 +156,14 @@ def load_policy(
         expect_actions=None if stop_action is None else mapped.action_table,
         trust=trust,
     )
+    task = task_from_metadata(policy)
     if stop_action is None:
-        table = dataclasses.replace(mapped, stop_action=bool(policy.action_table[-1, 0] == 0.0))
-        if not np.array_equal(policy.action_table, table.action_table):
+        table = dataclasses.replace(mapped, stop_action=task.stop_action).action_table
+        if not np.array_equal(policy.action_table, table):
             raise PolicyError(
                 f"{model} was trained with actions (v, omega) {policy.action_table.tolist()}, "
-                f"the caller maps {table.action_table.tolist()}"
+                f"the caller maps {table.tolist()}"
             )
-    task = task_from_metadata(policy)
     if not np.array_equal(task.action_table, policy.action_table):
         raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
     return policy, task
