@@ -110,10 +110,13 @@ _BOX = "\u2502\u256d\u256e\u2570\u256f\u2500 "
 
 
 def one_line(tyro_error: str) -> str:
-    """tyro's boxed error as one line: its message, without the frame, title and help hint."""
+    """tyro's boxed error as one line: its message, without the frame, title and help hint.
+
+    On a stream that is not UTF-8 (no encoding known, an ASCII locale) rich draws the frame's
+    rules as dashes and leaves out its sides: those lines go too."""
     lines = [line.strip(_BOX) for line in tyro_error.strip().splitlines()]
     body = lines[1:] if len(lines) > 1 else lines  # the first is the title in the frame
-    words = [line for line in body if line and not line.startswith("For full helptext")]
+    words = [line for line in body if line.strip("-") and not line.startswith("For full helptext")]
     return " ".join(words) or tyro_error.strip()
 
 

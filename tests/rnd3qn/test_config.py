@@ -50,6 +50,13 @@ def test_one_line_drops_the_frame_title_and_help_hint() -> None:
     )
     assert one_line(boxed) == "invalid choice 'x' for argument '--a'. Expected one of ('b')."
     assert one_line("plain words\n") == "plain words"
+    ascii_frame = (
+        " Invalid choice      \n ------------------- \n  invalid choice 'x' for argument  \n"
+        "  '--a'. Expected one of ('b').  \n  -------------------\n"
+        "  For full helptext, run prog --help  \n                     \n"
+    )
+    assert one_line(ascii_frame) == "invalid choice 'x' for argument '--a'. Expected one of ('b')."
+    assert one_line("--steps must be >= 1\n") == "--steps must be >= 1"
 
 
 def test_help_still_exits_0(capsys: pytest.CaptureFixture[str]) -> None:
