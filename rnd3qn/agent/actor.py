@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 import torch
 
-from rnd3qn.agent.dqn import PRESET_TABLE, DQNConfig, PresetName, build_network
+from rnd3qn.agent.dqn import PRESET_TABLE, DQNConfig, build_network, training_config
 from rnd3qn.agent.network import epsilon_greedy, load_weights_bytes, read_weights
 from rnd3qn.core.task import (
     Stage,
@@ -474,8 +474,9 @@ class ActConfig:
 
     stage: Stage = 1
     """Training stage (must be the learner's and the sim's)."""
-    preset: PresetName = "rnd3qn"
-    """Algorithm preset (must be the learner's: it fixes the network and the reward form)."""
+    algo: DQNConfig = dataclasses.field(default_factory=training_config)
+    """The learner's algorithm config, `--algo.*` as `rnd3qn learn` takes it: it fixes the
+    network's shape, the reward form and the preset's task (`rnd3qn train` passes its own)."""
     actor_id: str = "0"
     """This actor's id (distinct per actor sharing a namespace)."""
     sim_id: str = "0"

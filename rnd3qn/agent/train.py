@@ -473,7 +473,8 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
 
     zenoh = ["--connect", endpoint, "--namespace", cfg.zenoh.namespace]
     a = cfg.algo
-    algo = cli_args(a, "--algo.")  # every field, so the learner runs exactly this run's config
+    # Every field, so the learner learns and the actors act with exactly this run's config.
+    algo = cli_args(a, "--algo.")
     children = {
         "learner": [
             "learn", "--run-dir", str(run_dir), "--stage", str(cfg.profile_stage), *algo,
@@ -501,7 +502,7 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
             *(["--dense-lidar"] if dense else []), *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [
-            "act", "--stage", str(cfg.profile_stage), "--preset", a.preset, "--actor-id", str(i),
+            "act", "--stage", str(cfg.profile_stage), *algo, "--actor-id", str(i),
             "--sim-id", str(i), "--seed", str(a.seed * 1_000 + i),
             "--send-every", str(cfg.send_every),
             *(["--max-steps", str(per_actor)] if per_actor is not None else []), *zenoh,

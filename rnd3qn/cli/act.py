@@ -13,13 +13,14 @@ from rnd3qn.agent.actor import ActConfig, actor_log, run_actor
 
 def main(argv: list[str]) -> int:
     """`rnd3qn act`."""
-    from rnd3qn.agent.dqn import preset
+    from rnd3qn.agent.dqn import training_config
     from rnd3qn.config import parse
     from rnd3qn.wire.session import run_node
 
-    cfg = parse(ActConfig, argv, "rnd3qn act", library.__doc__)
+    default = ActConfig(algo=training_config(argv))
+    cfg = parse(ActConfig, argv, "rnd3qn act", library.__doc__, default)
     torch.set_num_threads(1)
-    dqn = preset(cfg.preset)
+    dqn = cfg.algo
     started = time.monotonic()
 
     def body(node: Any) -> int:

@@ -16,6 +16,7 @@ from polling import wait_for
 from processes import alive, children
 from zenoh_testing import ROOT, clean_env
 
+from rnd3qn.agent.actor import ActConfig
 from rnd3qn.agent.checkpoint import read_checkpoint
 from rnd3qn.agent.dqn import preset, training_config
 from rnd3qn.agent.exploration import EpsilonConfig
@@ -119,7 +120,9 @@ def _flatten(data: dict[str, object], prefix: str = "") -> list[tuple[str, objec
     return out
 
 
-def test_the_learner_child_gets_every_algorithm_field(tmp_path: Path) -> None:
+def test_the_learner_and_actor_children_get_every_algorithm_field(tmp_path: Path) -> None:
+    """An actor built its network from the preset's name alone, so a run with `--algo.trunk` or
+    `--algo.dueling` dropped every weights message the learner sent and never stepped."""
     algo = preset(
         "nd3qn",
         "paper",
@@ -150,9 +153,11 @@ def test_the_learner_child_gets_every_algorithm_field(tmp_path: Path) -> None:
     defaults = _leaves(training_config())
     assert [k for k, v in _leaves(algo).items() if v == defaults[k]] == ["double", "n_step"]
     cfg = TrainConfig(stage=4, algo=dataclasses.replace(algo, double=False, n_step=2))
-    args = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")["learner"]
-    assert args[0] == "learn"
-    assert parse(LearnConfig, args[1:], "rnd3qn learn", "").algo == cfg.algo
+    children = child_args(cfg, tmp_path, "tcp/127.0.0.1:7447")
+    assert children["learner"][0] == "learn"
+    assert parse(LearnConfig, children["learner"][1:], "rnd3qn learn", "").algo == cfg.algo
+    assert children["actor-0"][0] == "act"
+    assert parse(ActConfig, children["actor-0"][1:], "rnd3qn act", "").algo == cfg.algo
 
 
 KILL_STEPS, KILL_WORLDS, SEND_EVERY = 6_000, 8, 4
@@ -326,7 +331,6 @@ def test_generated_world_run_in_process_end_to_end(tmp_path: Path) -> None:
 
 
 def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path: Path) -> None:
-    from rnd3qn.agent.actor import ActConfig
     from rnd3qn.agent.train import SimOptions
     from rnd3qn.cli.sim import SimConfig
     from rnd3qn.simulator.faults import SensorFaults
