@@ -1,4 +1,5 @@
-"""Helpers for tests that run real processes: `RouterProcess`, `free_port`, `clean_env`, `run_cli`.
+"""Helpers for tests that run real processes: `RouterProcess`, `free_port`, `clean_env`, `run_cli`
+(and `cli_in_process`, the console script's parsing without a process).
 
 The fixtures built on them live in `tests/conftest.py`; import these directly
 (`from zenoh_testing import RouterProcess`: pytest puts `tests/` on sys.path) when a test needs
@@ -8,6 +9,8 @@ ambiguous with several conftest.py files in the tree.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
@@ -17,7 +20,7 @@ from signal import SIGTERM
 
 from rnd3qn.processes import Supervisor, free_port
 
-__all__ = ["ROOT", "RouterProcess", "clean_env", "free_port", "run_cli"]
+__all__ = ["ROOT", "RouterProcess", "clean_env", "cli_in_process", "free_port", "run_cli"]
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -39,6 +42,21 @@ def run_cli(*args: str, timeout: float = 120.0) -> subprocess.CompletedProcess[s
         cwd=ROOT,
         timeout=timeout,
     )
+
+
+def cli_in_process(*args: str) -> subprocess.CompletedProcess[str]:
+    """`rnd3qn ARGS` through `rnd3qn.cli.main` in this process, output captured, exit status as
+    the console script's: for a command that ends at its parsing (a bad value, --help), where a
+    child's start-up (importing torch and MuJoCo) would be most of the test's time."""
+    from rnd3qn.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:
+            code = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
+    return subprocess.CompletedProcess(["rnd3qn", *args], code, out.getvalue(), err.getvalue())
 
 
 class RouterProcess:

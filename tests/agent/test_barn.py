@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from barn_testing import barn_dir
-from zenoh_testing import run_cli
+from zenoh_testing import cli_in_process, run_cli
 
 from rnd3qn.agent.barn import (
     GOAL,
@@ -179,6 +179,6 @@ def test_cli_end_to_end_on_two_worlds(barn: Path, tmp_path: Path) -> None:
     ],
 )
 def test_cli_rejects_bad_values_in_one_line(barn: Path, args: list[str], message: str) -> None:
-    result = run_cli("eval", "--benchmark", "barn", str(barn), *args)
+    result = cli_in_process("eval", "--benchmark", "barn", str(barn), *args)
     assert result.returncode == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from drive_models import export_steering_model
 from worlds_testing import make_world
-from zenoh_testing import run_cli
+from zenoh_testing import cli_in_process, run_cli
 
 from rnd3qn.agent.actor import task_for
 from rnd3qn.agent.checkpoint import save_checkpoint
@@ -137,7 +137,7 @@ def test_export_cli_writes_a_checked_model(checkpoint: Path, tmp_path: Path) -> 
 def test_export_cli_rejects_a_bad_checkpoint(tmp_path: Path) -> None:
     bad = tmp_path / "bad.ckpt"
     bad.write_bytes(b"not a checkpoint")
-    result = run_cli("export", "--checkpoint", str(bad), "--out", str(tmp_path / "m.onnx"))
+    result = cli_in_process("export", "--checkpoint", str(bad), "--out", str(tmp_path / "m.onnx"))
     assert result.returncode == 2 and "not an rnd3qn checkpoint" in result.stderr
     assert not (tmp_path / "m.onnx").exists()
 
@@ -177,12 +177,12 @@ def test_eval_cli_json_and_csv(checkpoint: Path, tmp_path: Path) -> None:
 def test_eval_cli_rejects_bad_values(tmp_path: Path, args: list[str], message: str) -> None:
     model = tmp_path / "m.onnx"
     model.write_bytes(b"x")
-    result = run_cli("eval", "--model", str(model), *args)
+    result = cli_in_process("eval", "--model", str(model), *args)
     assert result.returncode == 2 and message in result.stderr
 
 
 def test_eval_cli_rejects_a_missing_model(tmp_path: Path) -> None:
-    result = run_cli("eval", "--model", str(tmp_path / "none.onnx"))
+    result = cli_in_process("eval", "--model", str(tmp_path / "none.onnx"))
     assert result.returncode == 2 and "does not exist" in result.stderr
 
 
@@ -222,7 +222,7 @@ def test_eval_cli_runs_a_world_file(steering_model: Path, tmp_path: Path) -> Non
 
 
 def test_eval_cli_names_the_worlds_it_knows(steering_model: Path) -> None:
-    result = run_cli("eval", "--model", str(steering_model), "--world", "stage9")
+    result = cli_in_process("eval", "--model", str(steering_model), "--world", "stage9")
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "corridor" in lines[0] and "random:SEED" in lines[0], lines

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from barn_testing import barn_dir
 from drive_models import export_constant_model, export_steering_model
-from zenoh_testing import run_cli
+from zenoh_testing import cli_in_process, run_cli
 
 from rnd3qn.agent.evaluate import evaluate
 
@@ -56,6 +56,6 @@ def test_bad_arguments_fail_at_start(tmp_path: Path) -> None:
         (["--policy", "no-equals-sign"], "LABEL=MODEL"),
         (["--policy", f"x={tmp_path / 'none.onnx'}"], "does not exist"),
     ):
-        result = run_cli("generalise", *args)
+        result = cli_in_process("generalise", *args)
         assert result.returncode == 2 and message in result.stderr, result.stderr
         assert "Traceback" not in result.stderr

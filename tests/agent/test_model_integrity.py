@@ -12,7 +12,7 @@ import onnx
 import onnx.numpy_helper
 import pytest
 from drive_models import blocked_command, export_steering_model
-from zenoh_testing import ROOT, clean_env, run_cli
+from zenoh_testing import ROOT, clean_env, cli_in_process, run_cli
 
 from rnd3qn.agent import model_integrity
 from rnd3qn.agent.drive import load_policy
@@ -127,7 +127,8 @@ def test_export_and_drive_cli_errors_are_one_line(
         (tmp_path / "missing.key", "cannot read it"),
         (pki / "ca.pem", "not an unencrypted PEM private key"),
     ):
-        proc = run_cli("export", "--checkpoint", str(models["unsigned"]), "--sign", str(path))
+        argv = ["export", "--checkpoint", str(models["unsigned"]), "--sign", str(path)]
+        proc = cli_in_process(*argv)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr
     refusals = ((pki / "ca.key", "not a PEM certificate"), (pki / "ca.pem", "not signed"))

@@ -18,7 +18,7 @@ import pytest
 from drive_models import export_constant_model, export_steering_model
 from polling import wait_for
 from rerun.chunk import RrdReader
-from zenoh_testing import ROOT, clean_env, run_cli
+from zenoh_testing import ROOT, clean_env, cli_in_process, run_cli
 
 from rnd3qn.agent.rehearsal import run_rehearsal
 from rnd3qn.agent.session_replay import ReplayConfig, run, sensor_lines
@@ -133,7 +133,7 @@ def test_a_truncated_recording_is_recovered_and_replays(
     cut = tmp_path / "cut.mcap"
     data = recording.read_bytes()
     cut.write_bytes(data[: len(data) * 2 // 3])
-    refused = run_cli("replay", str(cut), "--model", str(model))
+    refused = cli_in_process("replay", str(cut), "--model", str(model))
     assert refused.returncode == 2 and "record --recover" in refused.stderr
     fixed = tmp_path / "fixed.mcap"
     assert run_cli("record", "--recover", str(cut), str(fixed)).returncode == 0
@@ -245,6 +245,6 @@ def test_bad_arguments_fail_with_one_line(tmp_path: Path) -> None:
         ((str(missing),), "--model"),
         ((str(missing), "--model", str(tmp_path / "m.onnx")), "does not exist"),
     ):
-        proc = run_cli("replay", *args)
+        proc = cli_in_process("replay", *args)
         assert proc.returncode == 2 and message in proc.stderr, proc.stderr
         assert "Traceback" not in proc.stderr

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from polling import wait_for
 from processes import alive, children
-from zenoh_testing import ROOT, clean_env
+from zenoh_testing import ROOT, clean_env, cli_in_process
 
 from rnd3qn.agent.actor import ActConfig
 from rnd3qn.agent.checkpoint import read_checkpoint
@@ -55,10 +55,9 @@ def _train(*args: str, **kwargs: object) -> subprocess.Popen[str]:
     ],
 )
 def test_bad_values_are_rejected(args: list[str], message: str) -> None:
-    proc = _train(*args)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2 and message in err, err
-    assert err.count("\n") == 1  # one clear line, no traceback
+    done = cli_in_process("train", *args)  # the console script as a process: tests/rnd3qn
+    assert done.returncode == 2 and message in done.stderr, done.stderr
+    assert done.stderr.count("\n") == 1  # one clear line, no traceback
 
 
 def test_train_end_to_end_and_clean_ctrl_c(tmp_path: Path) -> None:
@@ -361,9 +360,8 @@ def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path:
     ],
 )
 def test_bad_world_and_fault_options_are_rejected(args: list[str], message: str) -> None:
-    proc = _train(*args)
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 2 and message in err, err
+    done = cli_in_process("train", *args)
+    assert done.returncode == 2 and message in done.stderr, done.stderr
 
 
 def test_an_lds02_sim_over_zenoh_feeds_the_learner(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ import pytest
 from craftedmcap import crafted_file, tiny_messages, zstd_zeros
 from mcap.writer import Writer
 from sessiondata import T0, assert_same, plain, session, write_session
-from zenoh_testing import ROOT, clean_env, run_cli
+from zenoh_testing import ROOT, clean_env, cli_in_process, run_cli
 
 from rnd3qn.recordings.mcap_writer import Schemas, SessionWriter
 from rnd3qn.recordings.reader import ReadLimits, RecordingError, open_recording
@@ -99,7 +99,7 @@ def _assert_one_line_error(proc: subprocess.CompletedProcess[str], prog: str, pa
 
 def test_view_cli_prints_one_line_and_fails_without_traceback(tmp_path: Path) -> None:
     for path, message in _bad_files(tmp_path).values():
-        proc = run_cli("view", str(path), "--save", str(tmp_path / "o.rrd"))
+        proc = cli_in_process("view", str(path), "--save", str(tmp_path / "o.rrd"))
         _assert_one_line_error(proc, "view", path)
         assert re.search(message, proc.stderr)
     assert not (tmp_path / "o.rrd").exists()

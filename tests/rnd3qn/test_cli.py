@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from zenoh_testing import cli_in_process
 
 from rnd3qn.cli import COMMANDS, main
 from rnd3qn.simulator.world_generator import FAMILIES
@@ -51,7 +52,7 @@ def test_unknown_command_fails_with_usage(capsys: pytest.CaptureFixture[str]) ->
     ],
 )
 def test_bad_arguments_fail_at_start(args: list[str], message: str) -> None:
-    result = run(*args)
+    result = cli_in_process(*args)
     assert result.returncode == 2
     assert message in result.stderr
     assert "Traceback" not in result.stderr
@@ -115,13 +116,13 @@ def test_bench_sim_padding_measures_each_family_plain_and_padded() -> None:
     "command", [*sorted(set(COMMANDS) - {"bench", "secure"}), "secure init", "bench sim"]
 )
 def test_help_is_for_users(command: str) -> None:
-    result = run(*command.split(), "--help")
+    result = cli_in_process(*command.split(), "--help")
     assert result.returncode == 0, result.stderr
     assert "{None}" not in result.stdout  # optional flags read `--steps INT`
     assert "SessionArgs" not in result.stdout and "Embed" not in result.stdout
 
 
 def test_sim_help_keeps_one_example_a_line() -> None:
-    lines = run("sim", "--help").stdout.splitlines()
+    lines = cli_in_process("sim", "--help").stdout.splitlines()
     for flag in ("--render", "--realtime", "--lockstep"):
         assert any(line.lstrip().startswith(f"rnd3qn sim {flag}") for line in lines), flag

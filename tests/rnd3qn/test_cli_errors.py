@@ -1,11 +1,16 @@
-"""Bad paths and missing runs end in one line and exit 2, not a traceback or a fresh run."""
+"""Bad paths and missing runs end in one line and exit 2, not a traceback or a fresh run.
+
+The cases run `rnd3qn.cli.main` in this process (`cli_in_process`): what they test ends at the
+parsing, and a child's start-up would be most of their time; one case runs the console script
+as a process, to show the same line and status come out of it.
+"""
 
 from __future__ import annotations
 
 import re
 
 import pytest
-from zenoh_testing import run_cli
+from zenoh_testing import cli_in_process, run_cli
 
 
 @pytest.mark.parametrize(
@@ -19,10 +24,20 @@ from zenoh_testing import run_cli
     ],
 )
 def test_one_line_and_exit_2(argv: list[str]) -> None:
-    done = run_cli(*argv, "--connect", "tcp/127.0.0.1:1") if argv[0] == "learn" else run_cli(*argv)
+    run = cli_in_process
+    done = run(*argv, "--connect", "tcp/127.0.0.1:1") if argv[0] == "learn" else run(*argv)
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], done.stderr
+
+
+def test_the_console_script_prints_the_same_line_and_exits_2() -> None:
+    argv = ["train", "--stage", "5"]
+    line = "rnd3qn train: error: invalid choice '5' for argument '--stage'. Expected one of ("
+    for done in run_cli(*argv), cli_in_process(*argv):
+        assert done.returncode == 2, done.stderr
+        # (the choices come in an order of tyro's that changes from one process to the next)
+        assert done.stderr.startswith(line) and done.stderr.count("\n") == 1, done.stderr
 
 
 STAGES = "1 2 3 4"
@@ -53,7 +68,7 @@ PRESETS = (
 def test_a_choice_not_listed_is_one_line_naming_the_choices(
     argv: list[str], flag: str, choices: str
 ) -> None:
-    done = run_cli(*argv)
+    done = cli_in_process(*argv)
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1, done.stderr
@@ -77,7 +92,7 @@ def test_a_choice_not_listed_is_one_line_naming_the_choices(
     ],
 )
 def test_help_lists_the_choices(command: str, flag: str, choices: str) -> None:
-    done = run_cli(command, "--help")
+    done = cli_in_process(command, "--help")
     assert done.returncode == 0, done.stderr
     # tyro wraps a long list of choices inside its box: compare without spaces and borders.
     flat = re.sub(r"[\s│]", "", done.stdout)

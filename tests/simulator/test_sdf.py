@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from barn_testing import barn_dir
-from zenoh_testing import run_cli
+from zenoh_testing import cli_in_process, run_cli
 
 from rnd3qn.agent.barn import barn_folder
 from rnd3qn.simulator.mjcf import build_model
@@ -156,7 +156,7 @@ def test_cli_writes_a_world_file_and_prints_the_warnings(hand_world: Path, tmp_p
     world = load_world(out)
     assert world.cylinders == read_sdf(hand_world).cylinders
     assert world.goals.first == (4.0, 4.0)
-    again = run_cli("world", "import", str(hand_world), "-o", str(out))
+    again = cli_in_process("world", "import", str(hand_world), "-o", str(out))
     assert again.returncode == 2 and "pass --force" in again.stderr
 
 
@@ -172,7 +172,7 @@ def test_cli_rejects_a_bad_file_in_one_line(tmp_path: Path, text: str, message: 
     bad = tmp_path / "bad.world"
     bad.write_text(text)
     out = tmp_path / "bad.yaml"
-    result = run_cli("world", "import", str(bad), "-o", str(out))
+    result = cli_in_process("world", "import", str(bad), "-o", str(out))
     assert result.returncode == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert "Traceback" not in result.stderr and not out.exists()
