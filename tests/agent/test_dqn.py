@@ -120,6 +120,17 @@ def test_each_preset_has_its_switches_and_the_sets_values(name: str, hparams: st
     assert {f.name for f in dataclasses.fields(DQNConfig)} == {*SWITCHES, *values, "preset"}
 
 
+def test_the_wide_deploy_preset_is_the_deploy_preset_with_the_session_11_network() -> None:
+    """The wide runs of docs/training.md were `--algo.preset rnd3qn_deploy` with these flags."""
+    wide = preset("rnd3qn_deploy_wide", "fast")
+    flags = preset(
+        "rnd3qn_deploy", "fast", trunk=(256, 256), advantage_hidden=(128,), value_hidden=(64,)
+    )
+    assert wide == dataclasses.replace(flags, preset="rnd3qn_deploy_wide")
+    assert PRESET_TABLE["rnd3qn_deploy_wide"].task == PRESET_TABLE["rnd3qn_deploy"].task
+    assert "rnd3qn_deploy_wide" not in PRESETS  # not a rung of the paper's ladder
+
+
 def test_the_training_commands_start_from_rnd3qn_fast_unchanged() -> None:
     assert TRAINING_HPARAMS == "fast"
     assert training_config() == preset("rnd3qn", "fast") != preset("rnd3qn")
