@@ -131,8 +131,8 @@ PRESET_TABLE: dict[str, Preset] = {
         _RND3QN, ladder=False, task={**_DEPLOY_TASK, "stop_action": True, "history": 4}
     ),
     # rnd3qn_deploy with a network of about 131,000 weights instead of 10,000 (two shared layers
-    # of 256): better on the warehouse, stage3_ros1 and the random fields over two seeds, about
-    # 14 us more per decision on the robot (docs/training.md, "Session 11").
+    # of 256): better on the warehouse and stage3_ros1 over two seeds, about 14 us more per
+    # decision on the robot (docs/training.md, "Session 11").
     "rnd3qn_deploy_wide": Preset(
         {**_RND3QN, "trunk": (256, 256), "advantage_hidden": (128,), "value_hidden": (64,)},
         ladder=False,
