@@ -54,8 +54,8 @@ def cli_in_process(*args: str) -> subprocess.CompletedProcess[str]:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         try:
             code = main(list(args))
-        except SystemExit as exc:
-            code = 0 if exc.code is None else exc.code if isinstance(exc.code, int) else 1
+        except SystemExit as exc:  # as the interpreter exits: None is 0, a message is 1
+            code = exc.code if isinstance(exc.code, int) else int(exc.code is not None)
     return subprocess.CompletedProcess(["rnd3qn", *args], code, out.getvalue(), err.getvalue())
 
 

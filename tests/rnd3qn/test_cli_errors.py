@@ -24,8 +24,8 @@ from zenoh_testing import cli_in_process, run_cli
     ],
 )
 def test_one_line_and_exit_2(argv: list[str]) -> None:
-    run = cli_in_process
-    done = run(*argv, "--connect", "tcp/127.0.0.1:1") if argv[0] == "learn" else run(*argv)
+    connect = ["--connect", "tcp/127.0.0.1:1"] if argv[0] == "learn" else []
+    done = cli_in_process(*argv, *connect)
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "error" in lines[0], done.stderr
