@@ -100,6 +100,10 @@ _DEPLOY_TASK = {
     "normalize_inputs": True,
 }
 """The task of rnd3qn_deploy, which its variants extend."""
+_DEPLOY_FAST_TASK = {**_DEPLOY_TASK, "linear_speed": 0.22}
+"""The deploy task at the Burger's top speed (rnd3qn_deploy_fast and its wide twin)."""
+_WIDE = {**_RND3QN, "trunk": (256, 256), "advantage_hidden": (128,), "value_hidden": (64,)}
+"""RND3QN's switches with two shared layers of 256 and branches of 128 and 64."""
 
 PRESET_TABLE: dict[str, Preset] = {
     "dqn_sparse": Preset(
@@ -133,11 +137,13 @@ PRESET_TABLE: dict[str, Preset] = {
     # rnd3qn_deploy with a network of about 131,000 weights instead of 10,000 (two shared layers
     # of 256): better on the warehouse and stage3_ros1 over two seeds, about 14 us more per
     # decision on the robot (docs/training.md, "Session 11").
-    "rnd3qn_deploy_wide": Preset(
-        {**_RND3QN, "trunk": (256, 256), "advantage_hidden": (128,), "value_hidden": (64,)},
-        ladder=False,
-        task=_DEPLOY_TASK,
-    ),
+    "rnd3qn_deploy_wide": Preset(_WIDE, ladder=False, task=_DEPLOY_TASK),
+    # rnd3qn_deploy driving at 0.22 m/s (the Burger's top speed, under the Waffle Pi's 0.26)
+    # instead of ROBOTIS's 0.15: faster than stage 3's ring (0.13 m/s), the corridor's pacer and
+    # the warehouse cart, which hit the 0.15 m/s policies from the side and from behind
+    # (docs/training.md, "Session 12"). The drive must be told: `rnd3qn drive --linear-speed 0.22`.
+    "rnd3qn_deploy_fast": Preset(_RND3QN, ladder=False, task=_DEPLOY_FAST_TASK),
+    "rnd3qn_deploy_wide_fast": Preset(_WIDE, ladder=False, task=_DEPLOY_FAST_TASK),
     # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
     # the temporal state is worth, measured against it (docs/results.md).
     "rnd3qn_deploy_memoryless": Preset(

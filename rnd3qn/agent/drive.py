@@ -135,38 +135,41 @@ def load_policy(
     linear_speed: float = 0.15,
     angular_step: float = 0.75,
     n_actions: int = 5,
-    stop_action: bool | None = False,
+    stop_action: bool = False,
+    model_actions: bool = False,
     trust: Path | None = None,
 ) -> tuple[OnnxPolicy, TaskConfig]:
     """Open a model for `robot` whose actions must be the table of (linear_speed, angular_step,
     n_actions, stop_action), signed with the key of the `trust` certificate if given; returns
-    the policy and its task. `stop_action` None accepts the model's own choice (for tools that
-    replay a model, not a robot that must move as told). PolicyError for any mismatch."""
+    the policy and its task. `model_actions` accepts the model's own action table instead (for
+    tools that replay a model, not a robot that must move as told). PolicyError for any
+    mismatch."""
     spec = robot_spec(robot)
     mapped = TaskConfig(
         linear_speed=linear_speed,
         angular_step=angular_step,
         n_actions=n_actions,
-        stop_action=bool(stop_action),
+        stop_action=stop_action,
     )
     policy = OnnxPolicy(  # the layout is checked against the model's own task config below
         model,
         expect_robot=spec.name,
         expect_layout=None,
-        expect_actions=None if stop_action is None else mapped.action_table,
+        expect_actions=None if model_actions else mapped.action_table,
         trust=trust,
     )
     task = task_from_metadata(policy)
-    if stop_action is None:
-        table = dataclasses.replace(mapped, stop_action=task.stop_action).action_table
-        if not np.array_equal(policy.action_table, table):
-            raise PolicyError(
-                f"{model} was trained with actions (v, omega) {policy.action_table.tolist()}, "
-                f"the caller maps {table.tolist()}"
-            )
     if not np.array_equal(task.action_table, policy.action_table):
         raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
     return policy, task
+
+
+def drive_action_args(task: TaskConfig) -> list[str]:
+    """The `rnd3qn drive` options that map a model of `task` onto the robot's twists."""
+    return [
+        "--linear-speed", repr(task.linear_speed), "--angular-step", repr(task.angular_step),
+        "--n-actions", str(task.n_actions), *(["--stop-action"] if task.stop_action else []),
+    ]  # fmt: skip
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from rnd3qn.agent.drive import DECISION_PERIOD, load_policy
+from rnd3qn.agent.drive import DECISION_PERIOD, drive_action_args, load_policy
 from rnd3qn.agent.scoring import (
     EVAL_SEED,
     EvalEpisode,
@@ -158,7 +158,7 @@ def rehearse(
     validate_name(sim_id, "sim id")
     session_cfg.validate()
     say = log or (lambda _: None)
-    policy, _ = load_policy(model, robot or _model_robot(model), stop_action=None)
+    policy, _ = load_policy(model, robot or _model_robot(model), model_actions=True)
     robot = policy.robot
     arena = arena_of(stage, world)
     chosen = draw_episodes(arena, episodes, seed, first_goal=first_goal)
@@ -173,7 +173,7 @@ def rehearse(
                 "--pace", repr(pace), "--sim-id", sim_id, "--no-record", *zenoh_args]  # fmt: skip
     drive_args = ["drive", "--model", str(model), "--robot", robot,
                   "--stop-distance", repr(task.collision_distance), *drive_record,
-                  *(["--stop-action"] if task.stop_action else []), *zenoh_args]  # fmt: skip
+                  *drive_action_args(task), *zenoh_args]  # fmt: skip
     # Logs in a temporary folder; stopped with SIGTERM, the sim before the drive.
     children = Supervisor(None, "rnd3qn rehearse", stop_order=("sim", "drive"),
                           stop_signal=signal.SIGTERM)  # fmt: skip

@@ -989,7 +989,7 @@ def run(cfg: ReplayConfig, limits: ReadLimits | None = None) -> dict[str, Any]:
         settings = drive_settings(recording, fallback)
         models = []
         for path in cfg.model:
-            policy, task = load_policy(path, settings.robot, stop_action=None)
+            policy, task = load_policy(path, settings.robot, model_actions=True)
             models.append((path, policy, task))
         result = replay(recording, models, settings)
         out = report(result)

@@ -127,7 +127,7 @@ def percentiles(samples: list[float]) -> dict[str, float]:
 def inference_latency(model: Path, robot: str, count: int, bound: bool = True) -> list[float]:
     """Microseconds per `q_values` call on one state, one sample per call; with `bound` off,
     through `InferenceSession.run` instead of the pre-bound IOBinding (as before it)."""
-    policy, task = load_policy(model, robot, stop_action=None)
+    policy, task = load_policy(model, robot, model_actions=True)
     policy.bind_single = bound
     run = policy.q_values
     rng = np.random.default_rng(0)
@@ -151,7 +151,7 @@ def decision_latency(
     s of it after a warm-up (`Driver.warm_up`, as the drive runs it). On a VM, a core that
     idled between scans runs the same code several times slower: this separates that from the
     router hops in the scan -> cmd_vel figure."""
-    policy, task = load_policy(model, robot, stop_action=None)
+    policy, task = load_policy(model, robot, model_actions=True)
     driver = Driver(policy, task, robot)
     driver.set_goal(5.0, 1.0)
     scan = encode(robot_msgs.laser_scan(np.full(360, 2.5, dtype=np.float32)))

@@ -12,6 +12,7 @@ import pytest
 import torch
 from torch import nn
 
+from rnd3qn.agent.actor import task_for
 from rnd3qn.agent.dqn import (
     ALL_PRESETS,
     HPARAMS,
@@ -31,6 +32,7 @@ from rnd3qn.agent.dqn import (
 from rnd3qn.agent.exploration import EpsilonConfig
 from rnd3qn.agent.network import QNetwork, load_weights_bytes
 from rnd3qn.agent.replay import ReplayBatch
+from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.task import TaskConfig
 
 SWITCHES = ("dueling", "double", "n_step", "reward_epsilon", "reward_form")
@@ -129,6 +131,19 @@ def test_the_wide_deploy_preset_is_the_deploy_preset_with_the_session_11_network
     assert wide == dataclasses.replace(flags, preset="rnd3qn_deploy_wide")
     assert PRESET_TABLE["rnd3qn_deploy_wide"].task == PRESET_TABLE["rnd3qn_deploy"].task
     assert "rnd3qn_deploy_wide" not in PRESETS  # not a rung of the paper's ladder
+
+
+@pytest.mark.parametrize("base", ["rnd3qn_deploy", "rnd3qn_deploy_wide"])
+def test_the_fast_deploy_presets_drive_their_base_at_the_burgers_top_speed(base: str) -> None:
+    """rnd3qn_deploy_fast and rnd3qn_deploy_wide_fast: the same algorithm and network as their
+    base preset, the same task but 0.22 m/s forward in every turning action."""
+    fast = f"{base}_fast"
+    assert preset(fast, "fast") == dataclasses.replace(preset(base, "fast"), preset=fast)
+    assert PRESET_TABLE[fast].task == {**PRESET_TABLE[base].task, "linear_speed": 0.22}
+    assert fast not in PRESETS
+    table = task_for(4, preset(fast, "fast")).action_table
+    assert np.all(table[:, 0] == 0.22)
+    assert min(robot_spec(r).max_linear_speed for r in ("burger", "waffle_pi")) >= 0.22
 
 
 def test_the_training_commands_start_from_rnd3qn_fast_unchanged() -> None:

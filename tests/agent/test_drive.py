@@ -21,14 +21,17 @@ from zenoh_testing import ROOT, clean_env, free_port
 
 from rnd3qn.agent.drive import (
     Decision,
+    DriveConfig,
     DriveNode,
     Driver,
     ScanCadence,
+    drive_action_args,
     load_policy,
     parse_goal,
 )
 from rnd3qn.agent.policy import PolicyError
 from rnd3qn.cli.drive import main
+from rnd3qn.config import parse
 from rnd3qn.wire import robot as robot_msgs
 from rnd3qn.wire import types
 from rnd3qn.wire.codec import RejectedInput
@@ -228,7 +231,7 @@ def test_warm_up_runs_the_policy_and_changes_nothing(model: Path) -> None:
     assert driver.decisions == 1
 
 
-@pytest.mark.parametrize("preset", ["rnd3qn_deploy", "rnd3qn_deploy_stop"])
+@pytest.mark.parametrize("preset", ["rnd3qn_deploy", "rnd3qn_deploy_stop", "rnd3qn_deploy_fast"])
 def test_driver_builds_the_training_states_of_a_recorded_sim_run(
     tmp_path: Path, preset: str
 ) -> None:
@@ -244,11 +247,13 @@ def test_driver_builds_the_training_states_of_a_recorded_sim_run(
     task_fields = PRESET_TABLE[preset].task
     stopping = bool(task_fields.get("stop_action"))
     export_steering_model(path, "waffle_pi", stage=2, stop_at=0.2, **task_fields)
-    policy, task = load_policy(path, "waffle_pi", stop_action=stopping)
+    speed = task_fields.get("linear_speed", 0.15)
+    policy, task = load_policy(path, "waffle_pi", stop_action=stopping, linear_speed=speed)
     assert task.temporal and task.pooling == "min_sector" and task.stop_action == stopping
-    if stopping:
+    assert task.linear_speed == speed
+    if stopping or speed != 0.15:
         with pytest.raises(PolicyError, match="actions"):
-            load_policy(path, "waffle_pi")  # the operator did not say --stop-action
+            load_policy(path, "waffle_pi")  # no --stop-action / --linear-speed given
     sim = NavWorlds(1, world="stage2", robot="waffle_pi", task=task)
     clock = Clock()
     driver = Driver(policy, task, "waffle_pi", stop_distance=1e-3, clock=clock)
@@ -284,11 +289,39 @@ def test_driver_builds_the_training_states_of_a_recorded_sim_run(
     # The stop-action model stood still at the heading 0.2 rad (its target), and its drive
     # sent the zero twist for it.
     assert (decision.action == 5) == stopping and (decision.v == 0.0) == stopping
+    assert stopping or decision.v == speed
     driver.set_estop(True)
     assert driver.decide().status == "estop"
     driver.set_estop(False)
     after = driver.decide()
     assert after is not None and np.all(after.state[28:] == 0.0)
+
+
+@pytest.mark.parametrize("preset", ["rnd3qn_deploy_fast", "rnd3qn_deploy_stop"])
+def test_drive_action_args_give_the_drive_the_models_own_actions(
+    tmp_path: Path, preset: str
+) -> None:
+    """What the rehearsal passes its drive: parsed as `rnd3qn drive` parses them, the options
+    map every action of the model onto the twist it was trained with (a drive told the
+    defaults refuses the model)."""
+    from rnd3qn.agent.dqn import PRESET_TABLE
+
+    path = tmp_path / "model.onnx"
+    export_steering_model(path, "waffle_pi", stage=2, **PRESET_TABLE[preset].task)
+    _, task = load_policy(path, "waffle_pi", model_actions=True)
+    with pytest.raises(PolicyError, match="actions"):
+        load_policy(path, "waffle_pi")
+    cfg = parse(DriveConfig, ["--model", str(path), *drive_action_args(task)], "rnd3qn drive")
+    policy, driven = load_policy(
+        path,
+        "waffle_pi",
+        linear_speed=cfg.linear_speed,
+        angular_step=cfg.angular_step,
+        n_actions=cfg.n_actions,
+        stop_action=cfg.stop_action,
+    )
+    np.testing.assert_array_equal(policy.action_table, task.action_table)
+    assert driven == task
 
 
 def test_scan_cadence_expects_the_next_scan_after_the_shortest_interval() -> None:
