@@ -346,19 +346,22 @@ def evaluate_oracle(
     stage: int | None = None,
     worlds: int = 4,
     csv_path: Path | None = None,
+    linear_speed: float = 0.15,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
     """The oracle on `rnd3qn eval`'s fixed episode set of `world` (`episodes` drawn with
-    `seed`), executed in the simulator; `stage` picks the reward profile (see
-    `agent.evaluate.profile_stage`)."""
+    `seed`), executed in the simulator, its actions driving at `linear_speed`; `stage` picks
+    the reward profile (see `agent.evaluate.profile_stage`)."""
     from rnd3qn.agent.evaluate import profile_stage, run_episode_set, summarize, write_csv
     from rnd3qn.simulator.episodes import draw_episodes
 
     chosen = draw_episodes(world, episodes, seed)
     profile = profile_stage(None, world, stage)
-    task = TaskConfig.for_stage(profile)
+    task = TaskConfig.for_stage(profile, linear_speed=linear_speed)
     planner = OraclePlanner.for_robot(world, robot, task, survive=survive)
     done = run_episode_set(None, task, chosen, robot, worlds, planner=planner)
     if csv_path is not None:
         write_csv(done, csv_path)
     name = "oracle" if survive == 0 else f"oracle, surviving {survive} decisions after arriving"
+    if linear_speed != 0.15:
+        name += f", at {linear_speed} m/s"
     return summarize(done, profile, name, world.name, seed), done

@@ -26,7 +26,7 @@ from rnd3qn.agent.barn import (
 from rnd3qn.agent.evaluate import evaluate
 from rnd3qn.agent.policy import OnnxPolicy
 from rnd3qn.agent.scoring import EVAL_SEED, arena_of, write_csv
-from rnd3qn.core.robots import RobotName
+from rnd3qn.core.robots import RobotName, robot_spec
 from rnd3qn.core.task import Stage
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 
@@ -43,6 +43,9 @@ class EvalConfig:
     survive: int = 0
     """With --planner oracle: count only arrivals it can drive on from for this many decisions
     without a collision."""
+    planner_speed: float = 0.15
+    """With --planner oracle: the forward speed of its actions, m/s (ROBOTIS's 0.15; 0.22 for
+    the ceiling of a `rnd3qn_deploy_fast` model, whose own speed is in its metadata)."""
     stage: Stage | None = None
     """Stage 1-4 to evaluate on (default 1); with --world, only the reward profile (default: the
     world's stage, else the model's)."""
@@ -91,6 +94,11 @@ class EvalConfig:
             raise ValueError("--planner runs in process and has no model: drop --realtime/--trust")
         if self.survive < 0 or (self.survive and self.planner is None):
             raise ValueError(f"--survive N (>= 0) goes with --planner oracle, got {self.survive}")
+        if self.planner_speed != 0.15 and self.planner is None:
+            raise ValueError("--planner-speed goes with --planner oracle (a model has its own)")
+        top = robot_spec(self.robot or "waffle_pi").max_linear_speed
+        if not 0 < self.planner_speed <= top:
+            raise ValueError(f"--planner-speed must be in (0, {top}] m/s, got {self.planner_speed}")
         if self.model is not None and not self.model.is_file():
             raise ValueError(f"model file {str(self.model)!r} does not exist")
         if self.trust is not None and not self.trust.is_file():
@@ -112,7 +120,7 @@ def main(argv: list[str]) -> int:
             summary, _ = evaluate_oracle(
                 arena_of(1 if cfg.stage is None else cfg.stage, cfg.world), cfg.episodes,
                 cfg.seed, cfg.robot or "waffle_pi", survive=cfg.survive, stage=cfg.stage,
-                worlds=cfg.worlds, csv_path=cfg.csv,
+                worlds=cfg.worlds, csv_path=cfg.csv, linear_speed=cfg.planner_speed,
             )  # fmt: skip
         else:
             if cfg.trust is not None:  # the signature, before either way of running the model
@@ -192,8 +200,6 @@ class BarnConfig:
         ):
             raise ValueError("--pictures on a headless machine needs MUJOCO_GL=egl (or osmesa)")
         if self.robot is not None:
-            from rnd3qn.core.robots import robot_spec
-
             robot_spec(self.robot)
 
 

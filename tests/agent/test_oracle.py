@@ -7,9 +7,19 @@ import math
 
 import numpy as np
 import pytest
+from zenoh_testing import cli_in_process
 
+from rnd3qn.agent.drive import DECISION_PERIOD
 from rnd3qn.agent.evaluate import run_episode_set
-from rnd3qn.agent.oracle import OraclePlanner, _drive, response_lag, steady_twists
+from rnd3qn.agent.oracle import (
+    OraclePlanner,
+    _drive,
+    evaluate_oracle,
+    response_lag,
+    steady_twists,
+)
+from rnd3qn.cli.eval import EvalConfig
+from rnd3qn.config import parse
 from rnd3qn.core.task import TaskConfig, action_to_twist
 from rnd3qn.simulator.batch import BatchWorld
 from rnd3qn.simulator.episodes import explicit_episodes
@@ -159,3 +169,32 @@ def test_rescue_search_finds_the_escape_the_coarse_search_misses_and_it_is_drive
         None, task, explicit_episodes(world, [(start, goal)]), "waffle_pi", 1, planner=planner
     )
     assert episode.outcome == "success", episode
+
+
+def test_the_oracles_ceiling_at_another_speed_drives_its_actions_at_that_speed() -> None:
+    """`rnd3qn eval --planner oracle --planner-speed 0.22`: the ceiling for a model trained at
+    0.22 m/s (rnd3qn_deploy_fast): on the same episodes its mean ground speed is one a robot
+    at 0.15 m/s cannot reach."""
+    world = stage(1)
+    slow, slow_done = evaluate_oracle(world, 3, 1000, "waffle_pi", worlds=3)
+    fast, fast_done = evaluate_oracle(world, 3, 1000, "waffle_pi", worlds=3, linear_speed=0.22)
+    assert slow.success_rate == fast.success_rate == 1.0
+    assert fast.model.endswith("at 0.22 m/s") and "m/s" not in slow.model
+    for a, b in zip(slow_done, fast_done, strict=True):
+        assert a.path_length / (a.steps * DECISION_PERIOD) < 0.151
+        assert b.path_length / (b.steps * DECISION_PERIOD) > 0.17
+
+
+def test_planner_speed_is_checked_at_start() -> None:
+    """A speed the robot cannot drive, or one given to a model (whose own is in its metadata),
+    fails at parsing with the fix."""
+    for args, message in (
+        (("--planner-speed", "0.3"), "--planner-speed must be in (0, 0.26] m/s, got 0.3"),
+        (("--planner-speed", "0.25", "--robot", "burger"), "(0, 0.22] m/s"),
+    ):
+        done = cli_in_process("eval", "--planner", "oracle", *args)
+        assert done.returncode == 2 and message in done.stderr, done
+    fine = ["--planner", "oracle", "--planner-speed", "0.22", "--robot", "burger"]
+    assert parse(EvalConfig, fine, "rnd3qn eval").planner_speed == 0.22
+    done = cli_in_process("eval", "--model", "m.onnx", "--planner-speed", "0.22")
+    assert done.returncode == 2 and "goes with --planner oracle" in done.stderr
