@@ -26,8 +26,9 @@ $(STAMP): $(LOCK) pyproject.toml scripts/apt-deps.sh
 run: $(STAMP)
 	MUJOCO_GL=egl $(BIN)/rnd3qn train --stage 2
 
+# The 30 slowest tests are listed at the end: the suite's budget is about 15 minutes.
 test: $(STAMP)
-	MUJOCO_GL=egl $(BIN)/python -m pytest
+	MUJOCO_GL=egl $(BIN)/python -m pytest --durations=30
 
 # The rendering tests on the oldest MuJoCo admitted: a venv of its own holding only that MuJoCo,
 # with .venv's packages behind it.
