@@ -46,14 +46,17 @@ def test_sigterm_stops_the_bench_and_its_children(tmp_path: Path) -> None:
     export_steering_model(model, "burger")
     proc = subprocess.Popen(
         [sys.executable, "-m", "rnd3qn.cli", "bench", "drive", "--model", str(model),
-         "--robot", "burger", "--scans", "2000", "--rate", "200", "--inferences", "100"],
+         "--robot", "burger", "--scans", "400", "--rate", "200", "--inferences", "100"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=clean_env(), cwd=ROOT,
     )  # fmt: skip
     try:
-        # Its own router, then the echo (or the drive) beside it: two children.
+        # Its own router, then the echo (or the drive) beside it: two children. The idle
+        # decisions before them take 2 x 400 / 200 s; the drive phases after them, four child
+        # start-ups, outlast the signal.
         seen: set[int] = set()
 
         def two_children() -> bool:
+            assert proc.poll() is None, proc.communicate()  # a bench that failed says why
             seen.update(children(proc.pid))
             return len(seen) >= 2
 
