@@ -151,16 +151,17 @@ def load_policy(
         n_actions=n_actions,
         stop_action=stop_action,
     )
-    policy = OnnxPolicy(  # the layout is checked against the model's own task config below
-        model,
-        expect_robot=spec.name,
-        expect_layout=None,
-        expect_actions=None if model_actions else mapped.action_table,
-        trust=trust,
-    )
+    # The layout and the actions are checked against the model's own task config below.
+    policy = OnnxPolicy(model, expect_robot=spec.name, expect_layout=None, trust=trust)
     task = task_from_metadata(policy)
     if not np.array_equal(task.action_table, policy.action_table):
         raise PolicyError(f"{model}: metadata action_table disagrees with its task config")
+    if not model_actions and not np.array_equal(policy.action_table, mapped.action_table):
+        raise PolicyError(
+            f"{model} was trained with actions (v, omega) {policy.action_table.tolist()}, the "
+            f"drive maps {mapped.action_table.tolist()}: drive it with "
+            + " ".join(drive_action_args(task))
+        )
     return policy, task
 
 

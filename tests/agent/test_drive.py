@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -309,7 +310,10 @@ def test_drive_action_args_give_the_drive_the_models_own_actions(
     path = tmp_path / "model.onnx"
     export_steering_model(path, "waffle_pi", stage=2, **PRESET_TABLE[preset].task)
     _, task = load_policy(path, "waffle_pi", model_actions=True)
-    with pytest.raises(PolicyError, match="actions"):
+    # Refused by a drive told the defaults, with the options that would take it.
+    with pytest.raises(
+        PolicyError, match=re.escape("drive it with " + " ".join(drive_action_args(task)))
+    ):
         load_policy(path, "waffle_pi")
     cfg = parse(DriveConfig, ["--model", str(path), *drive_action_args(task)], "rnd3qn drive")
     policy, driven = load_policy(
