@@ -52,6 +52,7 @@ from rnd3qn.agent.policy import OnnxPolicy, PolicyError
 from rnd3qn.core.robots import robot_spec
 from rnd3qn.core.stop_box import DEFAULT_STOP_DISTANCE, obstacle_ahead
 from rnd3qn.core.task import (
+    DEFAULT,
     ResampleMode,
     StateHistory,
     TaskConfig,
@@ -132,9 +133,9 @@ def load_policy(
     model: str | Path,
     robot: str,
     *,
-    linear_speed: float = 0.15,
-    angular_step: float = 0.75,
-    n_actions: int = 5,
+    linear_speed: float = DEFAULT.linear_speed,
+    angular_step: float = DEFAULT.angular_step,
+    n_actions: int = DEFAULT.n_actions,
     stop_action: bool = False,
     model_actions: bool = False,
     trust: Path | None = None,
@@ -567,11 +568,11 @@ class DriveConfig:
     """Goal X,Y in the odometry frame, m (more goals may come on <ns>/goal_pose)."""
     robot: str = "waffle_pi"
     """The robot this runs on (burger or waffle_pi); a model trained for another is refused."""
-    linear_speed: float = 0.15
+    linear_speed: float = DEFAULT.linear_speed
     """Forward speed of every action, m/s: the model's action table must match."""
-    angular_step: float = 0.75
+    angular_step: float = DEFAULT.angular_step
     """Turn-rate step of the actions, rad/s (omega = (2 - a) * step): must match the model."""
-    n_actions: int = 5
+    n_actions: int = DEFAULT.n_actions
     """Number of turning actions: must match the model."""
     stop_action: bool = False
     """The model has a last action that stands still (v = 0, omega = 0): must match the model."""

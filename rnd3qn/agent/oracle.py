@@ -42,7 +42,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from rnd3qn.core.robots import robot_spec
-from rnd3qn.core.task import TaskConfig, action_to_twist
+from rnd3qn.core.task import DEFAULT, TaskConfig, action_to_twist
 from rnd3qn.simulator.episodes import Episode
 from rnd3qn.simulator.worlds import World, stage
 
@@ -346,7 +346,7 @@ def evaluate_oracle(
     stage: int | None = None,
     worlds: int = 4,
     csv_path: Path | None = None,
-    linear_speed: float = 0.15,
+    linear_speed: float = DEFAULT.linear_speed,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
     """The oracle on `rnd3qn eval`'s fixed episode set of `world` (`episodes` drawn with
     `seed`), executed in the simulator, its actions driving at `linear_speed`; `stage` picks
@@ -362,6 +362,6 @@ def evaluate_oracle(
     if csv_path is not None:
         write_csv(done, csv_path)
     name = "oracle" if survive == 0 else f"oracle, surviving {survive} decisions after arriving"
-    if linear_speed != 0.15:
+    if linear_speed != DEFAULT.linear_speed:
         name += f", at {linear_speed} m/s"
     return summarize(done, profile, name, world.name, seed), done

@@ -27,7 +27,7 @@ from rnd3qn.agent.evaluate import evaluate
 from rnd3qn.agent.policy import OnnxPolicy
 from rnd3qn.agent.scoring import EVAL_SEED, arena_of, write_csv
 from rnd3qn.core.robots import RobotName, robot_spec
-from rnd3qn.core.task import Stage
+from rnd3qn.core.task import DEFAULT, Stage
 from rnd3qn.wire.session import SessionArgs, SessionConfig
 
 
@@ -43,7 +43,7 @@ class EvalConfig:
     survive: int = 0
     """With --planner oracle: count only arrivals it can drive on from for this many decisions
     without a collision."""
-    planner_speed: float = 0.15
+    planner_speed: float = DEFAULT.linear_speed
     """With --planner oracle: the forward speed of its actions, m/s (ROBOTIS's 0.15; 0.22 for
     the ceiling of a `rnd3qn_deploy_fast` model, whose own speed is in its metadata)."""
     stage: Stage | None = None
@@ -94,7 +94,7 @@ class EvalConfig:
             raise ValueError("--planner runs in process and has no model: drop --realtime/--trust")
         if self.survive < 0 or (self.survive and self.planner is None):
             raise ValueError(f"--survive N (>= 0) goes with --planner oracle, got {self.survive}")
-        if self.planner_speed != 0.15 and self.planner is None:
+        if self.planner_speed != DEFAULT.linear_speed and self.planner is None:
             raise ValueError("--planner-speed goes with --planner oracle (a model has its own)")
         top = robot_spec(self.robot or "waffle_pi").max_linear_speed
         if not 0 < self.planner_speed <= top:
