@@ -94,6 +94,7 @@ class LocalSim:
         faults: SensorFaults | None = None,
         layout_every: int = 0,
         layout_stride: int = 1,
+        families: tuple[str, ...] = (),
         task: TaskConfig | None = None,
     ) -> None:
         from rnd3qn.simulator.batch import lockstep_batch
@@ -109,6 +110,7 @@ class LocalSim:
             faults=faults,
             layout_every=layout_every,
             layout_stride=layout_stride,
+            families=families,
             # The task's rays (`sim --lockstep --dense-lidar` for a 'min_sector' task).
             lidar=None if task is None else LidarConfig.for_task(task),
         )

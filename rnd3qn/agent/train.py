@@ -75,6 +75,10 @@ class SimOptions:
     """With a generated --world: every world runs a layout of its own and moves on to its
     sim's next generated layout at its first episode end after this many decisions in it (0:
     all worlds of a sim keep its first layout)."""
+    families: tuple[str, ...] = ()
+    """With --world generated[:SEED]: the families every sim's layouts cycle through, in order
+    (name a family twice to give it twice the layouts; default: field, corridors, rooms,
+    office, movers once each)."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lidar faults and action latency the policy trains under (default: none)."""
 
@@ -140,6 +144,9 @@ class TrainConfig:
             training_world(self.world, self.robot)  # ValueError: unknown or held out
         if self.sim.layout_every < 0:
             raise ValueError(f"--sim.layout-every must be >= 0, got {self.sim.layout_every}")
+        from rnd3qn.simulator.world_generator import check_family_cycle
+
+        check_family_cycle(self.world, self.sim.families, "--sim.families")
         self.sim.faults.validate()
         self.algo.validate()
         if self.steps is None and self.minutes is None:
@@ -213,6 +220,7 @@ class TrainConfig:
             "faults": self.sim.faults,
             "layout_every": self.sim.layout_every if self.generated else 0,
             "layout_stride": self.sims,
+            "families": self.sim.families,
         }
 
     def eval_world(self) -> str | None:
@@ -460,6 +468,7 @@ def sim_summary(cfg: TrainConfig) -> dict[str, Any]:
         "profile_stage": cfg.profile_stage,
         "sim_worlds": [cfg.sim_world(i) for i in range(cfg.sims)],
         "layout_every": cfg.sim.layout_every if cfg.generated else 0,
+        "families": list(cfg.sim.families),
         "faults": dataclasses.asdict(cfg.sim.faults),
     }
 
@@ -499,6 +508,7 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
             "--seed", str(a.seed * 1_000 + i),
             "--layout-every", str(options["layout_every"]),
             "--layout-stride", str(options["layout_stride"]), *faults,
+            *(["--families", *options["families"]] if options["families"] else []),
             *(["--dense-lidar"] if dense else []), *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [

@@ -69,6 +69,11 @@ COMMANDS: dict[str, Command] = {
         "trained policies on unseen worlds and BARN: one table, spread over seeds",
         "train",
     ),
+    "validate": Command(
+        "rnd3qn.cli.validate",
+        "a policy per generated family on held-out layouts: what to train more",
+        "train",
+    ),
     "ablate": Command(
         "rnd3qn.cli.ablate", "the paper's ablation on stages 2-4, and past it: results", "train"
     ),

@@ -54,6 +54,10 @@ class SimConfig:
     layout_stride: int = 1
     """Lockstep mode: the next layout's seed is this much higher (the number of sims, so
     parallel sims never share a layout)."""
+    families: tuple[str, ...] = ()
+    """Lockstep mode, generated world: the families its layouts cycle through, in order (a
+    family named twice gets twice the layouts; default: each of field, corridors, rooms,
+    office, movers once)."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lockstep mode: lidar faults and action latency (default: none)."""
     dense_lidar: bool = False
@@ -89,6 +93,9 @@ class SimConfig:
         self.resolved_world()  # ValueError naming what --world accepts
         if self.layout_every < 0 or self.layout_stride < 1:
             raise ValueError("--layout-every must be >= 0 and --layout-stride >= 1")
+        from rnd3qn.simulator.world_generator import check_family_cycle
+
+        check_family_cycle(self.world, self.families, "--families")
         self.faults.validate()
         if self.realtime and self.faults.active:
             raise ValueError("--faults.* apply to --lockstep only: drop them")
@@ -175,6 +182,7 @@ def serve(cfg: SimConfig) -> int:
                 faults=cfg.faults,
                 layout_every=cfg.layout_every,
                 layout_stride=cfg.layout_stride,
+                families=cfg.families,
                 lidar=LidarConfig.for_task(task),
             )
             LockstepSim(node, sim, cfg.sim_id, info)

@@ -509,15 +509,18 @@ def lockstep_batch(
     faults: SensorFaults | None = None,
     layout_every: int = 0,
     layout_stride: int = 1,
+    families: tuple[str, ...] = (),
     lidar: LidarConfig | None = None,
 ) -> BatchWorld:
     """The worlds `rnd3qn sim --lockstep` serves and the in-process `LocalSim` steps: `world`
     (a name `world_generator.world_by_name` knows; None: stage `stage`) with `faults`. With a
     generated world and `layout_every` > 0, each world runs its own layout of the sequence
     (seed, seed + stride, + 2 * stride, ...) and moves on to the next one at its first reset
-    after `layout_every` decisions in it (0: every world keeps the first)."""
+    after `layout_every` decisions in it (0: every world keeps the first), their families
+    cycling through `families` (default: each of `world_generator.FAMILIES` once)."""
     from rnd3qn.simulator.world_generator import (
         CAPACITY,
+        FAMILIES,
         layout_sequence,
         parse_generated,
         world_by_name,
@@ -529,7 +532,9 @@ def lockstep_batch(
     layouts = None
     if generated is not None:
         first_seed, family = generated
-        layouts = layout_sequence(first_seed or 0, robot, family, stride=layout_stride)
+        layouts = layout_sequence(
+            first_seed or 0, robot, family, stride=layout_stride, families=families or FAMILIES
+        )
         first = next(layouts)
     else:
         first = stage_world(stage) if world is None else world_by_name(world, robot)

@@ -17,7 +17,9 @@ The four static families also get 0-3 movers patrolling a straight beat between 
 (people down a corridor or across a room), drawn from a stream of their own after the layout, so
 the static layout of a seed is what it was without them.
 
-The family is ``FAMILIES[seed % 5]`` unless named, so consecutive seeds cycle through all five.
+The family is ``FAMILIES[seed % 5]`` unless named, so consecutive seeds cycle through all five;
+`layout_sequence`, what a training sim runs, can take another cycle (a family named twice gets
+twice the layouts).
 Every layout is checked before it is returned: the goal grid (0.3 m clear of obstacles, outside
 the 0.8 m square around the spawn) must be connected to the spawn for a disc of
 `REACH_RADIUS`; a layout that fails is drawn again from the same stream.
@@ -27,7 +29,9 @@ model to it and run a layout per world.
 
 Evaluation is kept out structurally: generated worlds are named ``generated:FAMILY:SEED``, a
 prefix no evaluation world uses, their random streams are keyed apart from `random_world`'s, and
-`training_world` refuses every name evaluation uses (`is_evaluation_world`).
+`training_world` refuses every name evaluation uses (`is_evaluation_world`). The validation
+layouts (`validation_world`, what `rnd3qn validate` scores family by family) are drawn the same
+way from streams of their own and named ``validation:FAMILY:INDEX``, which no training run takes.
 """
 
 from __future__ import annotations
@@ -61,6 +65,8 @@ from rnd3qn.simulator.worlds import (
 
 PREFIX = "generated"
 """Name prefix of every generated world: ``generated:FAMILY:SEED``."""
+VALIDATION_PREFIX = "validation"
+"""Name prefix of the validation layouts: ``validation:FAMILY:INDEX`` (`validation_world`)."""
 FAMILIES = ("field", "corridors", "rooms", "office", "movers")
 """The layout families, in the order seeds cycle through them."""
 REACH_RADIUS = 0.18
@@ -83,6 +89,7 @@ PATROL_CLEARANCE = 0.35
 _STREAM_KEY = 0x6E17  # keys the generator's rng apart from random_world's default_rng(seed)
 _LAYOUT_TRIES = 50
 _PATROL_TRIES = 30  # beats drawn per patrolling mover before it is left out
+_VALIDATION_KEY = 0x7A11  # in _STREAM_KEY's place: validation layouts' streams
 _PATROL_STREAM = 1  # keys the patrols' rng apart from the layout's
 _REACH_CELL = 0.1  # occupancy-grid cell of the reachability check, m (the goal grid's step)
 _STAGE_NAMES = re.compile(r"(stage)?[1-4]|stage3_ros1")
@@ -544,19 +551,44 @@ def _with_patrols(world: World, rng: np.random.Generator, top_speed: float) -> W
 def generated_world(seed: int, robot: str = "waffle_pi", family: str | None = None) -> World:
     """The generated world of `seed` (its family `FAMILIES[seed % 5]` unless `family`), movers
     up to `robot`'s top speed; the same arguments give the same world."""
+    family = FAMILIES[_check_seed(seed) % len(FAMILIES)] if family is None else family
+    return _draw(f"{PREFIX}:{family}:{int(seed)}", [int(seed), _STREAM_KEY], family, robot)
+
+
+def validation_world(index: int, family: str, robot: str = "waffle_pi") -> World:
+    """Validation layout `index` of `family`: drawn as `generated_world` draws, from a stream
+    keyed apart from every training layout's, and named ``validation:FAMILY:INDEX``, a name
+    `training_world` does not take; so a choice made on these layouts is made on worlds no run
+    trains on, and on no evaluation world."""
+    index = _check_seed(index)
+    return _draw(f"{VALIDATION_PREFIX}:{family}:{index}", [index, _VALIDATION_KEY], family, robot)
+
+
+def is_ring(world: World) -> bool:
+    """Whether `world`'s movers are a ring: 3 or more turning about one centre (`_ring`)."""
+    centres = {getattr(m.motion, "center", None) for m in world.movers}
+    return len(world.movers) >= 3 and len(centres) == 1 and None not in centres
+
+
+def _check_seed(seed: int) -> int:
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"a generated world's seed must be an integer >= 0, got {seed!r}")
-    family = FAMILIES[int(seed) % len(FAMILIES)] if family is None else family
+    return int(seed)
+
+
+def _draw(name: str, keys: list[int], family: str, robot: str) -> World:
+    """The first valid layout of `family` from the stream `keys` (+ the family's index), its
+    patrols from the stream `keys` + family + `_PATROL_STREAM`."""
     if family not in _BUILDERS:
         raise ValueError(f"unknown world family {family!r}: choose from {', '.join(FAMILIES)}")
     top_speed = robot_spec(robot).max_linear_speed
-    rng = np.random.default_rng([int(seed), _STREAM_KEY, FAMILIES.index(family)])
-    name = f"{PREFIX}:{family}:{int(seed)}"
+    keys = [*keys, FAMILIES.index(family)]
+    rng = np.random.default_rng(keys)
     for _ in range(_LAYOUT_TRIES):
         world = _assemble(name, _BUILDERS[family](rng, top_speed), rng)
         if world is not None and family != "movers":
-            keys = [int(seed), _STREAM_KEY, FAMILIES.index(family), _PATROL_STREAM]
-            world = _with_patrols(world, np.random.default_rng(keys), top_speed)
+            patrols = np.random.default_rng([*keys, _PATROL_STREAM])
+            world = _with_patrols(world, patrols, top_speed)
         if world is not None:
             return world
     raise RuntimeError(f"{name}: no valid layout in {_LAYOUT_TRIES} draws")
@@ -608,11 +640,45 @@ def layout_sequence(
     family: str | None = None,
     offset: int = 0,
     stride: int = 1,
+    families: tuple[str, ...] = FAMILIES,
 ) -> Iterator[World]:
     """Generated worlds of seeds base_seed + offset, + offset + stride, ... without end: sim i
-    of n takes offset i and stride n, so parallel sims never share a layout."""
+    of n takes offset i and stride n, so parallel sims never share a layout. The k-th world's
+    family is `family`, else ``families[(base_seed + offset + k) % len(families)]``: a family
+    named twice gets twice the layouts, and every sim goes through the whole cycle whatever the
+    stride."""
+    cycle = check_families(families)
     for k in itertools.count():
-        yield generated_world(base_seed + offset + k * stride, robot, family)
+        kind = family or cycle[(base_seed + offset + k) % len(cycle)]
+        yield generated_world(base_seed + offset + k * stride, robot, kind)
+
+
+def check_families(families: tuple[str, ...]) -> tuple[str, ...]:
+    """`families` if it is a non-empty cycle of known family names; else ValueError."""
+    unknown = sorted(set(families) - set(FAMILIES))
+    if not families or unknown:
+        raise ValueError(
+            f"families must name at least one of {', '.join(FAMILIES)} (repeat one to give it "
+            f"more layouts), got {' '.join(families) or 'none'}"
+        )
+    return tuple(families)
+
+
+def check_family_cycle(world: str | None, families: tuple[str, ...], flag: str) -> None:
+    """ValueError unless `families` (option `flag`; empty: the default cycle) is a valid cycle
+    for `world`: a generated world that does not fix one family."""
+    if not families:
+        return
+    try:
+        check_families(families)
+    except ValueError as exc:
+        raise ValueError(f"{flag}: {exc}") from None
+    generated = None if world is None else parse_generated(world)
+    if generated is None or generated[1] is not None:
+        raise ValueError(
+            f"{flag} cycles the families of generated layouts: give --world generated or "
+            f"generated:SEED (not a stage, a world file or generated:FAMILY:SEED), got {world}"
+        )
 
 
 def world_by_name(name_or_path: str, robot: str = "waffle_pi") -> World:

@@ -342,6 +342,11 @@ def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path:
     sims = [parse(SimConfig, children[f"sim-{i}"][1:], "rnd3qn sim", "") for i in range(2)]
     assert [s.world for s in sims] == ["generated:office:40", "generated:office:41"]
     assert all(s.faults == faults and s.layout_every == 250 and s.layout_stride == 2 for s in sims)
+    assert all(s.families == () for s in sims)  # the default cycle
+    cycled = TrainConfig(world="generated", sims=2, sim=SimOptions(families=("movers", "field")))
+    children = child_args(cycled, tmp_path, "tcp/127.0.0.1:7447")
+    sim_1 = parse(SimConfig, children["sim-1"][1:], "rnd3qn sim", "")
+    assert sim_1.families == ("movers", "field") and sim_1.world == "generated:1"
     assert parse(ActConfig, children["actor-0"][1:], "rnd3qn act", "").stage == 4
     assert parse(LearnConfig, children["learner"][1:], "rnd3qn learn", "").stage == 4
     # A stage world trains as that stage, with its own profile.
@@ -357,6 +362,8 @@ def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path:
         (["--sim.faults.dropout", "1.5"], "--sim.faults.dropout must be in [0, 1)"),
         (["--sim.faults.lds", "lds03"], "lds03"),
         (["--sim.layout-every", "-1"], "--sim.layout-every must be >= 0"),
+        (["--world", "generated", "--sim.families", "hall"], "--sim.families: families must"),
+        (["--stage", "2", "--sim.families", "movers"], "--sim.families cycles the families"),
     ],
 )
 def test_bad_world_and_fault_options_are_rejected(args: list[str], message: str) -> None:

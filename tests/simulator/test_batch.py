@@ -9,7 +9,7 @@ from batch_testing import assert_same, run, script
 from rnd3qn.simulator.batch import BatchWorld, lockstep_batch
 from rnd3qn.simulator.lidar import LidarConfig
 from rnd3qn.simulator.mjcf import ModelCapacity
-from rnd3qn.simulator.world_generator import CAPACITY, FAMILIES, generated_world
+from rnd3qn.simulator.world_generator import CAPACITY, generated_world
 from rnd3qn.simulator.worlds import stage
 
 
@@ -142,16 +142,20 @@ def test_movers_follow_their_motion_per_world() -> None:
 _EXACT = LidarConfig(noise_std=0.0)
 
 
+_CYCLE = ("field", "corridors", "movers", "office")
+
+
 def _layouts() -> BatchWorld:
     return lockstep_batch(
         "generated:0", 4, "waffle_pi", 4, seed=2, threads=2, layout_every=3, layout_stride=2,
-        lidar=_EXACT,
+        families=_CYCLE, lidar=_EXACT,
     )  # fmt: skip
 
 
 def test_generated_layouts_run_one_per_world_in_one_batch() -> None:
     sim = _layouts()
-    assert sim.worlds == [generated_world(seed) for seed in (0, 2, 4, 6)]
+    seeds = (0, 2, 4, 6)
+    assert sim.worlds == [generated_world(s, family=f) for s, f in zip(seeds, _CYCLE, strict=True)]
     assert sim.layouts_seen == 4 and sim.num_movers == CAPACITY.movers
     sensed = sim.reset()
     for _ in range(3):
@@ -170,7 +174,7 @@ def test_generated_layouts_run_one_per_world_in_one_batch() -> None:
         expected = [m.position(sensed.sim_time[i]) for m in world.movers]
         np.testing.assert_allclose(sensed.mover_xy[i, :movers], np.reshape(expected, (-1, 2)))
         assert np.isnan(sensed.mover_xy[i, movers:]).all()
-    assert FAMILIES[4 % len(FAMILIES)] == "movers" and len(sim.worlds[2].movers) > 0
+    assert len(sim.worlds[2].movers) > 0
 
 
 def test_a_world_moves_to_its_next_layout_only_at_a_reset_after_layout_every() -> None:
@@ -183,9 +187,10 @@ def test_a_world_moves_to_its_next_layout_only_at_a_reset_after_layout_every() -
     for _ in range(3):
         sim.step(0.1, 0.0)
     # World 1 has run 4 decisions (>= 3): its reset starts the next layout of the sequence
-    # (seeds 0, 2, 4, 6 were dealt out, 8 is next); the other worlds' episodes go on.
+    # (seeds 0, 2, 4, 6 were dealt out, 8 is next, the cycle back at its start); the other
+    # worlds' episodes go on.
     sensed = sim.step(0.1, 0.0, reset=np.array([False, True, False, False]))
-    new = generated_world(8)
+    new = generated_world(8, family=_CYCLE[0])
     assert sim.worlds == [first[0], new, first[2], first[3]] and sim.layout_switches == 1
     assert not sensed.physics_reset.any()
     assert sensed.sim_time[1] == 0.0 and (sensed.sim_time[[0, 2, 3]] > 0).all()

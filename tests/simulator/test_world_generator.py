@@ -19,12 +19,15 @@ from rnd3qn.simulator.world_generator import (
     PATROL_CLEARANCE,
     REACH_RADIUS,
     RING_GAP,
+    check_family_cycle,
     generated_world,
     is_evaluation_world,
+    is_ring,
     layout_sequence,
     parse_generated,
     reachable,
     training_world,
+    validation_world,
     world_by_name,
 )
 from rnd3qn.simulator.worlds import (
@@ -221,6 +224,45 @@ def test_layout_sequence_strides_apart() -> None:
     assert not set(first) & set(second)
     fixed = itertools.islice(layout_sequence(0, family="corridors"), 3)
     assert [w.name for w in fixed] == [f"generated:corridors:{k}" for k in range(3)]
+
+
+def test_every_sim_goes_through_the_whole_family_cycle_whatever_its_stride() -> None:
+    # The default cycle: each family once, whatever the stride (by seed % 5, seeds 3, 8, 13,
+    # ... would all be office).
+    names = [w.name for w in itertools.islice(layout_sequence(3, stride=5), 5)]
+    assert [n.split(":")[1] for n in names] == [*FAMILIES[3:], *FAMILIES[:3]]
+    assert [int(n.split(":")[2]) for n in names] == [3, 8, 13, 18, 23]
+    # A cycle naming movers twice gives movers half the layouts, and a sim of a two-sim run
+    # (stride 2) sees all of it although the cycle's length is even.
+    cycle = ("movers", "corridors", "movers", "field")
+    worlds = list(itertools.islice(layout_sequence(1, stride=2, families=cycle), 8))
+    assert [w.name.split(":")[1] for w in worlds] == [*cycle[1:], *cycle, cycle[0]]
+    assert worlds[0] == generated_world(1, family="corridors")
+    with pytest.raises(ValueError, match="families must name at least one of field"):
+        next(layout_sequence(0, families=("field", "castle")))
+    with pytest.raises(ValueError, match="got none"):
+        next(layout_sequence(0, families=()))
+
+
+def test_validation_layouts_are_their_own_and_cannot_be_trained_on() -> None:
+    world = validation_world(3, "office")
+    assert world.name == "validation:office:3" and world == validation_world(3, "office")
+    assert world.boxes != generated_world(3, family="office").boxes  # another stream
+    assert validation_world(4, "office").boxes != world.boxes
+    with pytest.raises(ValueError, match="validation:office:3"):
+        training_world(world.name)
+    rings = [is_ring(validation_world(i, "movers")) for i in range(12)]
+    assert any(rings) and not all(rings)  # half the movers layouts are rings
+
+
+def test_a_family_cycle_needs_a_generated_world_that_does_not_fix_a_family() -> None:
+    check_family_cycle("generated:7", ("movers", "field"), "--families")
+    check_family_cycle("stage1", (), "--families")  # empty: the default cycle
+    for world in ("stage3", "generated:rooms:4", None):
+        with pytest.raises(ValueError, match="--families cycles the families"):
+            check_family_cycle(world, ("movers",), "--families")
+    with pytest.raises(ValueError, match="--families: families must name"):
+        check_family_cycle("generated", ("hall",), "--families")
 
 
 def test_bad_arguments_fail_clearly() -> None:
