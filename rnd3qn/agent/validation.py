@@ -7,9 +7,7 @@ a training choice, such as which families get more layouts (`train --sim.familie
 evidence that is neither the policy's own training data nor an evaluation world.
 
 For each family, `layouts` layouts with a fixed set of `episodes` greedy episodes each (the same
-for every policy); the movers family also shows its rings and its other layouts apart. Then a
-family cycle of `slots` entries for `--sim.families`: half the slots shared evenly, half in
-proportion to each family's failure rate (collisions and timeouts), every family at least once.
+for every policy); the movers family also shows its rings and its other layouts apart.
 
 Example:
     rnd3qn validate --model runs/a/model.onnx --layouts 10 --episodes 10
@@ -37,10 +35,6 @@ class FamilyScore:
     collision: int
     timeout: int
 
-    @property
-    def failure_rate(self) -> float:
-        return 1.0 - self.success / self.episodes if self.episodes else 0.0
-
 
 @dataclass
 class ValidateConfig:
@@ -56,23 +50,16 @@ class ValidateConfig:
     """Seed of every layout's episode set (`rnd3qn eval`'s default)."""
     parallel: int = 10
     """Worlds run in parallel (speed only: results do not depend on it)."""
-    slots: int = 20
-    """Length of the suggested --sim.families cycle (at least one per family)."""
     json: bool = False
-    """Print the scores and the cycle as one JSON object instead of a table."""
+    """Print the scores as one JSON object instead of a table."""
 
     def validate(self) -> None:
         """ValueError naming the first bad value."""
-        from rnd3qn.simulator.world_generator import FAMILIES
-
         if not self.model.is_file():
             raise ValueError(f"--model {self.model}: no such file (give an exported .onnx)")
         for name in ("layouts", "episodes", "parallel"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if self.slots < len(FAMILIES):
-            least = len(FAMILIES)
-            raise ValueError(f"--slots must be >= {least} (one per family), got {self.slots}")
 
 
 def score_families(cfg: ValidateConfig) -> list[FamilyScore]:
@@ -103,44 +90,13 @@ def _score(name: str, tally: Counter[str]) -> FamilyScore:
     return FamilyScore(name, tally["layouts"], sum(counts.values()), **counts)
 
 
-def suggest_cycle(scores: list[FamilyScore], slots: int) -> tuple[str, ...]:
-    """A `--sim.families` cycle of `slots` entries: each family's share is half of 1/F plus half
-    its share of the failures (all even if nothing failed), rounded by largest remainder, at
-    least one slot each, and interleaved (smooth weighted round robin) so layouts alternate."""
-    families = [s for s in scores if ":" not in s.name]
-    failures = sum(s.failure_rate for s in families)
-    weights = {
-        s.name: 0.5 / len(families)
-        + 0.5 * (s.failure_rate / failures if failures else 1.0 / len(families))
-        for s in families
-    }
-    quotas = {name: w * slots for name, w in weights.items()}
-    counts = {name: int(q) for name, q in quotas.items()}
-    by_remainder = sorted(quotas, key=lambda n: (-(quotas[n] % 1.0), n))
-    for name in by_remainder[: slots - sum(counts.values())]:
-        counts[name] += 1
-    for name in [n for n, c in counts.items() if c == 0]:
-        counts[max(counts, key=lambda n: counts[n])] -= 1
-        counts[name] = 1
-    cycle: list[str] = []
-    credit = dict.fromkeys(counts, 0)
-    for _ in range(slots):
-        for name in counts:
-            credit[name] += counts[name]
-        chosen = max(counts, key=lambda n: credit[n])  # first of the highest: deterministic
-        credit[chosen] -= slots
-        cycle.append(chosen)
-    return tuple(cycle)
-
-
-def report(cfg: ValidateConfig, scores: list[FamilyScore], cycle: tuple[str, ...]) -> str:
+def report(cfg: ValidateConfig, scores: list[FamilyScore]) -> str:
     """The table (or JSON) `rnd3qn validate` prints."""
     if cfg.json:
         data = {
             "model": str(cfg.model),
             "seed": cfg.seed,
             "families": [dataclasses.asdict(s) for s in scores],
-            "cycle": list(cycle),
         }
         return json.dumps(data, indent=1)
     lines = [
@@ -151,5 +107,4 @@ def report(cfg: ValidateConfig, scores: list[FamilyScore], cycle: tuple[str, ...
     for s in scores:
         rates = [f"{100 * n / s.episodes:.0f} %" for n in (s.success, s.collision, s.timeout)]
         lines.append(f"| {s.name} | {s.layouts} | {s.episodes} | {' | '.join(rates)} |")
-    lines.append(f"suggested cycle: --sim.families {' '.join(cycle)}")
     return "\n".join(lines)

@@ -71,7 +71,7 @@ COMMANDS: dict[str, Command] = {
     ),
     "validate": Command(
         "rnd3qn.cli.validate",
-        "a policy per generated family on held-out layouts: what to train more",
+        "a policy per generated family, on held-out validation layouts",
         "train",
     ),
     "ablate": Command(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from rnd3qn.agent import validation as library
-from rnd3qn.agent.validation import ValidateConfig, report, score_families, suggest_cycle
+from rnd3qn.agent.validation import ValidateConfig, report, score_families
 
 
 def main(argv: list[str]) -> int:
@@ -19,5 +19,5 @@ def main(argv: list[str]) -> int:
     except (PolicyError, ValueError) as exc:
         print(f"rnd3qn validate: error: {exc}", file=sys.stderr)
         return 2
-    print(report(cfg, scores, suggest_cycle(scores, cfg.slots)))
+    print(report(cfg, scores))
     return 0
