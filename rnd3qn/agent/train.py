@@ -44,6 +44,7 @@ import shlex
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -540,23 +541,59 @@ def _episode_record(msg: Any, bounds: TaskBounds) -> dict[str, Any]:
     }
 
 
-def _show(progress: Progress, stop: threading.Event, done: Any, quiet: bool) -> None:
+STALL_AFTER_S = 60.0
+"""A run still at 0 env steps this long after its start says what its actors logged last."""
+
+
+def stall_note(logs: Path) -> str:
+    """Why a run may be stuck at 0 steps: the last line each actor logged (a learner it waits
+    for, weights it drops, a sim that does not answer)."""
+    lines = []
+    for path in sorted(logs.glob("actor-*.log")):
+        text = path.read_text(errors="replace").strip()
+        last = text.splitlines()[-1] if text else "(nothing logged)"
+        lines.append(f"  {path}: {last}")
+    if not lines:
+        lines.append(f"  no actor log in {logs}")
+    return f"no transitions after {STALL_AFTER_S:.0f} s; the actors' last words:\n" + "\n".join(
+        lines
+    )
+
+
+def show_progress(
+    progress: Progress,
+    stop: threading.Event,
+    done: Any,
+    quiet: bool,
+    stalled: Callable[[], str | None],
+) -> None:
     """Refresh the progress line until `done()` or `stop`: rich on a terminal, else a line
-    every 10 s."""
+    every 10 s. The first text `stalled()` returns is printed once, even when quiet."""
     from rich.console import Console
     from rich.live import Live
 
     console = Console(stderr=True)
+    warned = False
+
+    def warn_once() -> None:
+        nonlocal warned
+        note = None if warned else stalled()
+        if note is not None:
+            console.print(note, markup=False, highlight=False)
+            warned = True
+
     if quiet:
         while not stop.wait(0.2) and not done():
-            pass
+            warn_once()
     elif console.is_terminal:
         with Live(progress.line(), console=console, refresh_per_second=4) as live:
             while not stop.wait(0.25) and not done():
+                warn_once()
                 live.update(progress.line())
     else:
         last = 0.0
         while not stop.wait(0.25) and not done():
+            warn_once()
             if time.monotonic() - last >= 10.0:
                 print(progress.line(), file=sys.stderr, flush=True)
                 last = time.monotonic()
@@ -642,6 +679,11 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
             or all(c.finished for c in actors)
         )
 
+    def stalled() -> str | None:
+        if progress.env_steps or time.monotonic() - progress.started < STALL_AFTER_S:
+            return None
+        return stall_note(supervisor.logs)
+
     with stop_on_signals(stop):
         try:
             _supervise(cfg, run_dir, supervisor, endpoint, embedded=not cfg.zenoh.connect)
@@ -655,7 +697,7 @@ def train_over_zenoh(cfg: TrainConfig, run_dir: Path) -> dict[str, Any]:
                     ),
                 ]
                 progress.started = time.monotonic()
-                _show(progress, stop, finished, cfg.quiet)
+                show_progress(progress, stop, finished, cfg.quiet, stalled)
                 supervisor.stop_all(STOP_ORDER)
                 del declared
         finally:

@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -22,7 +23,14 @@ from rnd3qn.agent.dqn import preset, training_config
 from rnd3qn.agent.exploration import EpsilonConfig
 from rnd3qn.agent.learn import LearnConfig, checkpoint_path
 from rnd3qn.agent.policy import OnnxPolicy
-from rnd3qn.agent.train import TrainConfig, child_args, resume_command
+from rnd3qn.agent.train import (
+    Progress,
+    TrainConfig,
+    child_args,
+    resume_command,
+    show_progress,
+    stall_note,
+)
 from rnd3qn.config import parse
 from rnd3qn.recordings.reader import open_recording
 from rnd3qn.recordings.recover import recover
@@ -201,6 +209,27 @@ def _batches(run: Path, tmp_path: Path) -> list[list[tuple[int, int]]]:
         )
         assert not recording.decode_errors, recording.decode_errors
     return files
+
+
+def test_a_run_stuck_at_zero_steps_says_once_what_its_actors_logged(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Actors that drop every weights message never step: the parent showed only "steps 0"."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    dropped = "WARNING actor: dropping a message (bad_weights): shape of trunk.0.weight"
+    (logs / "actor-0.log").write_text(f"actor 0: waiting for a learner\n{dropped}\n\n")
+    (logs / "actor-1.log").write_text("")
+    note = stall_note(logs)
+    assert f"actor-0.log: {dropped}" in note
+    assert "actor-1.log: (nothing logged)" in note
+    assert "no actor log in" in stall_note(tmp_path / "empty")
+
+    checks = iter(range(6))
+    show_progress(
+        Progress(tmp_path), threading.Event(), lambda: next(checks) >= 5, True, lambda: note
+    )
+    assert capsys.readouterr().err.count("bad_weights") == 1
 
 
 @pytest.mark.parametrize("victim", list(VICTIMS))
