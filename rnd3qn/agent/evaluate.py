@@ -277,7 +277,7 @@ def run_episode_set(
 
 
 def evaluate(
-    model: Path,
+    model: Path | OnnxPolicy,
     stage: int | None,
     episodes: int | EpisodeSet = 100,
     worlds: int = 16,
@@ -289,14 +289,16 @@ def evaluate(
     first_goal: bool = False,
     **probes: Any,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
-    """Evaluate an exported model greedily on a fixed episode set: `episodes` episodes of
+    """Evaluate an exported model (a path, or one loaded already) greedily on a fixed episode
+    set: `episodes` episodes of
     `world` (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with
     `seed`, or the EpisodeSet given (world, seed and first_goal then come from it); optionally
     write the per-episode CSV. `stage` picks the reward profile (see `profile_stage`); `probes`
     are the sim-to-real keyword arguments of `run_episode_set`."""
     from rnd3qn.simulator.episodes import draw_episodes
 
-    policy = OnnxPolicy(model, expect_layout=None)  # policy_task checks it
+    # policy_task checks the layout
+    policy = model if isinstance(model, OnnxPolicy) else OnnxPolicy(model, expect_layout=None)
     if isinstance(episodes, EpisodeSet):
         if world is not None or first_goal:
             raise ValueError("an EpisodeSet brings its world and goals: drop world and first_goal")
@@ -309,7 +311,7 @@ def evaluate(
     profile = profile_stage(policy, chosen.world, stage)
     task = policy_task(policy, profile)
     if not np.array_equal(policy.action_table, task.action_table):
-        raise ValueError(f"{model}: its action table does not match its own task config")
+        raise ValueError(f"{policy.path}: its action table does not match its own task config")
 
     def act(states: np.ndarray) -> np.ndarray:
         return np.argmax(policy.q_values(states), axis=1)
@@ -317,4 +319,4 @@ def evaluate(
     done = run_episode_set(act, task, chosen, robot or policy.robot, worlds, **probes)
     if csv_path is not None:
         write_csv(done, csv_path)
-    return summarize(done, profile, str(model), chosen.world.name, chosen.seed), done
+    return summarize(done, profile, policy.path, chosen.world.name, chosen.seed), done

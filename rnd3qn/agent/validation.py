@@ -68,12 +68,12 @@ def score_families(cfg: ValidateConfig) -> list[FamilyScore]:
     from rnd3qn.agent.policy import OnnxPolicy
     from rnd3qn.simulator.world_generator import FAMILIES, is_ring, validation_world
 
-    robot = OnnxPolicy(cfg.model, expect_layout=None).robot
+    policy = OnnxPolicy(cfg.model, expect_layout=None)
     tallies: dict[str, Counter[str]] = {}
     for family in FAMILIES:
         for index in range(cfg.layouts):
-            world = validation_world(index, family, robot)
-            _, done = evaluate(cfg.model, None, cfg.episodes, cfg.parallel, cfg.seed, world=world)
+            world = validation_world(index, family, policy.robot)
+            _, done = evaluate(policy, None, cfg.episodes, cfg.parallel, cfg.seed, world=world)
             parts = [family]
             if family == "movers":
                 parts.append("movers: rings" if is_ring(world) else "movers: others")
