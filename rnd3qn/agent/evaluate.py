@@ -290,11 +290,10 @@ def evaluate(
     **probes: Any,
 ) -> tuple[EvalSummary, list[EvalEpisode]]:
     """Evaluate an exported model (a path, or one loaded already) greedily on a fixed episode
-    set: `episodes` episodes of
-    `world` (default: `stage`'s; a name or file `resolve_world` knows, or a World) drawn with
-    `seed`, or the EpisodeSet given (world, seed and first_goal then come from it); optionally
-    write the per-episode CSV. `stage` picks the reward profile (see `profile_stage`); `probes`
-    are the sim-to-real keyword arguments of `run_episode_set`."""
+    set: `episodes` episodes of `world` (default: `stage`'s; a name or file `resolve_world`
+    knows, or a World) drawn with `seed`, or the EpisodeSet given (world, seed and first_goal
+    then come from it); optionally write the per-episode CSV. `stage` picks the reward profile
+    (see `profile_stage`); `probes` are the sim-to-real keyword arguments of `run_episode_set`."""
     from rnd3qn.simulator.episodes import draw_episodes
 
     # policy_task checks the layout

@@ -563,7 +563,7 @@ def stall_note(logs: Path) -> str:
 def show_progress(
     progress: Progress,
     stop: threading.Event,
-    done: Any,
+    done: Callable[[], bool],
     quiet: bool,
     stalled: Callable[[], str | None],
 ) -> None:
