@@ -144,10 +144,15 @@ PRESET_TABLE: dict[str, Preset] = {
     # (docs/training.md, "Session 12"). The drive must be told: `rnd3qn drive --linear-speed 0.22`.
     "rnd3qn_deploy_fast": Preset(_RND3QN, ladder=False, task=_DEPLOY_FAST_TASK),
     "rnd3qn_deploy_wide_fast": Preset(_WIDE, ladder=False, task=_DEPLOY_FAST_TASK),
-    # rnd3qn_deploy without its temporal entries (no range changes, no previous action): what
-    # the temporal state is worth, measured against it (docs/results.md).
+    # rnd3qn_deploy and rnd3qn_deploy_wide_fast without their temporal entries (no range changes,
+    # no previous action): what the temporal state is worth, measured against it (docs/results.md).
     "rnd3qn_deploy_memoryless": Preset(
         _RND3QN, ladder=False, task={"pooling": "min_sector", "normalize_inputs": True}
+    ),
+    "rnd3qn_deploy_wide_fast_memoryless": Preset(
+        _WIDE,
+        ladder=False,
+        task={"pooling": "min_sector", "normalize_inputs": True, "linear_speed": 0.22},
     ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond

@@ -45,7 +45,7 @@ ROBOTS = "burger waffle_pi"
 PRESETS = (
     "dqn_sparse dqn double_dqn dueling_dqn d3qn nd3qn rnd3qn rnd3qn_deploy rnd3qn_deploy_stop "
     "rnd3qn_deploy_stop_h4 rnd3qn_deploy_wide rnd3qn_deploy_fast rnd3qn_deploy_wide_fast "
-    "rnd3qn_deploy_memoryless"
+    "rnd3qn_deploy_memoryless rnd3qn_deploy_wide_fast_memoryless"
 )
 
 
