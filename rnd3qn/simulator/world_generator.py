@@ -11,8 +11,7 @@
   uniformly from 0 to the robot's top speed (0.22 m/s Burger, 0.26 m/s Waffle Pi); one drawn
   slower than 5 mm/s stands still. Half of these layouts have a ring instead: 3-6 cylinders
   evenly spaced on one orbit around the spawn, turning together (people or trolleys circling
-  the robot), with gaps of at least `RING_GAP`, and the layout's goals on and around the ring
-  (`RING_GOAL_MARGIN`), so that most of its episodes meet it.
+  the robot), with gaps of at least `RING_GAP`.
 
 The four static families also get 0-3 movers patrolling a straight beat between two goal points
 (people down a corridor or across a room), drawn from a stream of their own after the layout, so
@@ -86,9 +85,6 @@ RING_GAP = 0.55
 """Narrowest gap between two neighbours of a ring of movers, m (a Waffle Pi is 0.31 m wide)."""
 PATROL_CLEARANCE = 0.35
 """Free floor a patrolling mover leaves on either side of it, m: a robot can pass it."""
-RING_GOAL_MARGIN = (0.2, 0.8)
-"""How far beyond a ring's outer edge its layout's goals reach, m (drawn uniformly): goals on
-and around the ring's path, so most episodes meet it, instead of across the whole arena."""
 
 _STREAM_KEY = 0x6E17  # keys the generator's rng apart from random_world's default_rng(seed)
 _LAYOUT_TRIES = 50
@@ -114,9 +110,6 @@ class _Layout:
     cylinders: list[Cylinder]
     movers: list[MovingCylinder]
     spawn: Pose2D
-    goal_area: tuple[float, float, float, float] | None = None
-    """Where goals are drawn (x min, x max, y min, y max; clipped to the arena), if not all of
-    the arena."""
 
 
 def _round(value: float) -> float:
@@ -382,12 +375,9 @@ def _mover(
     return MovingCylinder(radius, motion)
 
 
-def _ring(
-    rng: np.random.Generator, top_speed: float
-) -> tuple[list[MovingCylinder | Cylinder], tuple[float, float, float, float]]:
+def _ring(rng: np.random.Generator, top_speed: float) -> list[MovingCylinder | Cylinder]:
     """3-6 cylinders evenly spaced on one orbit, turning together at a rim speed from 0 to
-    `top_speed`, the spawn (the origin) inside the ring and clear of the cylinders' path; and
-    the goal area, a square about the ring reaching `RING_GOAL_MARGIN` beyond its outer edge."""
+    `top_speed`, the spawn (the origin) inside the ring and clear of the cylinders' path."""
     count = int(rng.integers(3, 7))
     radius = _round(rng.uniform(0.1, 0.2))
     lowest = max(0.6, (RING_GAP + 2 * radius) / (2 * math.sin(math.pi / count)))
@@ -409,9 +399,7 @@ def _ring(
             centre_xy = (_round(centre[0]), _round(centre[1]))
             motion = RotationMotion(centre_xy, xy, round(sign * speed / orbit, 4))
             cylinders.append(MovingCylinder(radius, motion))
-    half = orbit + radius + rng.uniform(*RING_GOAL_MARGIN)
-    area = (centre[0] - half, centre[0] + half, centre[1] - half, centre[1] + half)
-    return cylinders, area
+    return cylinders
 
 
 def _movers(rng: np.random.Generator, top_speed: float) -> _Layout:
@@ -421,9 +409,8 @@ def _movers(rng: np.random.Generator, top_speed: float) -> _Layout:
     )
     placed = _scattered(rng, size, shapes, min_gap=0.6)
     spawn = Pose2D(0.0, 0.0, _round(rng.uniform(-math.pi, math.pi)))
-    goal_area = None
     if rng.random() < 0.5:
-        moving, goal_area = _ring(rng, top_speed)
+        moving = _ring(rng, top_speed)
     else:
         moving = [
             _mover(rng, _inner(size), np.zeros(2), top_speed)
@@ -436,7 +423,6 @@ def _movers(rng: np.random.Generator, top_speed: float) -> _Layout:
         + [m for m in moving if isinstance(m, Cylinder)],
         [m for m in moving if isinstance(m, MovingCylinder)],
         spawn,
-        goal_area,
     )
 
 
@@ -488,13 +474,7 @@ def _assemble(name: str, layout: _Layout, rng: np.random.Generator) -> World | N
     obstacles = (*boxes, *layout.cylinders)
     try:
         goals = arena_goals(
-            _inner(layout.size),
-            spawn,
-            obstacles,
-            GOAL_CLEARANCE,
-            MIN_GOAL_SEPARATION,
-            rng,
-            region=layout.goal_area,
+            _inner(layout.size), spawn, obstacles, GOAL_CLEARANCE, MIN_GOAL_SEPARATION, rng
         )
         world = World(
             name=name,

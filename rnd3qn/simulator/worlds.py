@@ -1033,24 +1033,16 @@ def arena_goals(
     clearance: float,
     min_separation: float,
     rng: np.random.Generator,
-    region: tuple[float, float, float, float] | None = None,
 ) -> GridGoals:
-    """Grid goals over an arena centred on the origin whose inside reaches +-`inner` (x, y),
-    or over the part of it inside `region` (x min, x max, y min, y max): rounded inwards to the
-    0.1 m grid (walls kept off by `clearance`), the 0.8 m square around the spawn excluded, the
-    first goal drawn from the pool with `rng`."""
+    """Grid goals over an arena centred on the origin whose inside reaches +-`inner` (x, y):
+    the inside rounded inwards to the 0.1 m grid (walls kept off by `clearance`), the 0.8 m
+    square around the spawn excluded, the first goal drawn from the pool with `rng`."""
     half = np.floor(np.asarray(inner, dtype=float) * 10) / 10
-    xmin, xmax, ymin, ymax = -half[0], half[0], -half[1], half[1]
-    if region is not None:  # its edges rounded inwards to the grid as well
-        xmin = max(xmin, math.ceil(region[0] * 10 - 1e-9) / 10)
-        xmax = min(xmax, math.floor(region[1] * 10 + 1e-9) / 10)
-        ymin = max(ymin, math.ceil(region[2] * 10 - 1e-9) / 10)
-        ymax = min(ymax, math.floor(region[3] * 10 + 1e-9) / 10)
     grid = {
-        "xmin": float(xmin),
-        "xmax": float(xmax),
-        "ymin": float(ymin),
-        "ymax": float(ymax),
+        "xmin": -half[0],
+        "xmax": half[0],
+        "ymin": -half[1],
+        "ymax": half[1],
         "step": 0.1,
         "exclude_squares": ((spawn.x, spawn.y),),
         "clearance": clearance,

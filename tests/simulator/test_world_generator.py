@@ -19,7 +19,6 @@ from rnd3qn.simulator.world_generator import (
     PATROL_CLEARANCE,
     REACH_RADIUS,
     RING_GAP,
-    RING_GOAL_MARGIN,
     check_family_cycle,
     generated_world,
     is_evaluation_world,
@@ -147,26 +146,6 @@ def test_half_the_movers_layouts_are_rings_the_robot_can_leave() -> None:
         # The spawn (the origin) is inside the ring and off the cylinders' path.
         assert math.hypot(*centre) <= orbit - radius - 0.45 + 2e-3
     assert 20 <= rings <= 40  # 100 of seeds 0-199
-
-
-def test_a_ring_layouts_goals_lie_on_and_around_the_ring() -> None:
-    """Goals within RING_GOAL_MARGIN of the ring's outer edge, inside it and beyond it, so most
-    episodes meet the ring; the other movers layouts keep goals across the whole arena."""
-    beyond = []
-    for seed in range(40):
-        world = generated_world(seed, family="movers")
-        points = world.goals.candidates
-        if not is_ring(world):  # goals up to the walls (0.15 m thick, goals 0.3 m off them)
-            assert points.max(axis=0) == pytest.approx(np.array(world.bounds[1::2]) - 0.5, abs=0.1)
-            continue
-        motion = world.movers[0].motion
-        edge = motion.radius + world.movers[0].radius
-        offset = np.abs(points - np.array(motion.center)).max(axis=1)
-        assert offset.max() <= edge + RING_GOAL_MARGIN[1] + 1e-6
-        distance = np.linalg.norm(points - np.array(motion.center), axis=1)
-        assert (distance < motion.radius).any() and (distance > edge).any()
-        beyond.append(float(offset.max() - edge))
-    assert min(beyond) >= RING_GOAL_MARGIN[0] - 0.1  # (the grid's 0.1 m step)
 
 
 def test_static_families_get_patrols_a_robot_can_pass_and_keep_their_layout(
