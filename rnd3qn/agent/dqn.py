@@ -102,10 +102,13 @@ _DEPLOY_TASK = {
 """The task of rnd3qn_deploy, which its variants extend."""
 _DEPLOY_FAST_TASK = {**_DEPLOY_TASK, "linear_speed": 0.22}
 """The deploy task at the Burger's top speed (rnd3qn_deploy_fast and its wide twin)."""
-_MEMORYLESS_TASK = {
-    k: v for k, v in _DEPLOY_TASK.items() if k not in ("history", "previous_action")
-}
-"""The deploy task without its temporal entries (the memoryless presets)."""
+
+
+def _memoryless(task: dict[str, Any]) -> dict[str, Any]:
+    """`task` without its temporal entries (the memoryless presets)."""
+    return {k: v for k, v in task.items() if k not in ("history", "previous_action")}
+
+
 _WIDE = {**_RND3QN, "trunk": (256, 256), "advantage_hidden": (128,), "value_hidden": (64,)}
 """RND3QN's switches with two shared layers of 256 and branches of 128 and 64."""
 
@@ -150,9 +153,9 @@ PRESET_TABLE: dict[str, Preset] = {
     "rnd3qn_deploy_wide_fast": Preset(_WIDE, ladder=False, task=_DEPLOY_FAST_TASK),
     # rnd3qn_deploy and rnd3qn_deploy_wide_fast without their temporal entries (no range changes,
     # no previous action): what the temporal state is worth, measured against it (docs/results.md).
-    "rnd3qn_deploy_memoryless": Preset(_RND3QN, ladder=False, task=_MEMORYLESS_TASK),
+    "rnd3qn_deploy_memoryless": Preset(_RND3QN, ladder=False, task=_memoryless(_DEPLOY_TASK)),
     "rnd3qn_deploy_wide_fast_memoryless": Preset(
-        _WIDE, ladder=False, task={**_MEMORYLESS_TASK, "linear_speed": 0.22}
+        _WIDE, ladder=False, task=_memoryless(_DEPLOY_FAST_TASK)
     ),
 }
 """Every preset by name, the ladder from the weakest (DQN') to RND3QN first, then those beyond
