@@ -26,6 +26,7 @@ batch) with BARN's success rule; `--jobs` processes split the worlds, with ident
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import multiprocessing
 import os
@@ -100,8 +101,9 @@ def barn_folder(directory: Path, cache: Path | None = None) -> Path:
             "with barn-*.tar.xz"
         )
     archive = archives[0]
-    stat = archive.stat()
-    target = (cache or _cache_root()) / f"{archive.name}-{stat.st_size}-{stat.st_mtime_ns}"
+    # Keyed by content, not by mtime: a fresh copy of the same archive reuses its extraction.
+    digest = hashlib.sha256(archive.read_bytes()).hexdigest()[:16]
+    target = (cache or _cache_root()) / f"{archive.name}-{digest}"
     worlds = target / "jackal_helper" / "worlds" / "BARN"
     if not (worlds / "path_files").is_dir():
         target.parent.mkdir(parents=True, exist_ok=True)
@@ -111,10 +113,11 @@ def barn_folder(directory: Path, cache: Path | None = None) -> Path:
             with tarfile.open(archive) as tar:
                 tar.extractall(scratch, filter="data")
             os.replace(scratch, target)
-        except FileExistsError:
-            pass  # another process finished first
         except (tarfile.TarError, OSError) as err:
-            raise ValueError(f"{archive}: cannot extract: {err}") from None
+            # Renaming onto a folder another process filled first fails (ENOTEMPTY on Linux,
+            # EEXIST elsewhere); its extraction is as good as ours.
+            if not (worlds / "path_files").is_dir():
+                raise ValueError(f"{archive}: cannot extract: {err}") from None
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
     return worlds

@@ -6,6 +6,7 @@ import csv
 import dataclasses
 import json
 import math
+import os
 from collections.abc import Callable
 from pathlib import Path
 
@@ -73,6 +74,37 @@ def test_archive_is_extracted_once_into_the_cache(barn: Path, tmp_path: Path) ->
     assert barn_folder(barn.parents[2]) == barn
     with pytest.raises(ValueError, match="neither a BARN folder"):
         barn_folder(tmp_path)
+
+
+def test_a_fresh_copy_of_the_archive_reuses_its_extraction(barn: Path, tmp_path: Path) -> None:
+    # CI and every new session copy ../shared anew: same bytes, a new mtime.
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    archive = next(barn_dir().glob("barn*.tar.xz"))
+    (copy / archive.name).write_bytes(archive.read_bytes())
+    assert barn_folder(copy, cache=barn.parents[3]) == barn
+
+
+def test_an_extraction_another_process_finished_first_is_used(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    cache = tmp_path / "cache"
+    first = barn_folder(barn_dir(), cache=cache)
+    marker = first / "path_files" / "path_0.npy"
+    stamp = marker.stat().st_mtime_ns
+    target = first.parents[2]
+    moved = tmp_path / "other"
+    target.rename(moved)
+    rename = os.replace
+
+    def lose_the_race(src: str | Path, dst: str | Path) -> None:
+        moved.rename(target)  # the other process's rename lands between our check and ours
+        rename(src, dst)  # the kernel's own ENOTEMPTY
+
+    monkeypatch.setattr("rnd3qn.agent.barn.os.replace", lose_the_race)
+    assert barn_folder(barn_dir(), cache=cache) == first
+    assert marker.stat().st_mtime_ns == stamp
+    assert [p.name for p in cache.iterdir()] == [target.name]  # no scratch folder left
 
 
 def test_case_places_start_and_goal_and_scales_time(barn: Path) -> None:
