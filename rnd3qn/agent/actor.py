@@ -95,6 +95,8 @@ class LocalSim:
         layout_every: int = 0,
         layout_stride: int = 1,
         families: tuple[str, ...] = (),
+        warmup_families: tuple[str, ...] = (),
+        warmup_decisions: int = 0,
         task: TaskConfig | None = None,
     ) -> None:
         from rnd3qn.simulator.batch import lockstep_batch
@@ -111,6 +113,8 @@ class LocalSim:
             layout_every=layout_every,
             layout_stride=layout_stride,
             families=families,
+            warmup_families=warmup_families,
+            warmup_decisions=warmup_decisions,
             # The task's rays (`sim --lockstep --dense-lidar` for a 'min_sector' task).
             lidar=None if task is None else LidarConfig.for_task(task),
         )

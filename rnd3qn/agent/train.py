@@ -80,6 +80,13 @@ class SimOptions:
     """With --world generated[:SEED]: the families every sim's layouts cycle through, in order
     (name a family twice to give it twice the layouts; default: field, corridors, rooms,
     office, movers once each)."""
+    warmup_families: tuple[str, ...] = ()
+    """With --world generated[:SEED]: the families the layouts cycle through first, for the
+    first --sim.warmup-steps env steps (a curriculum, e.g. movers then the whole cycle;
+    docs/training.md, "Session 16")."""
+    warmup_steps: int = 0
+    """Env steps on --sim.warmup-families before --sim.families, split evenly between the sims
+    (each moves on after its share of decisions; a resumed or restarted sim starts over)."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lidar faults and action latency the policy trains under (default: none)."""
 
@@ -145,9 +152,16 @@ class TrainConfig:
             training_world(self.world, self.robot)  # ValueError: unknown or held out
         if self.sim.layout_every < 0:
             raise ValueError(f"--sim.layout-every must be >= 0, got {self.sim.layout_every}")
-        from rnd3qn.simulator.world_generator import check_family_cycle
+        from rnd3qn.simulator.world_generator import check_family_cycle, check_warmup
 
         check_family_cycle(self.world, self.sim.families, "--sim.families")
+        check_warmup(
+            self.world,
+            self.sim.warmup_families,
+            self.sim.warmup_steps,
+            self.sim.layout_every,
+            ("--sim.warmup-families", "--sim.warmup-steps", "--sim.layout-every"),
+        )
         self.sim.faults.validate()
         self.algo.validate()
         if self.steps is None and self.minutes is None:
@@ -222,6 +236,8 @@ class TrainConfig:
             "layout_every": self.sim.layout_every if self.generated else 0,
             "layout_stride": self.sims,
             "families": self.sim.families,
+            "warmup_families": self.sim.warmup_families,
+            "warmup_decisions": -(-self.sim.warmup_steps // self.sims),
         }
 
     def eval_world(self) -> str | None:
@@ -470,6 +486,8 @@ def sim_summary(cfg: TrainConfig) -> dict[str, Any]:
         "sim_worlds": [cfg.sim_world(i) for i in range(cfg.sims)],
         "layout_every": cfg.sim.layout_every if cfg.generated else 0,
         "families": list(cfg.sim.families),
+        "warmup_families": list(cfg.sim.warmup_families),
+        "warmup_steps": cfg.sim.warmup_steps,
         "faults": dataclasses.asdict(cfg.sim.faults),
     }
 
@@ -510,6 +528,11 @@ def child_args(cfg: TrainConfig, run_dir: Path, endpoint: str) -> dict[str, list
             "--layout-every", str(options["layout_every"]),
             "--layout-stride", str(options["layout_stride"]), *faults,
             *(["--families", *options["families"]] if options["families"] else []),
+            *(
+                ["--warmup-families", *options["warmup_families"],
+                 "--warmup-decisions", str(options["warmup_decisions"])]
+                if options["warmup_families"] else []
+            ),
             *(["--dense-lidar"] if dense else []), *zenoh,
         ]  # fmt: skip
         children[f"actor-{i}"] = [

@@ -58,6 +58,11 @@ class SimConfig:
     """Lockstep mode, generated world: the families its layouts cycle through, in order (a
     family named twice gets twice the layouts; default: each of field, corridors, rooms,
     office, movers once)."""
+    warmup_families: tuple[str, ...] = ()
+    """Lockstep mode, generated world: the families its layouts cycle through first, until it
+    has made --warmup-decisions decisions (then --families')."""
+    warmup_decisions: int = 0
+    """Lockstep mode: decisions (over all its worlds) on --warmup-families before --families."""
     faults: SensorFaults = dataclasses.field(default_factory=SensorFaults)
     """Lockstep mode: lidar faults and action latency (default: none)."""
     dense_lidar: bool = False
@@ -93,9 +98,16 @@ class SimConfig:
         self.resolved_world()  # ValueError naming what --world accepts
         if self.layout_every < 0 or self.layout_stride < 1:
             raise ValueError("--layout-every must be >= 0 and --layout-stride >= 1")
-        from rnd3qn.simulator.world_generator import check_family_cycle
+        from rnd3qn.simulator.world_generator import check_family_cycle, check_warmup
 
         check_family_cycle(self.world, self.families, "--families")
+        check_warmup(
+            self.world,
+            self.warmup_families,
+            self.warmup_decisions,
+            self.layout_every,
+            ("--warmup-families", "--warmup-decisions", "--layout-every"),
+        )
         self.faults.validate()
         if self.realtime and self.faults.active:
             raise ValueError("--faults.* apply to --lockstep only: drop them")
@@ -183,11 +195,13 @@ def serve(cfg: SimConfig) -> int:
                 layout_every=cfg.layout_every,
                 layout_stride=cfg.layout_stride,
                 families=cfg.families,
+                warmup_families=cfg.warmup_families,
+                warmup_decisions=cfg.warmup_decisions,
                 lidar=LidarConfig.for_task(task),
             )
             LockstepSim(node, sim, cfg.sim_id, info)
             print(
-                f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds of {describe(world)}, "
+                f"sim {cfg.sim_id}: lockstep, {cfg.worlds} worlds, world 0 {describe(sim.world)}, "
                 f"robot {cfg.robot}, namespace {node.keys.ns}",
                 flush=True,
             )

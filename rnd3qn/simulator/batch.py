@@ -127,6 +127,8 @@ class BatchWorld:
         self.layout_every = layout_every
         self.layout_switches = 0
         """Times a world moved on to the next layout of ``layouts``."""
+        self.decisions = 0
+        """Decisions the worlds have been stepped through since construction (all worlds)."""
         self._capacity = layout_capacity if layouts is not None else None
         self._layout_age = np.zeros(self.num_worlds, dtype=np.int64)
         self._odom = WheelOdometry(
@@ -287,6 +289,7 @@ class BatchWorld:
             ids = np.flatnonzero(run)
             self._advance(ids, ids, v[ids], omega[ids])
         self._layout_age[run] += 1
+        self.decisions += int(run.sum())
         if reset.any():
             switch = self._switch_layouts(reset)
             self._reset_worlds(reset)
@@ -510,6 +513,8 @@ def lockstep_batch(
     layout_every: int = 0,
     layout_stride: int = 1,
     families: tuple[str, ...] = (),
+    warmup_families: tuple[str, ...] = (),
+    warmup_decisions: int = 0,
     lidar: LidarConfig | None = None,
 ) -> BatchWorld:
     """The worlds `rnd3qn sim --lockstep` serves and the in-process `LocalSim` steps: `world`
@@ -517,7 +522,8 @@ def lockstep_batch(
     generated world and `layout_every` > 0, each world runs its own layout of the sequence
     (seed, seed + stride, + 2 * stride, ...) and moves on to the next one at its first reset
     after `layout_every` decisions in it (0: every world keeps the first), their families
-    cycling through `families` (default: each of `world_generator.FAMILIES` once)."""
+    cycling through `families` (default: each of `world_generator.FAMILIES` once), or through
+    `warmup_families` until the batch has made `warmup_decisions` decisions."""
     from rnd3qn.simulator.world_generator import (
         CAPACITY,
         FAMILIES,
@@ -533,12 +539,18 @@ def lockstep_batch(
     if generated is not None:
         first_seed, family = generated
         layouts = layout_sequence(
-            first_seed or 0, robot, family, stride=layout_stride, families=families or FAMILIES
+            first_seed or 0,
+            robot,
+            family,
+            stride=layout_stride,
+            families=families or FAMILIES,
+            warmup=warmup_families,
+            warmup_decisions=warmup_decisions,
         )
         first = next(layouts)
     else:
         first = stage_world(stage) if world is None else world_by_name(world, robot)
-    return BatchWorld(
+    batch = BatchWorld(
         first,
         robot,
         num_worlds,
@@ -550,3 +562,6 @@ def lockstep_batch(
         layout_every=layout_every,
         layout_capacity=CAPACITY,
     )
+    if layouts is not None:
+        layouts.clock = lambda: batch.decisions
+    return batch

@@ -19,7 +19,7 @@ the static layout of a seed is what it was without them.
 
 The family is ``FAMILIES[seed % 5]`` unless named, so consecutive seeds cycle through all five;
 `layout_sequence`, what a training sim runs, can take another cycle (a family named twice gets
-twice the layouts).
+twice the layouts), and a warmup cycle that runs first, for a number of the sim's decisions.
 Every layout is checked before it is returned: the goal grid (0.3 m clear of obstacles, outside
 the 0.8 m square around the spawn) must be connected to the spawn for a disc of
 `REACH_RADIUS`; a layout that fails is drawn again from the same stream.
@@ -37,7 +37,6 @@ way from streams of their own and named ``validation:FAMILY:INDEX``, which no tr
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import math
 import re
 from collections.abc import Callable, Iterator
@@ -634,6 +633,43 @@ def training_world(name_or_path: str, robot: str = "waffle_pi") -> World:
     return world
 
 
+class LayoutStream(Iterator[World]):
+    """Generated worlds of seeds base_seed + offset, + offset + stride, ... without end (what
+    `layout_sequence` returns). The k-th world's family is `family`, else
+    ``cycle[(base_seed + offset + k) % len(cycle)]``, where `cycle` is `warmup` while `clock()`
+    (the decisions its sim has run; the sim sets it) is under `warmup_decisions`, and
+    `families` from then on: a curriculum that starts on some families and moves on to others
+    at a number of decisions, the same in every run of a seed."""
+
+    def __init__(
+        self,
+        base_seed: int,
+        robot: str = "waffle_pi",
+        family: str | None = None,
+        offset: int = 0,
+        stride: int = 1,
+        families: tuple[str, ...] = FAMILIES,
+        warmup: tuple[str, ...] = (),
+        warmup_decisions: int = 0,
+    ) -> None:
+        self._first = base_seed + offset
+        self._robot, self._family, self._stride = robot, family, stride
+        self._families = check_families(families)
+        self._warmup = check_families(warmup) if warmup else ()
+        self._warmup_decisions = warmup_decisions
+        self._k = 0
+        self.clock: Callable[[], int] = lambda: 0
+        """The decisions the sim running these layouts has made (`BatchWorld.decisions`)."""
+
+    def __next__(self) -> World:
+        warming = self._warmup and self.clock() < self._warmup_decisions
+        cycle = self._warmup if warming else self._families
+        kind = self._family or cycle[(self._first + self._k) % len(cycle)]
+        world = generated_world(self._first + self._k * self._stride, self._robot, kind)
+        self._k += 1
+        return world
+
+
 def layout_sequence(
     base_seed: int,
     robot: str = "waffle_pi",
@@ -641,16 +677,15 @@ def layout_sequence(
     offset: int = 0,
     stride: int = 1,
     families: tuple[str, ...] = FAMILIES,
-) -> Iterator[World]:
-    """Generated worlds of seeds base_seed + offset, + offset + stride, ... without end: sim i
-    of n takes offset i and stride n, so parallel sims never share a layout. The k-th world's
-    family is `family`, else ``families[(base_seed + offset + k) % len(families)]``: a family
-    named twice gets twice the layouts, and every sim goes through the whole cycle whatever the
-    stride."""
-    cycle = check_families(families)
-    for k in itertools.count():
-        kind = family or cycle[(base_seed + offset + k) % len(cycle)]
-        yield generated_world(base_seed + offset + k * stride, robot, kind)
+    warmup: tuple[str, ...] = (),
+    warmup_decisions: int = 0,
+) -> LayoutStream:
+    """The layouts a sim runs (`LayoutStream`): sim i of n takes offset i and stride n, so
+    parallel sims never share a layout; a family named twice gets twice the layouts, and every
+    sim goes through the whole cycle whatever the stride."""
+    return LayoutStream(
+        base_seed, robot, family, offset, stride, families, warmup, warmup_decisions
+    )
 
 
 def check_families(families: tuple[str, ...]) -> tuple[str, ...]:
@@ -679,6 +714,28 @@ def check_family_cycle(world: str | None, families: tuple[str, ...], flag: str) 
             f"{flag} cycles the families of generated layouts: give --world generated or "
             f"generated:SEED (not a stage, a world file or generated:FAMILY:SEED), got {world}"
         )
+
+
+def check_warmup(
+    world: str | None,
+    families: tuple[str, ...],
+    amount: int,
+    layout_every: int,
+    flags: tuple[str, str, str],
+) -> None:
+    """ValueError unless a warmup (`families` for the first `amount` decisions or env steps;
+    its options, then the layout period's, in `flags`) is valid for `world`: none at all, or
+    both given, on a generated world whose layouts change (`layout_every` > 0)."""
+    if amount < 0:
+        raise ValueError(f"{flags[1]} must be >= 0, got {amount}")
+    if bool(families) != bool(amount):
+        raise ValueError(
+            f"{flags[0]} and {flags[1]} go together: the families to start on and for how "
+            f"long (got {' '.join(families) or 'no families'} and {amount})"
+        )
+    check_family_cycle(world, families, flags[0])
+    if families and layout_every < 1:
+        raise ValueError(f"{flags[0]} needs layouts that change: {flags[2]} must be >= 1")
 
 
 def world_by_name(name_or_path: str, robot: str = "waffle_pi") -> World:

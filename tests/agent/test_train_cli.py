@@ -376,6 +376,14 @@ def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path:
     children = child_args(cycled, tmp_path, "tcp/127.0.0.1:7447")
     sim_1 = parse(SimConfig, children["sim-1"][1:], "rnd3qn sim", "")
     assert sim_1.families == ("movers", "field") and sim_1.world == "generated:1"
+    # A warmup: each sim makes its share of the warmup steps on the warmup families.
+    warm = TrainConfig(
+        world="generated", sims=2, sim=SimOptions(warmup_families=("movers",), warmup_steps=1001)
+    )
+    children = child_args(warm, tmp_path, "tcp/127.0.0.1:7447")
+    sims = [parse(SimConfig, children[f"sim-{i}"][1:], "rnd3qn sim", "") for i in range(2)]
+    assert all(s.warmup_families == ("movers",) and s.warmup_decisions == 501 for s in sims)
+    assert all(s.families == () for s in sims)
     assert parse(ActConfig, children["actor-0"][1:], "rnd3qn act", "").stage == 4
     assert parse(LearnConfig, children["learner"][1:], "rnd3qn learn", "").stage == 4
     # A stage world trains as that stage, with its own profile.
@@ -393,6 +401,23 @@ def test_generated_world_children_get_their_own_layouts_and_the_faults(tmp_path:
         (["--sim.layout-every", "-1"], "--sim.layout-every must be >= 0"),
         (["--world", "generated", "--sim.families", "hall"], "--sim.families: families must"),
         (["--stage", "2", "--sim.families", "movers"], "--sim.families cycles the families"),
+        (
+            ["--world", "generated", "--sim.warmup-families", "movers"],
+            "--sim.warmup-families and --sim.warmup-steps go together",
+        ),
+        (
+            [
+                "--world",
+                "generated",
+                "--sim.warmup-families",
+                "movers",
+                "--sim.warmup-steps",
+                "9",
+                "--sim.layout-every",
+                "0",
+            ],
+            "--sim.layout-every must be >= 1",
+        ),
     ],
 )
 def test_bad_world_and_fault_options_are_rejected(args: list[str], message: str) -> None:

@@ -207,6 +207,26 @@ def test_a_world_moves_to_its_next_layout_only_at_a_reset_after_layout_every() -
     np.testing.assert_array_equal(same.goal, sensed.goal)
 
 
+def test_a_warmup_cycle_runs_until_the_batch_has_made_its_decisions() -> None:
+    sim = lockstep_batch(
+        "generated:0", 4, "waffle_pi", 4, seed=2, threads=1, layout_every=2,
+        families=("field",), warmup_families=("movers",), warmup_decisions=10, lidar=_EXACT,
+    )  # fmt: skip
+    sim.reset()
+    everyone = np.ones(4, dtype=bool)
+    families = []
+    for _ in range(4):  # two decisions a layout, then every world resets onto its next
+        sim.step(0.1, 0.0)
+        sim.step(0.1, 0.0)
+        sim.step(0.0, 0.0, reset=everyone)
+        families.append({w.name.split(":")[1] for w in sim.worlds})
+    assert sim.decisions == 32  # the resets' decisions do not count: nothing was stepped
+    # 8 decisions done at the first switch, 16 at the second: movers until 10, field from then.
+    assert families == [{"movers"}, {"field"}, {"field"}, {"field"}]
+    seeds = [int(w.name.split(":")[2]) for w in sim.worlds]
+    assert seeds == [16, 17, 18, 19]  # one seed stream across both cycles: no layout twice
+
+
 def test_a_layout_beyond_the_capacity_fails_clearly() -> None:
     with pytest.raises(ValueError, match="more than the capacity of 3 and 0"):
         BatchWorld(

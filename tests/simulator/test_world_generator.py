@@ -20,6 +20,7 @@ from rnd3qn.simulator.world_generator import (
     REACH_RADIUS,
     RING_GAP,
     check_family_cycle,
+    check_warmup,
     generated_world,
     is_evaluation_world,
     is_ring,
@@ -242,6 +243,29 @@ def test_every_sim_goes_through_the_whole_family_cycle_whatever_its_stride() -> 
         next(layout_sequence(0, families=("field", "castle")))
     with pytest.raises(ValueError, match="got none"):
         next(layout_sequence(0, families=()))
+
+
+def test_a_warmup_cycle_gives_way_to_the_families_at_its_decisions() -> None:
+    stream = layout_sequence(0, stride=2, families=("field",), warmup=("movers",),
+                             warmup_decisions=100)  # fmt: skip
+    decisions = 0
+    stream.clock = lambda: decisions
+    first = [next(stream).name for _ in range(2)]
+    decisions = 100
+    later = [next(stream).name for _ in range(2)]
+    assert first == ["generated:movers:0", "generated:movers:2"]
+    assert later == ["generated:field:4", "generated:field:6"]
+    for args, message in [
+        ((("movers",), 0, 500), "go together"),
+        (((), 1000, 500), "go together"),
+        ((("movers",), -1, 500), "must be >= 0"),
+        ((("castle",), 1000, 500), "families must name"),
+        ((("movers",), 1000, 0), "needs layouts that change"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            check_warmup("generated", *args, ("--w", "--n", "--every"))  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="cycles the families of generated layouts"):
+        check_warmup("stage2", ("movers",), 1000, 500, ("--w", "--n", "--every"))
 
 
 def test_validation_layouts_are_their_own_and_cannot_be_trained_on() -> None:
