@@ -234,16 +234,20 @@ def test_wheels_integrate_and_imu_follows(emulator: OpenCREmulator, client: Open
     connect(client, emulator)
     client.set_velocity(0.1, 0.5)
     time.sleep(3 * CYCLE_S)
-    start, t0 = client.poll(), time.monotonic()
+    start = client.poll()
     for _ in range(5):
         client.heartbeat()
         time.sleep(0.1)
-    end, t1 = client.poll(), time.monotonic()
+    end = client.poll()
     units = expected_units(0.1, 0.5, 0.160)
+    # Over the board's own clock: a poll answered late on a loaded machine reads a table
+    # refreshed before it, so the host's clock would not span what the ticks did.
+    elapsed_s = (end.millis - start.millis) / 1000.0
+    assert elapsed_s > 0.3
     for i in range(2):
         ticks_per_s = units[i] * 0.229 / 60 * 4096
         assert end.present_position[i] - start.present_position[i] == pytest.approx(
-            ticks_per_s * (t1 - t0), rel=0.15
+            ticks_per_s * elapsed_s, rel=0.02, abs=2
         )
     rim = [u * 0.229 * 2 * math.pi / 60 * 0.033 for u in units]
     assert end.imu_angular_velocity[2] == pytest.approx((rim[1] - rim[0]) / 0.160, rel=1e-4)
