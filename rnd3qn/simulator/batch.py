@@ -527,7 +527,7 @@ def lockstep_batch(
     from rnd3qn.simulator.world_generator import (
         CAPACITY,
         FAMILIES,
-        layout_sequence,
+        LayoutSequence,
         parse_generated,
         world_by_name,
     )
@@ -538,7 +538,7 @@ def lockstep_batch(
     layouts = None
     if generated is not None:
         first_seed, family = generated
-        layouts = layout_sequence(
+        layouts = LayoutSequence(
             first_seed or 0,
             robot,
             family,

@@ -18,7 +18,7 @@ The four static families also get 0-3 movers patrolling a straight beat between 
 the static layout of a seed is what it was without them.
 
 The family is ``FAMILIES[seed % 5]`` unless named, so consecutive seeds cycle through all five;
-`layout_sequence`, what a training sim runs, can take another cycle (a family named twice gets
+`LayoutSequence`, what a training sim runs, can take another cycle (a family named twice gets
 twice the layouts), and a warmup cycle that runs first, for a number of the sim's decisions.
 Every layout is checked before it is returned: the goal grid (0.3 m clear of obstacles, outside
 the 0.8 m square around the spawn) must be connected to the spawn for a disc of
@@ -633,13 +633,14 @@ def training_world(name_or_path: str, robot: str = "waffle_pi") -> World:
     return world
 
 
-class LayoutStream(Iterator[World]):
-    """Generated worlds of seeds base_seed + offset, + offset + stride, ... without end (what
-    `layout_sequence` returns). The k-th world's family is `family`, else
-    ``cycle[(base_seed + offset + k) % len(cycle)]``, where `cycle` is `warmup` while `clock()`
-    (the decisions its sim has run; the sim sets it) is under `warmup_decisions`, and
-    `families` from then on: a curriculum that starts on some families and moves on to others
-    at a number of decisions, the same in every run of a seed."""
+class LayoutSequence(Iterator[World]):
+    """The layouts a sim runs: generated worlds of seeds base_seed + offset, + offset + stride,
+    ... without end (sim i of n takes offset i and stride n, so parallel sims never share a
+    layout). The k-th world's family is `family`, else ``cycle[(base_seed + offset + k) %
+    len(cycle)]``: a family named twice gets twice the layouts, and every sim goes through the
+    whole cycle whatever the stride. `cycle` is `warmup` while `clock()` (the decisions its sim
+    has run; the sim sets it) is under `warmup_decisions`, and `families` from then on: a
+    curriculum that moves on at a number of decisions, the same in every run of a seed."""
 
     def __init__(
         self,
@@ -668,24 +669,6 @@ class LayoutStream(Iterator[World]):
         world = generated_world(self._first + self._k * self._stride, self._robot, kind)
         self._k += 1
         return world
-
-
-def layout_sequence(
-    base_seed: int,
-    robot: str = "waffle_pi",
-    family: str | None = None,
-    offset: int = 0,
-    stride: int = 1,
-    families: tuple[str, ...] = FAMILIES,
-    warmup: tuple[str, ...] = (),
-    warmup_decisions: int = 0,
-) -> LayoutStream:
-    """The layouts a sim runs (`LayoutStream`): sim i of n takes offset i and stride n, so
-    parallel sims never share a layout; a family named twice gets twice the layouts, and every
-    sim goes through the whole cycle whatever the stride."""
-    return LayoutStream(
-        base_seed, robot, family, offset, stride, families, warmup, warmup_decisions
-    )
 
 
 def check_families(families: tuple[str, ...]) -> tuple[str, ...]:

@@ -19,12 +19,12 @@ from rnd3qn.simulator.world_generator import (
     PATROL_CLEARANCE,
     REACH_RADIUS,
     RING_GAP,
+    LayoutSequence,
     check_family_cycle,
     check_warmup,
     generated_world,
     is_evaluation_world,
     is_ring,
-    layout_sequence,
     parse_generated,
     reachable,
     training_world,
@@ -219,34 +219,34 @@ def test_generated_names_parse() -> None:
 
 
 def test_layout_sequence_strides_apart() -> None:
-    first = [w.name for w in itertools.islice(layout_sequence(10, stride=2), 3)]
-    second = [w.name for w in itertools.islice(layout_sequence(11, stride=2), 3)]
+    first = [w.name for w in itertools.islice(LayoutSequence(10, stride=2), 3)]
+    second = [w.name for w in itertools.islice(LayoutSequence(11, stride=2), 3)]
     assert [n.rsplit(":", 1)[1] for n in first] == ["10", "12", "14"]
     assert not set(first) & set(second)
-    fixed = itertools.islice(layout_sequence(0, family="corridors"), 3)
+    fixed = itertools.islice(LayoutSequence(0, family="corridors"), 3)
     assert [w.name for w in fixed] == [f"generated:corridors:{k}" for k in range(3)]
 
 
 def test_every_sim_goes_through_the_whole_family_cycle_whatever_its_stride() -> None:
     # The default cycle: each family once, whatever the stride (by seed % 5, seeds 3, 8, 13,
     # ... would all be office).
-    names = [w.name for w in itertools.islice(layout_sequence(3, stride=5), 5)]
+    names = [w.name for w in itertools.islice(LayoutSequence(3, stride=5), 5)]
     assert [n.split(":")[1] for n in names] == [*FAMILIES[3:], *FAMILIES[:3]]
     assert [int(n.split(":")[2]) for n in names] == [3, 8, 13, 18, 23]
     # A cycle naming movers twice gives movers half the layouts, and a sim of a two-sim run
     # (stride 2) sees all of it although the cycle's length is even.
     cycle = ("movers", "corridors", "movers", "field")
-    worlds = list(itertools.islice(layout_sequence(1, stride=2, families=cycle), 8))
+    worlds = list(itertools.islice(LayoutSequence(1, stride=2, families=cycle), 8))
     assert [w.name.split(":")[1] for w in worlds] == [*cycle[1:], *cycle, cycle[0]]
     assert worlds[0] == generated_world(1, family="corridors")
     with pytest.raises(ValueError, match="families must name at least one of field"):
-        next(layout_sequence(0, families=("field", "castle")))
+        next(LayoutSequence(0, families=("field", "castle")))
     with pytest.raises(ValueError, match="got none"):
-        next(layout_sequence(0, families=()))
+        next(LayoutSequence(0, families=()))
 
 
 def test_a_warmup_cycle_gives_way_to_the_families_at_its_decisions() -> None:
-    stream = layout_sequence(0, stride=2, families=("field",), warmup=("movers",),
+    stream = LayoutSequence(0, stride=2, families=("field",), warmup=("movers",),
                              warmup_decisions=100)  # fmt: skip
     decisions = 0
     stream.clock = lambda: decisions
